@@ -1,0 +1,433 @@
+"""Compiled kernels of the T-SDF: BVH closest-triangle distance and exact winding numbers on a grid.
+
+Notation: a grid of R^3 points p_ijk = origin + (i, j, k) * h, index order [x, y, z].
+
+Distance: exact point-to-triangle distance (Ericson, Real-Time Collision Detection 5.1.5) found
+through a bounding-volume hierarchy, with the query along a z column seeded by the previous point's
+closest triangle, and capped at the truncation (anything farther is clamped anyway).
+
+Sign: the generalized winding number w(p) = sum_t Omega_t(p) / 4pi (Jacobson et al. 2013),
+computed exactly without evaluating every triangle at every point:
+  1. close the mesh M with a cone C over each connected component of its boundary 1-cycle, so
+     M + C has no boundary and w_{M+C} is an integer, constant between crossings of the surface;
+  2. w_{M+C} on every grid point from signed ray crossings along +z columns (Sunday's winding
+     test on the xy projection of each triangle, edge predicates evaluated in a canonical vertex
+     order, so shared edges cancel exactly and every column sums to zero);
+  3. w_M = w_{M+C} - w_C, where w_C is summed from the cap triangles' solid angles, skipping a cap
+     component whose bound A / (4 pi (r - R)^2) is tiny unless the point is close to w = 1/2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._jit import njit, prange
+
+LEAF_SIZE = 4
+
+
+# ----------------------------------------------------------------------------- BVH
+
+
+@njit(cache=True)
+def build_bvh(tri):
+    """BVH over triangles. tri : (F, 3, 3) float64.
+
+    Returns (lo (n,3), hi (n,3), left (n,), right (n,), start (n,), count (n,), order (F,)),
+    children -1 for leaves; a leaf holds triangles order[start:start+count].
+    """
+    F = tri.shape[0]
+    cen = np.empty((F, 3))
+    tlo = np.empty((F, 3))
+    thi = np.empty((F, 3))
+    for t in range(F):
+        for d in range(3):
+            a, b, c = tri[t, 0, d], tri[t, 1, d], tri[t, 2, d]
+            tlo[t, d] = min(a, b, c)
+            thi[t, d] = max(a, b, c)
+            cen[t, d] = (a + b + c) / 3.0
+    max_nodes = 2 * F + 1
+    lo = np.empty((max_nodes, 3))
+    hi = np.empty((max_nodes, 3))
+    left = np.full(max_nodes, -1, np.int64)
+    right = np.full(max_nodes, -1, np.int64)
+    start = np.zeros(max_nodes, np.int64)
+    count = np.zeros(max_nodes, np.int64)
+    order = np.arange(F)
+    stack = np.empty(max_nodes, np.int64)
+    n_nodes = 1
+    start[0] = 0
+    count[0] = F
+    sp = 0
+    stack[sp] = 0
+    sp += 1
+    while sp > 0:
+        sp -= 1
+        node = stack[sp]
+        s, c = start[node], count[node]
+        for d in range(3):
+            lo[node, d] = np.inf
+            hi[node, d] = -np.inf
+        clo = np.full(3, np.inf)
+        chi = np.full(3, -np.inf)
+        for q in range(s, s + c):
+            t = order[q]
+            for d in range(3):
+                lo[node, d] = min(lo[node, d], tlo[t, d])
+                hi[node, d] = max(hi[node, d], thi[t, d])
+                clo[d] = min(clo[d], cen[t, d])
+                chi[d] = max(chi[d], cen[t, d])
+        if c <= LEAF_SIZE:
+            continue
+        axis = 0
+        if chi[1] - clo[1] > chi[axis] - clo[axis]:
+            axis = 1
+        if chi[2] - clo[2] > chi[axis] - clo[axis]:
+            axis = 2
+        seg = order[s : s + c].copy()
+        keys = np.empty(c)
+        for q in range(c):
+            keys[q] = cen[seg[q], axis]
+        perm = np.argsort(keys, kind="mergesort")
+        for q in range(c):
+            order[s + q] = seg[perm[q]]
+        half = c // 2
+        l_node, r_node = n_nodes, n_nodes + 1
+        n_nodes += 2
+        start[l_node], count[l_node] = s, half
+        start[r_node], count[r_node] = s + half, c - half
+        left[node], right[node] = l_node, r_node
+        stack[sp] = l_node
+        stack[sp + 1] = r_node
+        sp += 2
+    return lo[:n_nodes], hi[:n_nodes], left[:n_nodes], right[:n_nodes], start[:n_nodes], count[:n_nodes], order
+
+
+@njit(cache=True, inline="always")
+def _box_dist2(px, py, pz, lo, hi, node):
+    d = 0.0
+    v = lo[node, 0] - px
+    if v > 0:
+        d += v * v
+    else:
+        v = px - hi[node, 0]
+        if v > 0:
+            d += v * v
+    v = lo[node, 1] - py
+    if v > 0:
+        d += v * v
+    else:
+        v = py - hi[node, 1]
+        if v > 0:
+            d += v * v
+    v = lo[node, 2] - pz
+    if v > 0:
+        d += v * v
+    else:
+        v = pz - hi[node, 2]
+        if v > 0:
+            d += v * v
+    return d
+
+
+@njit(cache=True)
+def point_triangle_dist2(px, py, pz, tri, t):
+    """Squared distance from p to triangle t (Ericson's closest-point regions)."""
+    ax, ay, az = tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2]
+    bx, by, bz = tri[t, 1, 0], tri[t, 1, 1], tri[t, 1, 2]
+    cx, cy, cz = tri[t, 2, 0], tri[t, 2, 1], tri[t, 2, 2]
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return apx * apx + apy * apy + apz * apz
+    bpx, bpy, bpz = px - bx, py - by, pz - bz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return bpx * bpx + bpy * bpy + bpz * bpz
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        qx, qy, qz = apx - v * abx, apy - v * aby, apz - v * abz
+        return qx * qx + qy * qy + qz * qz
+    cpx, cpy, cpz = px - cx, py - cy, pz - cz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return cpx * cpx + cpy * cpy + cpz * cpz
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        qx, qy, qz = apx - w * acx, apy - w * acy, apz - w * acz
+        return qx * qx + qy * qy + qz * qz
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        qx = bpx - w * (cx - bx)
+        qy = bpy - w * (cy - by)
+        qz = bpz - w * (cz - bz)
+        return qx * qx + qy * qy + qz * qz
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    qx = apx - abx * v - acx * w
+    qy = apy - aby * v - acy * w
+    qz = apz - abz * v - acz * w
+    return qx * qx + qy * qy + qz * qz
+
+
+@njit(cache=True)
+def _closest(px, py, pz, tri, lo, hi, left, right, start, count, order, best, best_t, stack):
+    """Improve (best squared distance, triangle) for point p; only candidates below best."""
+    sp = 0
+    stack[sp] = 0
+    sp += 1
+    while sp > 0:
+        sp -= 1
+        node = stack[sp]
+        if _box_dist2(px, py, pz, lo, hi, node) >= best:
+            continue
+        if left[node] < 0:
+            for q in range(start[node], start[node] + count[node]):
+                t = order[q]
+                d = point_triangle_dist2(px, py, pz, tri, t)
+                if d < best:
+                    best = d
+                    best_t = t
+        else:
+            a, b = left[node], right[node]
+            da = _box_dist2(px, py, pz, lo, hi, a)
+            db = _box_dist2(px, py, pz, lo, hi, b)
+            if da < db:  # push the far child first so the near one is popped first
+                a, b = b, a
+                da, db = db, da
+            if da < best:
+                stack[sp] = a
+                sp += 1
+            if db < best:
+                stack[sp] = b
+                sp += 1
+    return best, best_t
+
+
+@njit(cache=True, parallel=True)
+def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, cap):
+    """Unsigned distance (R,R,R) float64 from every grid point to the mesh, capped at ``cap``.
+
+    Rows of constant i run in parallel; within a row, the closest triangles of the previous
+    point in z and of the same z in the previous column seed the search (a tight first bound).
+    """
+    out = np.empty((R, R, R))
+    cap2 = cap * cap
+    depth = 128
+    for i in prange(R):
+        stack = np.empty(depth, np.int64)
+        prev_col = np.full(R, -1, np.int64)
+        px = origin[0] + i * h
+        for j in range(R):
+            py = origin[1] + j * h
+            prev = -1
+            for k in range(R):
+                pz = origin[2] + k * h
+                best = cap2
+                best_t = -1
+                if prev >= 0:
+                    d = point_triangle_dist2(px, py, pz, tri, prev)
+                    if d < best:
+                        best = d
+                        best_t = prev
+                pc = prev_col[k]
+                if pc >= 0 and pc != prev:
+                    d = point_triangle_dist2(px, py, pz, tri, pc)
+                    if d < best:
+                        best = d
+                        best_t = pc
+                best, best_t = _closest(px, py, pz, tri, lo, hi, left, right, start, count, order, best, best_t, stack)
+                prev = best_t
+                prev_col[k] = best_t
+                out[i, j, k] = math.sqrt(best)
+    return out
+
+
+# ----------------------------------------------------------------------------- winding numbers
+
+
+@njit(cache=True, inline="always")
+def _is_left(V, u, v, qx, qy):
+    """Orientation of q against edge u->v in the xy plane, evaluated in canonical order."""
+    if u < v:
+        return (V[v, 0] - V[u, 0]) * (qy - V[u, 1]) - (V[v, 1] - V[u, 1]) * (qx - V[u, 0])
+    return -((V[u, 0] - V[v, 0]) * (qy - V[v, 1]) - (V[u, 1] - V[v, 1]) * (qx - V[v, 0]))
+
+
+@njit(cache=True)
+def _edge_wn(V, u, v, qx, qy):
+    """Sunday's crossing contribution of edge u->v for the +x ray from q."""
+    if V[u, 1] <= qy:
+        if V[v, 1] > qy and _is_left(V, u, v, qx, qy) > 0.0:
+            return 1
+    else:
+        if V[v, 1] <= qy and _is_left(V, u, v, qx, qy) < 0.0:
+            return -1
+    return 0
+
+
+@njit(cache=True)
+def _tri_wn(V, F, t, qx, qy):
+    a, b, c = F[t, 0], F[t, 1], F[t, 2]
+    return _edge_wn(V, a, b, qx, qy) + _edge_wn(V, b, c, qx, qy) + _edge_wn(V, c, a, qx, qy)
+
+
+@njit(cache=True)
+def _plane_z(V, F, t, qx, qy):
+    a, b, c = F[t, 0], F[t, 1], F[t, 2]
+    ux, uy, uz = V[b, 0] - V[a, 0], V[b, 1] - V[a, 1], V[b, 2] - V[a, 2]
+    vx, vy, vz = V[c, 0] - V[a, 0], V[c, 1] - V[a, 1], V[c, 2] - V[a, 2]
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    zmin = min(V[a, 2], V[b, 2], V[c, 2])
+    zmax = max(V[a, 2], V[b, 2], V[c, 2])
+    if abs(nz) > 0.0:
+        z = V[a, 2] - (nx * (qx - V[a, 0]) + ny * (qy - V[a, 1])) / nz
+        if z == z:  # not NaN
+            return min(max(z, zmin), zmax)
+    return 0.5 * (zmin + zmax)
+
+
+@njit(cache=True)
+def column_winding(V, F, origin, h, R):
+    """Integer winding number (R,R,R) int32 of a closed triangle chain (V, F) on the grid.
+
+    Every edge of (V, F) must be matched by an opposite one (no boundary): then each column's
+    signed crossings sum to zero and the count above a point is its winding number.
+    """
+    ncol = R * R
+    counts = np.zeros(ncol + 1, np.int64)
+    nF = F.shape[0]
+    ilo = np.empty(nF, np.int64)
+    ihi = np.empty(nF, np.int64)
+    jlo = np.empty(nF, np.int64)
+    jhi = np.empty(nF, np.int64)
+    for t in range(nF):
+        xs = (V[F[t, 0], 0], V[F[t, 1], 0], V[F[t, 2], 0])
+        ys = (V[F[t, 0], 1], V[F[t, 1], 1], V[F[t, 2], 1])
+        ilo[t] = max(0, int(math.floor((min(xs) - origin[0]) / h)))
+        ihi[t] = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
+        jlo[t] = max(0, int(math.floor((min(ys) - origin[1]) / h)))
+        jhi[t] = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
+        for i in range(ilo[t], ihi[t] + 1):
+            qx = origin[0] + i * h
+            for j in range(jlo[t], jhi[t] + 1):
+                qy = origin[1] + j * h
+                if _tri_wn(V, F, t, qx, qy) != 0:
+                    counts[i * R + j + 1] += 1
+    for c in range(ncol):
+        counts[c + 1] += counts[c]
+    total = counts[ncol]
+    zs = np.empty(total)
+    ws = np.empty(total, np.int64)
+    fill = counts[:ncol].copy()
+    for t in range(nF):
+        for i in range(ilo[t], ihi[t] + 1):
+            qx = origin[0] + i * h
+            for j in range(jlo[t], jhi[t] + 1):
+                qy = origin[1] + j * h
+                wn = _tri_wn(V, F, t, qx, qy)
+                if wn != 0:
+                    c = i * R + j
+                    zs[fill[c]] = _plane_z(V, F, t, qx, qy)
+                    ws[fill[c]] = wn
+                    fill[c] += 1
+    out = np.zeros((R, R, R), np.int32)
+    for c in prange(ncol):
+        s, e = counts[c], counts[c + 1]
+        if e == s:
+            continue
+        i = c // R
+        j = c - i * R
+        zc = zs[s:e]
+        wc = ws[s:e]
+        perm = np.argsort(zc, kind="mergesort")
+        # sweep from the top: w(z) = sum of crossings strictly above z
+        q = e - s - 1
+        acc = 0
+        for k in range(R - 1, -1, -1):
+            pz = origin[2] + k * h
+            while q >= 0 and zc[perm[q]] > pz:
+                acc += wc[perm[q]]
+                q -= 1
+            out[i, j, k] = acc
+    return out
+
+
+@njit(cache=True, inline="always")
+def _solid_angle(px, py, pz, V, a, b, c):
+    """Signed solid angle of triangle (a, b, c) seen from p (Van Oosterom & Strackee 1983)."""
+    ax, ay, az = V[a, 0] - px, V[a, 1] - py, V[a, 2] - pz
+    bx, by, bz = V[b, 0] - px, V[b, 1] - py, V[b, 2] - pz
+    cx, cy, cz = V[c, 0] - px, V[c, 1] - py, V[c, 2] - pz
+    la = math.sqrt(ax * ax + ay * ay + az * az)
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    lc = math.sqrt(cx * cx + cy * cy + cz * cz)
+    det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+    den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la
+    return 2.0 * math.atan2(det, den)
+
+
+@njit(cache=True, parallel=True)
+def cap_winding_sign(Vc, Fc, comp_start, comp_apex, comp_radius, comp_area, wint, origin, h, R, tau):
+    """Inside mask (R,R,R) bool: w_M = wint - w_C >= 1/2, with w_C from the cap triangles.
+
+    Vc, Fc : cap vertices and triangles, grouped by boundary component
+    comp_start : (K+1,) triangle ranges of the components; comp_apex (K,3), comp_radius (K,),
+    comp_area (K,) bound the solid angle of a component from afar.
+    """
+    K = comp_apex.shape[0]
+    inside = np.empty((R, R, R), np.bool_)
+    inv4pi = 1.0 / (4.0 * math.pi)
+    for ij in prange(R * R):
+        i = ij // R
+        j = ij - i * R
+        px = origin[0] + i * h
+        py = origin[1] + j * h
+        for k in range(R):
+            pz = origin[2] + k * h
+            w = float(wint[i, j, k])
+            unc = 0.0
+            for m in range(K):
+                dx = px - comp_apex[m, 0]
+                dy = py - comp_apex[m, 1]
+                dz = pz - comp_apex[m, 2]
+                r = math.sqrt(dx * dx + dy * dy + dz * dz) - comp_radius[m]
+                if r > 0.0:
+                    bound = comp_area[m] * inv4pi / (r * r)
+                    if bound < tau:
+                        unc += bound
+                        continue
+                for t in range(comp_start[m], comp_start[m + 1]):
+                    w -= _solid_angle(px, py, pz, Vc, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+            if abs(w - 0.5) <= unc:  # the skipped components could matter: sum them exactly
+                w = float(wint[i, j, k])
+                for t in range(Fc.shape[0]):
+                    w -= _solid_angle(px, py, pz, Vc, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+            inside[i, j, k] = w >= 0.5
+    return inside
+
+
+@njit(cache=True, parallel=True)
+def winding_numbers(V, F, P):
+    """Exact generalized winding number of (V, F) at points P (n,3): brute force, for references."""
+    n = P.shape[0]
+    out = np.zeros(n)
+    for q in prange(n):
+        s = 0.0
+        for t in range(F.shape[0]):
+            s += _solid_angle(P[q, 0], P[q, 1], P[q, 2], V, F[t, 0], F[t, 1], F[t, 2])
+        out[q] = s / (4.0 * math.pi)
+    return out
