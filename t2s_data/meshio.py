@@ -93,3 +93,21 @@ def clean_mesh(
         axis = "xyz"[int(np.argmin(ext))]
         raise MeshError(f"degenerate mesh: flat, zero thickness along {axis} (no inside to sign)")
     return vertices, faces
+
+
+def load_record(record, max_faces: int = 5_000_000) -> tuple[np.ndarray, np.ndarray, str]:
+    """Load a data set record: (vertices, faces, sha256 of the input file or generated arrays)."""
+    from .datasets.base import array_sha256, file_sha256
+
+    if record.procedural:
+        from .datasets.demo import procedural_mesh
+
+        v, f = procedural_mesh(record.procedural)
+        sha = array_sha256(v, f)
+        v, f = clean_mesh(v, f, max_faces=max_faces)
+        return v, f, sha
+    if record.path is None:
+        raise MeshError("record has neither a file nor a procedural shape")
+    path = Path(record.path)
+    v, f = load_mesh(path, max_faces=max_faces)
+    return v, f, file_sha256(path)

@@ -1,0 +1,27 @@
+# The two commands of the README: `make demo` (main job on built-in data) and `make test`.
+VENV ?= .venv
+DEMO_DIR ?= demo
+BIN := $(VENV)/bin
+
+.PHONY: setup demo test bench clean
+
+$(VENV)/.t2s-installed: pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh $(VENV)
+	touch $@
+
+setup: $(VENV)/.t2s-installed
+
+demo: setup
+	$(BIN)/t2s-data sdf --dataset demo --limit 50 --store $(DEMO_DIR)/demo.zarr
+	$(BIN)/t2s-data info $(DEMO_DIR)/demo.zarr
+	$(BIN)/t2s-data show $(DEMO_DIR)/demo.zarr --id pybullet/duck --out $(DEMO_DIR)/duck.png
+	$(BIN)/t2s-data show $(DEMO_DIR)/demo.zarr --id procedural/torus --out $(DEMO_DIR)/torus.png
+
+test: setup
+	$(BIN)/python -m pytest -q tests
+
+bench: setup
+	$(BIN)/python benchmarks/bench_sdf.py
+
+clean:
+	rm -rf $(DEMO_DIR)

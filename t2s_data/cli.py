@@ -1,0 +1,164 @@
+"""`t2s-data`: thin Typer layer that builds stage configs, runs them and prints results."""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from .errors import T2SError
+from .ui import console, progress_bar
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="t2s data pipeline: meshes -> T-SDFs -> simulated touch -> charts -> latents, in Zarr stores.")
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[bold red]error:[/] {exc}")
+    raise typer.Exit(2)
+
+
+def _setup_logging(verbose: bool) -> None:
+    import os
+
+    from rich.logging import RichHandler
+
+    if not verbose:  # read by dask when distributed is first imported
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s",
+                        handlers=[RichHandler(console=console, show_path=False)], force=True)
+    for noisy in ("distributed", "dask", "numba", "trimesh"):
+        logging.getLogger(noisy).setLevel(logging.INFO if verbose else logging.WARNING)
+
+
+def _print_summary(result) -> None:
+    t = Table(title=f"stage {result.stage}: {result.store}")
+    for col in ("objects", "ok (this run)", "failed", "skipped (done before)", "time"):
+        t.add_column(col, justify="right")
+    t.add_row(str(result.total), str(result.ok), str(result.failed), str(result.skipped), f"{result.seconds:.1f} s")
+    console.print(t)
+    if result.failures:
+        ft = Table(title="failed objects", show_lines=False)
+        ft.add_column("id")
+        ft.add_column("reason")
+        for f in result.failures[:20]:
+            ft.add_row(f["id"], f["error"])
+        if len(result.failures) > 20:
+            ft.add_row("…", f"{len(result.failures) - 20} more: t2s-data info {result.store}")
+        console.print(ft)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _interruptible(fn):
+    """Ctrl-C / SIGTERM: stop cleanly and say how to resume (finished objects are kept)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+        try:
+            return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            console.print("[yellow]interrupted[/]: finished objects are kept; rerun the same command to resume")
+            raise typer.Exit(130)
+        except T2SError as exc:
+            _fail(exc)
+
+    return wrapper
+
+
+@app.command()
+@_interruptible
+def sdf(
+    dataset: str = typer.Option(..., "--dataset", "-d", help="data set reader: abc, shapenet, folder, demo"),
+    store: Path = typer.Option(..., "--store", "-s", help="Zarr store directory to create or resume"),
+    root: Optional[Path] = typer.Option(None, "--root", help="data set root folder (not needed for demo)"),
+    categories: str = typer.Option("", "--categories", help="comma-separated category names or synset ids"),
+    split_file: Optional[Path] = typer.Option(None, "--split-file", help="split file overriding the data set's own"),
+    limit: Optional[int] = typer.Option(None, "--limit", help="first N objects only"),
+    resolution: int = typer.Option(64, "--resolution", help="grid points per axis"),
+    truncation: float = typer.Option(0.2, "--truncation", help="T-SDF clamp, canonical units"),
+    normalisation: str = typer.Option("unit-cube", "--normalisation", help="unit-cube or sdfusion"),
+    dtype: str = typer.Option("float32", "--dtype", help="float32 (exact) or float16 (half the size, ~1e-3 rel. error)"),
+    seed: int = typer.Option(0, "--seed", help="seed of the sdfusion surface samples"),
+    max_faces: int = typer.Option(5_000_000, "--max-faces", help="fail objects with more faces than this"),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="local worker processes (default: all cores)"),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786"),
+    force: bool = typer.Option(False, "--force", help="redo finished objects; accept a changed config"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Normalise meshes and compute their T-SDFs (exact distance, winding-number sign)."""
+    from .datasets import DatasetConfig
+    from .runner import ExecConfig
+    from .stages.sdf import SdfConfig, run
+
+    _setup_logging(verbose)
+    cats = tuple(c.strip() for c in categories.split(",") if c.strip())
+    cfg = SdfConfig(dataset=dataset, store=store.expanduser().absolute(),
+                    data=DatasetConfig(root=root.expanduser().absolute() if root else None, categories=cats,
+                                       split_file=split_file, limit=limit),
+                    resolution=resolution, truncation=truncation, normalisation=normalisation, dtype=dtype,
+                    seed=seed, max_faces=max_faces)
+    execution = ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True)
+    result = run(cfg, execution, progress=functools.partial(progress_bar, "sdf"))
+    _print_summary(result)
+    raise typer.Exit(result.exit_code)
+
+
+@app.command()
+@_interruptible
+def info(
+    store: Path = typer.Argument(..., help="store directory"),
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output (a stable contract)"),
+) -> None:
+    """Objects, splits, stages and their ok / failed / pending counts with failure reasons."""
+    from .store import store_info
+
+    data = store_info(store)
+    if as_json:
+        sys.stdout.write(json.dumps(data, indent=2) + "\n")
+        return
+    ds = data["dataset"]
+    console.print(f"[bold]{store}[/]  data set [cyan]{ds.get('name')}[/]  {data['objects']} objects  "
+                  f"splits {data['splits']}")
+    t = Table()
+    for col in ("stage", "ok", "failed", "pending"):
+        t.add_column(col, justify="right" if col != "stage" else "left")
+    for name, s in data["stages"].items():
+        t.add_row(name, str(s["ok"]), f"[red]{s['failed']}[/]" if s["failed"] else "0", str(s["pending"]))
+    console.print(t)
+    for name, s in data["stages"].items():
+        for f in s["failures"]:
+            console.print(f"  [red]{name}[/] {f['id']}: {f['error']}")
+
+
+@app.command()
+@_interruptible
+def show(
+    store: Path = typer.Argument(..., help="store directory"),
+    object_id: Optional[str] = typer.Option(None, "--id", help="object id (default: the first done object)"),
+    out: Path = typer.Option(..., "--out", "-o", help="PNG file to write"),
+) -> None:
+    """PNG preview of an object: T-SDF slices and the marching-cubes mesh beside the input mesh."""
+    from .show import show_object
+
+    path = show_object(store, object_id, out)
+    console.print(f"wrote [green]{path}[/]")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

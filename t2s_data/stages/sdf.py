@@ -1,0 +1,210 @@
+"""The `sdf` stage: list a data set, normalise every mesh and write its 64^3 T-SDF to the store."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datasets import DatasetConfig, get_reader
+from ..errors import ConfigError, MeshError
+from ..runner import ExecConfig, kernel_threads, run_tasks
+from ..store import FAILED, OK, ObjectTable, begin_stage, create_or_check_objects, stage_summary
+
+log = logging.getLogger(__name__)
+
+STAGE = "sdf"
+DTYPES = ("float32", "float16")
+_KERNEL_LOCK = threading.Lock()  # numba's parallel kernels are not re-entrant across threads
+
+
+@dataclass(frozen=True)
+class SdfConfig:
+    """Everything that determines the stage's output (stored in the store's attrs)."""
+
+    dataset: str
+    store: Path
+    data: DatasetConfig = field(default_factory=DatasetConfig)
+    resolution: int = 64
+    truncation: float = 0.2
+    normalisation: str = "unit-cube"
+    dtype: str = "float32"
+    seed: int = 0
+    max_faces: int = 5_000_000
+
+    def validate(self) -> None:
+        from ..normalize import PRESETS
+
+        if not 8 <= self.resolution <= 512:
+            raise ConfigError(f"--resolution must be in [8, 512], got {self.resolution}")
+        if not 0 < self.truncation <= 2:
+            raise ConfigError(f"--truncation must be in (0, 2] canonical units, got {self.truncation}")
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"--dtype must be one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        if self.normalisation not in PRESETS:
+            raise ConfigError(f"--normalisation must be one of {', '.join(sorted(PRESETS))}, got {self.normalisation!r}")
+        if self.max_faces < 1:
+            raise ConfigError(f"--max-faces must be positive, got {self.max_faces}")
+
+    def identity(self) -> dict[str, Any]:
+        """The options a resumed run must share with the stored one."""
+        return {
+            "dataset": self.dataset,
+            "resolution": self.resolution,
+            "truncation": self.truncation,
+            "normalisation": self.normalisation,
+            "dtype": self.dtype,
+            "seed": self.seed,
+            "max_faces": self.max_faces,
+        }
+
+
+@dataclass(frozen=True)
+class StageResult:
+    stage: str
+    total: int
+    ok: int
+    failed: int
+    skipped: int
+    seconds: float
+    failures: list[dict[str, str]]
+    store: Path
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+
+def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
+    from ..tsdf import grid_points
+
+    R = cfg.resolution
+    origin, h = grid_points(R)
+    specs = {
+        "norm_center": ((n, 3), "float64", (1, 3), ["object", "xyz"]),
+        "norm_scale": ((n,), "float64", (1,), ["object"]),
+        "sim_center": ((n, 3), "float64", (1, 3), ["object", "xyz"]),
+        "sim_scale": ((n,), "float64", (1,), ["object"]),
+        "mesh_faces": ((n,), "int64", (1,), ["object"]),
+        "mesh_boundary_edges": ((n,), "int64", (1,), ["object"]),
+    }
+    for name, (shape, dtype, chunks, dims) in specs.items():
+        if name not in g:
+            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims)
+    if "source_sha256" not in g:
+        g.create_array("source_sha256", shape=(n,), dtype=str, chunks=(1,), fill_value="", dimension_names=["object"])
+    want = {
+        "grid_origin": origin.tolist(),
+        "voxel_size": h,
+        "truncation": cfg.truncation,
+        "sign": "negative_inside",
+        "units": "canonical",
+        "index_order": "xyz",
+        "normalisation": cfg.normalisation,
+    }
+    if "sdf" in g and (g["sdf"].shape != (n, R, R, R) or str(g["sdf"].dtype) != cfg.dtype):
+        del g["sdf"]  # only reached under --force (begin_stage refuses otherwise)
+    if "sdf" not in g:
+        from zarr.codecs import BloscCodec
+
+        g.create_array(
+            "sdf", shape=(n, R, R, R), dtype=cfg.dtype, chunks=(1, R, R, R), fill_value=0,
+            dimension_names=["object", "x", "y", "z"], compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")],
+        )
+    g["sdf"].attrs.update(want)
+
+
+def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
+    """Compute and write one object (runs on a worker). Returns {index, status, error, seconds}."""
+    import zarr
+
+    from ..meshio import load_record
+    from ..normalize import normalise
+    from ..tsdf import compute_tsdf
+
+    t0 = time.perf_counter()
+    g = zarr.open_group(store_path, mode="r+")
+    try:
+        V, F, sha = load_record(record, max_faces=cfg.max_faces)
+        norm = normalise(V, F, cfg.normalisation, cfg.seed)
+        with _KERNEL_LOCK:
+            import numba
+
+            numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+            result = compute_tsdf(norm.to_canonical(V), F, cfg.resolution, cfg.truncation)
+        if not np.isfinite(result.sdf).all():
+            raise MeshError("T-SDF has non-finite values")
+        g["sdf"][index] = result.sdf.astype(cfg.dtype)
+        g["norm_center"][index] = norm.center
+        g["norm_scale"][index] = norm.scale
+        g["sim_center"][index] = norm.sim_center
+        g["sim_scale"][index] = norm.sim_scale
+        g["mesh_faces"][index] = len(F)
+        g["mesh_boundary_edges"][index] = result.boundary_edges
+        g["source_sha256"][index] = sha
+        g[f"errors/{STAGE}"][index] = ""
+        g[f"status/{STAGE}"][index] = OK  # last: the object is done only once its data is written
+        return {"index": index, "status": OK, "error": "", "seconds": time.perf_counter() - t0}
+    except Exception as exc:  # one object's failure must not stop the others: record it
+        reason = str(exc) if isinstance(exc, MeshError) else f"internal error: {type(exc).__name__}: {exc}"
+        reason = " ".join(reason.split())[:500]
+        if not isinstance(exc, MeshError):
+            log.exception("object %s failed", record.id)
+        g[f"errors/{STAGE}"][index] = reason
+        g[f"status/{STAGE}"][index] = FAILED
+        return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0}
+
+
+def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
+    """Run the stage.
+
+    ``progress(total)``, if given, returns a context manager that yields ``advance(n)``; the CLI
+    passes a rich progress bar (``t2s_data.ui.progress_bar``).
+    """
+    cfg.validate()
+    t0 = time.perf_counter()
+    records = get_reader(cfg.dataset).list(cfg.data)
+    table = ObjectTable(
+        ids=[r.id for r in records],
+        split=[r.split for r in records],
+        category=[r.category for r in records],
+        source=[f"procedural:{r.procedural}" if r.procedural else str(r.path) for r in records],
+    )
+    dataset = {"name": cfg.dataset, "root": str(cfg.data.root) if cfg.data.root else None,
+               "categories": list(cfg.data.categories), "limit": cfg.data.limit,
+               "split_file": str(cfg.data.split_file) if cfg.data.split_file else None}
+    g = create_or_check_objects(cfg.store, dataset, table, execution.force)
+    n = len(records)
+    begin_stage(g, STAGE, cfg.identity(), execution.force)
+    _ensure_arrays(g, n, cfg)
+    status = g[f"status/{STAGE}"][:] if n else np.zeros(0, np.uint8)
+    todo = [i for i in range(n) if status[i] != OK]
+    skipped = n - len(todo)
+    log.info("sdf: %d objects, %d already done, %d to compute", n, skipped, len(todo))
+    threads = kernel_threads(1 if execution.scheduler is None and execution.n_workers() == 1 else execution.n_workers())
+    tasks = [(str(cfg.store), i, records[i], cfg, threads) for i in todo]
+    done = {"ok": 0, "failed": 0}
+
+    from contextlib import nullcontext
+
+    with (progress(len(tasks)) if progress is not None else nullcontext(lambda n=1: None)) as advance:
+
+        def on_result(res: dict[str, Any]) -> None:
+            done["ok" if res["status"] == OK else "failed"] += 1
+            advance(1)
+
+        run_tasks(process_object, tasks, execution, on_result)
+    summary = stage_summary(g, STAGE)
+    return StageResult(STAGE, n, done["ok"], summary["failed"], skipped, time.perf_counter() - t0,
+                       summary["failures"], Path(cfg.store))
+
+
+def config_as_dict(cfg: SdfConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["store"] = str(cfg.store)
+    return d

@@ -1,0 +1,41 @@
+"""The one rich console of the CLIs, and progress reporting that stages accept as a callback."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Callable, Iterator
+
+from rich.console import Console
+from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
+
+console = Console(stderr=True)
+
+ProgressCallback = Callable[[int], None]
+"""Called with the number of objects just finished (stages call it once per object)."""
+
+
+@contextmanager
+def progress_bar(description: str, total: int, enabled: bool = True) -> Iterator[ProgressCallback]:
+    """A rich progress bar with objects/s and ETA; yields the advance callback."""
+    if not enabled:
+        yield lambda n=1: None
+        return
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=console, transient=False) as prog:
+        task = prog.add_task(description, total=total, rate="")
+
+        def advance(n: int = 1) -> None:
+            prog.advance(task, n)
+            speed = prog.tasks[task].speed
+            prog.update(task, rate=f"{speed:.2f} obj/s" if speed else "")
+
+        yield advance
