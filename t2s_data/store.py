@@ -51,15 +51,18 @@ class ObjectTable:
 
 
 def _check_writable(path: Path) -> None:
-    parent = path.parent if not path.exists() else path
-    while not parent.exists():
-        parent = parent.parent
-    import os
-
-    if not os.access(parent, os.W_OK):
-        raise StoreError(f"store path {path} is not writable (no write permission on {parent}); choose another --store")
+    """Create the store folder if needed and prove a file can be written there."""
     if path.exists() and not path.is_dir():
         raise StoreError(f"store path {path} exists and is not a Zarr directory; choose another --store")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".t2s-write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise StoreError(
+            f"store path {path} is not writable ({exc.strerror or exc}); choose another --store"
+        ) from None
 
 
 def open_store(path: Path, mode: str = "r"):
