@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -200,11 +200,19 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
 
         run_tasks(process_object, tasks, execution, on_result)
     summary = stage_summary(g, STAGE)
+    _record_input_digest(g, n)
     return StageResult(STAGE, n, done["ok"], summary["failed"], skipped, time.perf_counter() - t0,
                        summary["failures"], Path(cfg.store))
 
 
-def config_as_dict(cfg: SdfConfig) -> dict[str, Any]:
-    d = asdict(cfg)
-    d["store"] = str(cfg.store)
-    return d
+def _record_input_digest(g, n: int) -> None:
+    """Root attr ``inputs_sha256``: one digest over every object's input hash, in object order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for sha in (g["source_sha256"][:] if n else []):
+        h.update(str(sha).encode() + b"\n")
+    stages = dict(g.attrs["stages"])
+    stages[STAGE] = {**stages[STAGE], "inputs_sha256": h.hexdigest()}
+    g.attrs["stages"] = stages
+
