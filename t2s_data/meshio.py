@@ -50,7 +50,8 @@ def clean_mesh(
     """Validate and clean a triangle soup.
 
     Merges vertices with identical coordinates, drops faces with repeated vertices or
-    (numerically) zero area and vertices no face references. Raises MeshError if nothing
+    (numerically) zero area and vertices no face references, and flips every face of a mesh
+    whose signed volume is negative (triangles facing inwards). Raises MeshError if nothing
     usable is left or the input has non-finite coordinates.
     """
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
@@ -86,6 +87,13 @@ def clean_mesh(
     remap[used] = np.arange(len(used))
     vertices = vertices[used]
     faces = remap[faces]
+    # orient outward: a mesh whose triangles all face inwards has winding number -1 inside,
+    # which the winding-number sign (>= 1/2 inside) would call outside everywhere
+    tri = vertices[faces] - vertices.mean(axis=0)
+    volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+    if volume < 0:
+        log.debug("mesh faces inward (signed volume %.3g): flipped", volume)
+        faces = faces[:, ::-1].copy()
     ext = np.ptp(vertices, axis=0)
     if ext.max() <= 0:
         raise MeshError("degenerate mesh: all vertices coincide")

@@ -172,3 +172,14 @@ def test_marching_cubes_reproduces_mesh():
         d_ba = cKDTree(a).query(b)[0].mean()
         chamfer = 0.5 * (d_ab + d_ba)
         assert chamfer < 0.5 * H, f"{rel}: Chamfer {chamfer / H:.3f} voxel"
+
+
+def test_inward_facing_mesh_is_flipped_by_cleaning():
+    from t2s_data.meshio import clean_mesh
+
+    s = trimesh.creation.icosphere(3, radius=0.5)
+    v1, f1 = clean_mesh(s.vertices, s.faces)
+    v2, f2 = clean_mesh(s.vertices, s.faces[:, ::-1])
+    a = compute_tsdf(v1, f1, 32, TRUNC).sdf
+    b = compute_tsdf(v2, f2, 32, TRUNC).sdf
+    assert np.array_equal(a, b) and (a < 0).any()
