@@ -21,7 +21,8 @@ test: setup
 	$(BIN)/python -m pytest -q tests
 
 bench: setup
-	$(BIN)/python benchmarks/bench_sdf.py
+	$(BIN)/python -m pip install -q -e ".[dev,bench]" || echo "mesh_to_sdf not installable: the benchmark skips it"
+	$(BIN)/python benchmarks/bench_sdf.py --json $(DEMO_DIR)/bench_sdf.json
 
 clean:
 	rm -rf $(DEMO_DIR)

@@ -3,8 +3,9 @@
 Notation: a grid of R^3 points p_ijk = origin + (i, j, k) * h, index order [x, y, z].
 
 Distance: exact point-to-triangle distance (Ericson, Real-Time Collision Detection 5.1.5) found
-through a bounding-volume hierarchy, with the query along a z column seeded by the previous point's
-closest triangle, and capped at the truncation (anything farther is clamped anyway).
+through a bounding-volume hierarchy traversed once per packet of neighbouring grid points, each
+point seeded by its neighbours' closest triangles, and capped at the truncation (anything farther
+is clamped anyway).
 
 Sign: the generalized winding number w(p) = sum_t Omega_t(p) / 4pi (Jacobson et al. 2013),
 computed exactly without evaluating every triangle at every point:
@@ -26,6 +27,8 @@ import numpy as np
 from ._jit import njit, prange
 
 LEAF_SIZE = 4
+PACKET = (4, 4, 2)
+"""grid points per BVH traversal along x, y, z"""
 
 
 # ----------------------------------------------------------------------------- BVH
@@ -181,76 +184,115 @@ def point_triangle_dist2(px, py, pz, tri, t):
     return qx * qx + qy * qy + qz * qz
 
 
-@njit(cache=True)
-def _closest(px, py, pz, tri, lo, hi, left, right, start, count, order, best, best_t, stack):
-    """Improve (best squared distance, triangle) for point p; only candidates below best."""
-    sp = 0
-    stack[sp] = 0
-    sp += 1
-    while sp > 0:
-        sp -= 1
-        node = stack[sp]
-        if _box_dist2(px, py, pz, lo, hi, node) >= best:
-            continue
-        if left[node] < 0:
-            for q in range(start[node], start[node] + count[node]):
-                t = order[q]
-                d = point_triangle_dist2(px, py, pz, tri, t)
-                if d < best:
-                    best = d
-                    best_t = t
-        else:
-            a, b = left[node], right[node]
-            da = _box_dist2(px, py, pz, lo, hi, a)
-            db = _box_dist2(px, py, pz, lo, hi, b)
-            if da < db:  # push the far child first so the near one is popped first
-                a, b = b, a
-                da, db = db, da
-            if da < best:
-                stack[sp] = a
-                sp += 1
-            if db < best:
-                stack[sp] = b
-                sp += 1
-    return best, best_t
+@njit(cache=True, inline="always")
+def _interval_gap2(lo_a, hi_a, lo_b, hi_b):
+    """Squared gap between intervals [lo_a, hi_a] and [lo_b, hi_b] (0 if they overlap)."""
+    if lo_b > hi_a:
+        return (lo_b - hi_a) * (lo_b - hi_a)
+    if lo_a > hi_b:
+        return (lo_a - hi_b) * (lo_a - hi_b)
+    return 0.0
 
 
 @njit(cache=True, parallel=True)
 def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, cap):
     """Unsigned distance (R,R,R) float64 from every grid point to the mesh, capped at ``cap``.
 
-    Rows of constant i run in parallel; within a row, the closest triangles of the previous
-    point in z and of the same z in the previous column seed the search (a tight first bound).
+    Points are processed in packets of PACKET = (SA, SB, SC) points: one BVH traversal per packet,
+    pruned by the box-to-box distance against the packet's largest current bound; at a leaf each
+    point tests a triangle only if the triangle's box is closer than its own bound. Each point
+    starts from the closest triangles of its slot in the previous packet along z and along y.
+    Every value is the exact minimum over triangles, whatever the packet size or thread count.
     """
+    SA, SB, SC = PACKET
+    M = SA * SB * SC
+    PA, PB, PC = (R + SA - 1) // SA, (R + SB - 1) // SB, (R + SC - 1) // SC
     out = np.empty((R, R, R))
     cap2 = cap * cap
-    depth = 128
-    for i in prange(R):
-        stack = np.empty(depth, np.int64)
-        prev_col = np.full(R, -1, np.int64)
-        px = origin[0] + i * h
-        for j in range(R):
-            py = origin[1] + j * h
-            prev = -1
-            for k in range(R):
-                pz = origin[2] + k * h
-                best = cap2
-                best_t = -1
-                if prev >= 0:
-                    d = point_triangle_dist2(px, py, pz, tri, prev)
-                    if d < best:
-                        best = d
-                        best_t = prev
-                pc = prev_col[k]
-                if pc >= 0 and pc != prev:
-                    d = point_triangle_dist2(px, py, pz, tri, pc)
-                    if d < best:
-                        best = d
-                        best_t = pc
-                best, best_t = _closest(px, py, pz, tri, lo, hi, left, right, start, count, order, best, best_t, stack)
-                prev = best_t
-                prev_col[k] = best_t
-                out[i, j, k] = math.sqrt(best)
+    F = tri.shape[0]
+    tlo = np.empty((F, 3))
+    thi = np.empty((F, 3))
+    for t in range(F):
+        for d in range(3):
+            tlo[t, d] = min(tri[t, 0, d], tri[t, 1, d], tri[t, 2, d])
+            thi[t, d] = max(tri[t, 0, d], tri[t, 1, d], tri[t, 2, d])
+    for pa in prange(PA):
+        stack = np.empty(256, np.int64)
+        P = np.empty((M, 3))
+        idx = np.empty((M, 3), np.int64)
+        slot_of = np.empty(M, np.int64)
+        best = np.empty(M)
+        best_t = np.empty(M, np.int64)
+        seed_y = np.full((PC, M), -1, np.int64)  # per slot: closest triangle one packet back in y
+        for pb in range(PB):
+            seed_z = np.full(M, -1, np.int64)  # per slot: closest triangle one packet back in z
+            for pc in range(PC):
+                n = 0
+                for a in range(SA):
+                    for b in range(SB):
+                        for c in range(SC):
+                            i, j, k = SA * pa + a, SB * pb + b, SC * pc + c
+                            if i >= R or j >= R or k >= R:
+                                continue
+                            idx[n, 0], idx[n, 1], idx[n, 2] = i, j, k
+                            P[n, 0] = origin[0] + i * h
+                            P[n, 1] = origin[1] + j * h
+                            P[n, 2] = origin[2] + k * h
+                            slot = (a * SB + b) * SC + c
+                            slot_of[n] = slot
+                            best[n] = cap2
+                            best_t[n] = -1
+                            for s in (seed_z[slot], seed_y[pc, slot]):
+                                if s >= 0:
+                                    d = point_triangle_dist2(P[n, 0], P[n, 1], P[n, 2], tri, s)
+                                    if d < best[n]:
+                                        best[n] = d
+                                        best_t[n] = s
+                            n += 1
+                # the packet's box (points are generated in increasing i, j, k)
+                b0, b1, b2 = P[0, 0], P[0, 1], P[0, 2]
+                e0, e1, e2 = P[n - 1, 0], P[n - 1, 1], P[n - 1, 2]
+                m0, m1, m2 = 0.5 * (b0 + e0), 0.5 * (b1 + e1), 0.5 * (b2 + e2)
+                bound = 0.0
+                for q in range(n):
+                    bound = max(bound, best[q])
+                sp = 1
+                stack[0] = 0
+                while sp > 0:
+                    sp -= 1
+                    node = stack[sp]
+                    gap = (_interval_gap2(lo[node, 0], hi[node, 0], b0, e0)
+                           + _interval_gap2(lo[node, 1], hi[node, 1], b1, e1)
+                           + _interval_gap2(lo[node, 2], hi[node, 2], b2, e2))
+                    if gap >= bound:
+                        continue
+                    if left[node] >= 0:  # push the far child first so the near one is popped first
+                        near, far = left[node], right[node]
+                        if _box_dist2(m0, m1, m2, lo, hi, near) > _box_dist2(m0, m1, m2, lo, hi, far):
+                            near, far = far, near
+                        stack[sp] = far
+                        stack[sp + 1] = near
+                        sp += 2
+                        continue
+                    for r in range(start[node], start[node] + count[node]):
+                        t = order[r]
+                        for q in range(n):
+                            g = (_interval_gap2(tlo[t, 0], thi[t, 0], P[q, 0], P[q, 0])
+                                 + _interval_gap2(tlo[t, 1], thi[t, 1], P[q, 1], P[q, 1])
+                                 + _interval_gap2(tlo[t, 2], thi[t, 2], P[q, 2], P[q, 2]))
+                            if g >= best[q]:
+                                continue
+                            d = point_triangle_dist2(P[q, 0], P[q, 1], P[q, 2], tri, t)
+                            if d < best[q]:
+                                best[q] = d
+                                best_t[q] = t
+                    bound = 0.0
+                    for q in range(n):
+                        bound = max(bound, best[q])
+                for q in range(n):
+                    out[idx[q, 0], idx[q, 1], idx[q, 2]] = math.sqrt(best[q])
+                    seed_z[slot_of[q]] = best_t[q]
+                    seed_y[pc, slot_of[q]] = best_t[q]
     return out
 
 
