@@ -59,7 +59,7 @@ def run_tasks(
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",
-            dashboard_address=None,
+            dashboard_address="127.0.0.1:0",
             silence_logs=logging.WARNING,
         )
         client = Client(cluster)
