@@ -14,8 +14,9 @@ computed exactly without evaluating every triangle at every point:
   2. w_{M+C} on every grid point from signed ray crossings along +z columns (Sunday's winding
      test on the xy projection of each triangle, edge predicates evaluated in a canonical vertex
      order, so shared edges cancel exactly and every column sums to zero);
-  3. w_M = w_{M+C} - w_C, where w_C is summed from the cap triangles' solid angles, skipping a cap
-     component whose bound A / (4 pi (r - R)^2) is tiny unless the point is close to w = 1/2.
+  3. w_M = w_{M+C} - w_C, where w_C is summed from the cap triangles' solid angles, skipping
+     groups of cap components (a tree) whose bound A / (4 pi (r - R)^2) cannot move the point
+     across w = 1/2.
 """
 
 from __future__ import annotations
@@ -422,38 +423,122 @@ def _solid_angle(px, py, pz, V, a, b, c):
     return 2.0 * math.atan2(det, den)
 
 
+@njit(cache=True)
+def build_cap_tree(apex, radius, area):
+    """Binary tree over cap components for bounded far-field skipping.
+
+    apex (K,3), radius (K,), area (K,) of the components. Returns per node: centre (n,3),
+    radius (n,) of a sphere holding all its components' spheres, total area (n,), children
+    left/right (-1 at a leaf) and the leaf's component (-1 for inner nodes).
+    """
+    K = apex.shape[0]
+    n_max = 2 * K
+    cen = np.zeros((n_max, 3))
+    rad = np.zeros(n_max)
+    are = np.zeros(n_max)
+    left = np.full(n_max, -1, np.int64)
+    right = np.full(n_max, -1, np.int64)
+    comp = np.full(n_max, -1, np.int64)
+    members = np.arange(K)
+    start = np.zeros(n_max, np.int64)
+    count = np.zeros(n_max, np.int64)
+    stack = np.empty(n_max, np.int64)
+    count[0] = K
+    n_nodes = 1
+    sp = 1
+    stack[0] = 0
+    while sp > 0:
+        sp -= 1
+        node = stack[sp]
+        s, c = start[node], count[node]
+        for q in range(s, s + c):
+            m = members[q]
+            for d in range(3):
+                cen[node, d] += apex[m, d] / c
+            are[node] += area[m]
+        for q in range(s, s + c):
+            m = members[q]
+            dx = apex[m, 0] - cen[node, 0]
+            dy = apex[m, 1] - cen[node, 1]
+            dz = apex[m, 2] - cen[node, 2]
+            rad[node] = max(rad[node], math.sqrt(dx * dx + dy * dy + dz * dz) + radius[m])
+        if c == 1:
+            comp[node] = members[s]
+            continue
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for q in range(s, s + c):
+            for d in range(3):
+                lo[d] = min(lo[d], apex[members[q], d])
+                hi[d] = max(hi[d], apex[members[q], d])
+        axis = int(np.argmax(hi - lo))
+        seg = members[s : s + c].copy()
+        keys = np.empty(c)
+        for q in range(c):
+            keys[q] = apex[seg[q], axis]
+        perm = np.argsort(keys, kind="mergesort")
+        for q in range(c):
+            members[s + q] = seg[perm[q]]
+        half = c // 2
+        a, b = n_nodes, n_nodes + 1
+        n_nodes += 2
+        start[a], count[a] = s, half
+        start[b], count[b] = s + half, c - half
+        left[node], right[node] = a, b
+        stack[sp] = a
+        stack[sp + 1] = b
+        sp += 2
+    return cen[:n_nodes], rad[:n_nodes], are[:n_nodes], left[:n_nodes], right[:n_nodes], comp[:n_nodes]
+
+
 @njit(cache=True, parallel=True)
-def cap_winding_sign(Vc, Fc, comp_start, comp_apex, comp_radius, comp_area, wint, origin, h, R, tau):
+def cap_winding_sign(Vc, Fc, comp_start, tcen, trad, tarea, tleft, tright, tcomp, wint, origin, h, R):
     """Inside mask (R,R,R) bool: w_M = wint - w_C >= 1/2, with w_C from the cap triangles.
 
-    Vc, Fc : cap vertices and triangles, grouped by boundary component
-    comp_start : (K+1,) triangle ranges of the components; comp_apex (K,3), comp_radius (K,),
-    comp_area (K,) bound the solid angle of a component from afar.
+    Vc, Fc : cap vertices and triangles, grouped by boundary component (comp_start: ranges);
+    tcen, trad, tarea, tleft, tright, tcomp : the tree of ``build_cap_tree``.
+
+    A node of the tree changes w by at most A / (4 pi (r - R)^2) at distance r from its centre.
+    wint is an integer, so the decision w >= 1/2 has a margin of 1/2 before any cap: a node whose
+    bound is below 0.4 * A_node / A_total is skipped and its bound added to an uncertainty (the
+    skipped bounds sum to less than 0.4); the components of the other nodes are summed exactly.
+    Only a point whose result lies within that uncertainty of 1/2 is summed exactly over every cap.
     """
-    K = comp_apex.shape[0]
     inside = np.empty((R, R, R), np.bool_)
     inv4pi = 1.0 / (4.0 * math.pi)
+    budget = 0.4 / tarea[0] if tarea[0] > 0 else 0.0
     for ij in prange(R * R):
         i = ij // R
         j = ij - i * R
         px = origin[0] + i * h
         py = origin[1] + j * h
+        stack = np.empty(2 * tcen.shape[0] + 2, np.int64)
         for k in range(R):
             pz = origin[2] + k * h
             w = float(wint[i, j, k])
             unc = 0.0
-            for m in range(K):
-                dx = px - comp_apex[m, 0]
-                dy = py - comp_apex[m, 1]
-                dz = pz - comp_apex[m, 2]
-                r = math.sqrt(dx * dx + dy * dy + dz * dz) - comp_radius[m]
+            sp = 1
+            stack[0] = 0
+            while sp > 0:
+                sp -= 1
+                node = stack[sp]
+                dx = px - tcen[node, 0]
+                dy = py - tcen[node, 1]
+                dz = pz - tcen[node, 2]
+                r = math.sqrt(dx * dx + dy * dy + dz * dz) - trad[node]
                 if r > 0.0:
-                    bound = comp_area[m] * inv4pi / (r * r)
-                    if bound < tau:
+                    bound = tarea[node] * inv4pi / (r * r)
+                    if bound < budget * tarea[node]:
                         unc += bound
                         continue
-                for t in range(comp_start[m], comp_start[m + 1]):
-                    w -= _solid_angle(px, py, pz, Vc, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+                m = tcomp[node]
+                if m >= 0:
+                    for t in range(comp_start[m], comp_start[m + 1]):
+                        w -= _solid_angle(px, py, pz, Vc, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+                else:
+                    stack[sp] = tleft[node]
+                    stack[sp + 1] = tright[node]
+                    sp += 2
             if abs(w - 0.5) <= unc:  # the skipped components could matter: sum them exactly
                 w = float(wint[i, j, k])
                 for t in range(Fc.shape[0]):

@@ -72,29 +72,28 @@ def close_with_caps(vertices: np.ndarray, faces: np.ndarray):
                 np.zeros((0, 3)), np.zeros(0), np.zeros(0), 0)
     g = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
     _, label = connected_components(g, directed=False)
-    comp_of_edge = label[edges[:, 0]]
-    comps = np.unique(comp_of_edge)
-    apexes, cap_faces, starts, radii, areas = [], [], [0], [], []
+    _, comp = np.unique(label[edges[:, 0]], return_inverse=True)  # component of each edge, 0..K-1
+    comp = comp.reshape(-1)
+    order = np.argsort(comp, kind="stable")
+    edges, comp = edges[order], comp[order]
+    K = int(comp.max()) + 1
+    # apex: mean of the component's boundary vertices (each vertex once), nudged off-grid
+    vc = np.unique(np.stack([np.repeat(comp, 2), edges.reshape(-1)], 1), axis=0)
+    cnt = np.bincount(vc[:, 0], minlength=K)
+    apex = np.stack([np.bincount(vc[:, 0], weights=vertices[vc[:, 1], d], minlength=K) for d in range(3)], 1)
     scale = float(np.ptp(vertices, axis=0).max())
-    for n, c in enumerate(comps):
-        ce = edges[comp_of_edge == c]
-        vids = np.unique(ce)
-        apex = vertices[vids].mean(axis=0) + 1e-4 * scale * GOLDEN_OFFSET * (1 + 0.01 * n)
-        a = nv + n
-        tris = np.stack([np.full(len(ce), a), ce[:, 1], ce[:, 0]], axis=1)
-        p = vertices[ce]
-        area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - apex, p[:, 0] - apex), axis=1).sum()
-        apexes.append(apex)
-        cap_faces.append(tris)
-        starts.append(starts[-1] + len(tris))
-        radii.append(np.linalg.norm(vertices[vids] - apex, axis=1).max())
-        areas.append(area)
-    apex = np.asarray(apexes)
-    Fc = np.concatenate(cap_faces)
+    apex = apex / cnt[:, None] + 1e-4 * scale * GOLDEN_OFFSET * (1 + 0.01 * np.arange(K))[:, None]
+    Fc = np.stack([nv + comp, edges[:, 1], edges[:, 0]], axis=1)
+    starts = np.concatenate([[0], np.cumsum(np.bincount(comp, minlength=K))]).astype(np.int64)
+    p0, p1 = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    tri_area = 0.5 * np.linalg.norm(np.cross(p1 - apex[comp], p0 - apex[comp]), axis=1)
+    area = np.bincount(comp, weights=tri_area, minlength=K)
+    vdist = np.linalg.norm(vertices[vc[:, 1]] - apex[vc[:, 0]], axis=1)
+    radius = np.zeros(K)
+    np.maximum.at(radius, vc[:, 0], vdist)
     V_all = np.concatenate([vertices, apex])
     F_all = np.concatenate([faces, Fc])
-    return (V_all, F_all, Fc, np.asarray(starts, np.int64), apex,
-            np.asarray(radii, float), np.asarray(areas, float), len(edges))
+    return V_all, F_all, Fc, starts, apex, radius, area, len(edges)
 
 
 def compute_tsdf(
@@ -123,7 +122,8 @@ def compute_tsdf(
     V_all, F_all, Fc, comp_start, apex, radius, area, n_edges = close_with_caps(V, F)
     wint = K.column_winding(V_all, F_all, origin, h, resolution)
     if len(Fc):
-        inside = K.cap_winding_sign(V_all, Fc, comp_start, apex, radius, area, wint, origin, h, resolution, 1e-3)
+        tree = K.build_cap_tree(apex, radius, area)
+        inside = K.cap_winding_sign(V_all, Fc, comp_start, *tree, wint, origin, h, resolution)
     else:
         inside = wint >= 1  # integer winding: >= 1/2 means >= 1
     sdf = np.minimum(dist, truncation)

@@ -272,3 +272,23 @@ def test_float16_option(tmp_path, demo_store):
     h = zarr.open_group(str(tmp_path / "h.zarr"), mode="r")["sdf"][:2].astype(np.float32)
     f = zarr.open_group(str(demo_store), mode="r")["sdf"][:2]
     assert np.abs(h - f).max() < 2e-4  # float16 spacing at 0.2 is 1.2e-4
+
+
+def test_data_stage_does_not_import_torch(tmp_path):
+    """A data-only install stays light: the sdf stage, info and show never import torch."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from t2s_data.cli import app\n"
+        "from typer.testing import CliRunner\n"
+        "r = CliRunner()\n"
+        f"s = {str(tmp_path / 't.zarr')!r}\n"
+        "assert r.invoke(app, ['sdf', '--dataset', 'demo', '--limit', '1', '--store', s, '--workers', '1']).exit_code == 0\n"
+        "assert r.invoke(app, ['info', s]).exit_code == 0\n"
+        f"assert r.invoke(app, ['show', s, '--out', {str(tmp_path / 'p.png')!r}]).exit_code == 0\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]

@@ -183,3 +183,21 @@ def test_inward_facing_mesh_is_flipped_by_cleaning():
     a = compute_tsdf(v1, f1, 32, TRUNC).sdf
     b = compute_tsdf(v2, f2, 32, TRUNC).sdf
     assert np.array_equal(a, b) and (a < 0).any()
+
+
+def test_many_holes_sign_everywhere():
+    """A sphere with 150 faces punched out (150 boundary components, as in scanned or CAD meshes)."""
+    igl = pytest.importorskip("igl")
+    s = trimesh.creation.icosphere(4, radius=0.7)
+    rng = np.random.default_rng(3)
+    drop = rng.choice(len(s.faces), 150, replace=False)
+    f = np.delete(s.faces, drop, axis=0)
+    v = s.vertices
+    r = 32
+    t = compute_tsdf(v, f, r, TRUNC)
+    P = grid_coords(r).reshape(-1, 3)
+    sdf = t.sdf.reshape(-1)
+    far = np.abs(sdf) > 2.0 / (r - 1)
+    w = igl.winding_number(v, f, P[far])
+    assert ((w >= 0.5) != (sdf[far] < 0)).sum() == 0
+    assert t.boundary_edges >= 150 * 3 - 50
