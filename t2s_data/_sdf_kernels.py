@@ -36,6 +36,18 @@ PACKET = (4, 4, 2)
 
 
 @njit(cache=True)
+def _sort_segment(order, s, c, points, axis):
+    """Sort order[s:s+c] (indices into points) by points[:, axis], stably (median splits)."""
+    seg = order[s : s + c].copy()
+    keys = np.empty(c)
+    for q in range(c):
+        keys[q] = points[seg[q], axis]
+    perm = np.argsort(keys, kind="mergesort")
+    for q in range(c):
+        order[s + q] = seg[perm[q]]
+
+
+@njit(cache=True)
 def build_bvh(tri):
     """BVH over triangles. tri : (F, 3, 3) float64.
 
@@ -90,13 +102,7 @@ def build_bvh(tri):
             axis = 1
         if chi[2] - clo[2] > chi[axis] - clo[axis]:
             axis = 2
-        seg = order[s : s + c].copy()
-        keys = np.empty(c)
-        for q in range(c):
-            keys[q] = cen[seg[q], axis]
-        perm = np.argsort(keys, kind="mergesort")
-        for q in range(c):
-            order[s + q] = seg[perm[q]]
+        _sort_segment(order, s, c, cen, axis)
         half = c // 2
         l_node, r_node = n_nodes, n_nodes + 1
         n_nodes += 2
@@ -472,13 +478,7 @@ def build_cap_tree(apex, radius, area):
                 lo[d] = min(lo[d], apex[members[q], d])
                 hi[d] = max(hi[d], apex[members[q], d])
         axis = int(np.argmax(hi - lo))
-        seg = members[s : s + c].copy()
-        keys = np.empty(c)
-        for q in range(c):
-            keys[q] = apex[seg[q], axis]
-        perm = np.argsort(keys, kind="mergesort")
-        for q in range(c):
-            members[s + q] = seg[perm[q]]
+        _sort_segment(members, s, c, apex, axis)
         half = c // 2
         a, b = n_nodes, n_nodes + 1
         n_nodes += 2

@@ -117,6 +117,31 @@ def sdf(
 
 @app.command()
 @_interruptible
+def encode(
+    store: Path = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="VQ-VAE step-*.ckpt file or run folder (its latest)"),
+    batch_size: int = typer.Option(8, "--batch-size", help="T-SDFs per encoder call (and per task)"),
+    device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
+    workers: Optional[int] = typer.Option(1, "--workers", "-j", help="local worker processes (1 = in-process)"),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786"),
+    force: bool = typer.Option(False, "--force", help="re-encode every object; accept another checkpoint"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Cache every object's VQ-VAE latent (`latent`) and code indices (`latent_codes`) in the store."""
+    from .runner import ExecConfig
+    from .stages.encode import EncodeConfig, run  # imports torch lazily: sdf/info/show stay torch-free
+
+    _setup_logging(verbose)
+    cfg = EncodeConfig(store=store.expanduser().absolute(), checkpoint=checkpoint.expanduser(),
+                       batch_size=batch_size, device=device)
+    result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
+                 progress=functools.partial(progress_bar, "encode"))
+    _print_summary(result)
+    raise typer.Exit(result.exit_code)
+
+
+@app.command()
+@_interruptible
 def info(
     store: Path = typer.Argument(..., help="store directory"),
     as_json: bool = typer.Option(False, "--json", help="machine-readable output (a stable contract)"),

@@ -29,9 +29,16 @@ class ExecConfig:
         return max(1, self.workers if self.workers is not None else (os.cpu_count() or 1))
 
 
-def kernel_threads(n_workers: int) -> int:
-    """Compiled-kernel threads per worker so workers x threads does not exceed the cores."""
-    return max(1, (os.cpu_count() or 1) // max(1, n_workers))
+def kernel_threads_for(execution: ExecConfig) -> int:
+    """Compiled-kernel threads per task, so that tasks x threads does not exceed the cores.
+
+    In-process: all cores. Local cluster: cores // workers. Remote cluster: 1 (run one
+    single-threaded worker process per core, see docs/cli.md).
+    """
+    cores = os.cpu_count() or 1
+    if execution.scheduler is not None:
+        return 1
+    return max(1, cores // execution.n_workers())
 
 
 def run_tasks(

@@ -63,20 +63,26 @@ def test_sign_matches_generalized_winding_number(real_case):
     assert wrong.sum() == 0, f"{name}: {wrong.sum()} of {len(idx)} voxels disagree with the winding number"
 
 
-def test_open_mesh_sign_everywhere():
-    """A bowl (hemisphere shell with a wide opening): every far voxel, not a sample."""
+def sign_checked_everywhere(v, f, r):
+    """T-SDF on an r^3 grid whose sign is checked against the exact winding number at every far voxel."""
     igl = pytest.importorskip("igl")
-    s = trimesh.creation.icosphere(4, radius=0.8)
-    keep = s.triangles_center[:, 2] < 0.35
-    v, f = s.vertices, s.faces[keep]
-    assert len(boundary_cycle(f)) > 0
-    r = 32
     t = compute_tsdf(v, f, r, TRUNC)
     P = grid_coords(r).reshape(-1, 3)
     sdf = t.sdf.reshape(-1)
     far = np.abs(sdf) > 2.0 / (r - 1)
     w = igl.winding_number(v, f, P[far])
     assert ((w >= 0.5) != (sdf[far] < 0)).sum() == 0
+    return t
+
+
+def test_open_mesh_sign_everywhere():
+    """A bowl (hemisphere shell with a wide opening): every far voxel, not a sample."""
+    s = trimesh.creation.icosphere(4, radius=0.8)
+    keep = s.triangles_center[:, 2] < 0.35
+    v, f = s.vertices, s.faces[keep]
+    assert len(boundary_cycle(f)) > 0
+    t = sign_checked_everywhere(v, f, 32)
+    sdf = t.sdf.reshape(-1)
     # the opening is not a wall: inside the cut sphere region but above the rim is partly inside
     assert (sdf < 0).mean() > 0.05
 
@@ -187,17 +193,10 @@ def test_inward_facing_mesh_is_flipped_by_cleaning():
 
 def test_many_holes_sign_everywhere():
     """A sphere with 150 faces punched out (150 boundary components, as in scanned or CAD meshes)."""
-    igl = pytest.importorskip("igl")
     s = trimesh.creation.icosphere(4, radius=0.7)
     rng = np.random.default_rng(3)
     drop = rng.choice(len(s.faces), 150, replace=False)
     f = np.delete(s.faces, drop, axis=0)
     v = s.vertices
-    r = 32
-    t = compute_tsdf(v, f, r, TRUNC)
-    P = grid_coords(r).reshape(-1, 3)
-    sdf = t.sdf.reshape(-1)
-    far = np.abs(sdf) > 2.0 / (r - 1)
-    w = igl.winding_number(v, f, P[far])
-    assert ((w >= 0.5) != (sdf[far] < 0)).sum() == 0
+    t = sign_checked_everywhere(v, f, 32)
     assert t.boundary_edges >= 150 * 3 - 50

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
-from ..runner import ExecConfig, kernel_threads, run_tasks
+from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import FAILED, OK, ObjectTable, begin_stage, create_or_check_objects, stage_summary
 
 log = logging.getLogger(__name__)
@@ -186,7 +186,7 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
     todo = [i for i in range(n) if status[i] != OK]
     skipped = n - len(todo)
     log.info("sdf: %d objects, %d already done, %d to compute", n, skipped, len(todo))
-    threads = kernel_threads(1 if execution.scheduler is None and execution.n_workers() == 1 else execution.n_workers())
+    threads = kernel_threads_for(execution)
     tasks = [(str(cfg.store), i, records[i], cfg, threads) for i in todo]
     done = {"ok": 0, "failed": 0}
 

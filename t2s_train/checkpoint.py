@@ -1,0 +1,101 @@
+"""Checkpoints of a training run: `step-000001000.ckpt` files next to `config.json` in the run folder."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .errors import CheckpointError
+
+CKPT_RE = re.compile(r"^step-(\d{9})\.ckpt$")
+
+
+def checkpoint_name(step: int) -> str:
+    return f"step-{step:09d}.ckpt"
+
+
+def list_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    out = [(int(m.group(1)), p) for p in run_dir.iterdir() if (m := CKPT_RE.match(p.name))]
+    return sorted(out)
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    cks = list_checkpoints(run_dir)
+    return cks[-1][1] if cks else None
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """A .ckpt file as given, or the latest checkpoint of a run folder; CheckpointError otherwise."""
+    path = Path(path).expanduser()
+    if path.is_file():
+        return path
+    if path.is_dir():
+        latest = latest_checkpoint(path)
+        if latest is None:
+            raise CheckpointError(f"run folder {path} holds no step-*.ckpt checkpoint; train first with "
+                                  f"`t2s-train vqvae --out {path} ...`")
+        return latest
+    raise CheckpointError(f"checkpoint {path} does not exist (give a step-*.ckpt file or a run folder)")
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write atomically (temporary file, then rename), so a killed run never leaves half a checkpoint."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    path = resolve_checkpoint(path)
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from None
+    if not isinstance(payload, dict) or "model" not in payload or "model_config" not in payload:
+        raise CheckpointError(f"{path} is not a t2s checkpoint (no model / model_config)")
+    return payload
+
+
+def load_vqvae(path: Path, device: str | torch.device = "cpu"):
+    """(model in eval mode on device, checkpoint payload, resolved path) of a VQ-VAE checkpoint."""
+    from .models.vqvae import VQVAE, VQVAEConfig
+
+    path = resolve_checkpoint(path)
+    payload = load_checkpoint(path, map_location="cpu")
+    if payload.get("model_name", "vqvae") != "vqvae":
+        raise CheckpointError(f"{path} holds a {payload.get('model_name')!r} model, not a VQ-VAE")
+    model = VQVAE(VQVAEConfig.from_dict(payload["model_config"]))
+    model.load_state_dict(payload["model"])
+    return model.to(device).eval(), payload, path
+
+
+def resolve_device(device: str) -> torch.device:
+    """'auto' = cuda if available else cpu; otherwise as given (checked)."""
+    from .errors import ConfigError
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise ConfigError(f"--device must be auto, cpu, cuda or cuda:N, got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: CUDA is not available on this machine; use --device cpu or auto")
+    return dev

@@ -1,0 +1,1 @@
+"""Training recipes: a frozen TrainConfig and run(cfg) per model."""

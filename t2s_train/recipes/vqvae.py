@@ -1,0 +1,356 @@
+"""Training recipe of the 3D VQ-VAE on a store's T-SDFs: config, loop, checkpoints, resume, logs.
+
+Steps of one iteration (SDFusion's recipe, PROTOCOLS.md):
+
+1. a batch of T-SDFs x (B, 1, R, R, R) from the train split (``StepBatchSampler``: the batch of a
+   step depends only on (seed, step), so a resumed run sees the same batches);
+2. z_e = E(x), z_q = nearest codebook vectors, x̂ = D(z_e + sg[z_q − z_e]) (straight-through);
+3. L = ‖x̂ − x‖₁ + ‖sg[z_e] − z_q‖² + β ‖z_e − sg[z_q]‖² (β = 1, PROTOCOLS.md), one Adam step;
+4. code usage is counted; every ``dead_window`` steps the codes unused in that window are reported
+   as dead (and, with ``restart_dead``, re-initialised from random encoder outputs of the batch).
+
+The run folder holds ``config.json`` (this TrainConfig, reloadable with ``TrainConfig.load``),
+``step-000001000.ckpt`` checkpoints, ``metrics.csv`` and ``preview-step-*.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..errors import CheckpointError, ConfigError
+
+log = logging.getLogger(__name__)
+
+METRIC_COLUMNS = ["step", "epoch", "loss", "rec_loss", "codebook_loss", "commitment_loss", "perplexity",
+                  "dead_codes", "restarted_codes", "val_rec_loss", "val_iou", "seconds"]
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    # PROTOCOLS.md: Adam lr 1e-4, betas (0.5, 0.9).
+    "sdfusion": {"lr": 1e-4, "betas": (0.5, 0.9), "batch_size": 4, "steps": 100_000, "restart_dead": False},
+    # tiny: a 10× larger learning rate so 8-channel models converge in minutes on 2 CPU cores
+    # (measured on the demo set, docs/benchmarks.md); dead codes are restarted, since a 512-code
+    # book trained this briefly otherwise leaves most codes unused.
+    "tiny": {"lr": 1e-3, "betas": (0.5, 0.9), "batch_size": 4, "steps": 600, "restart_dead": True},
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run (written to config.json)."""
+
+    store: Path
+    out: Path
+    preset: str = "tiny"
+    model: dict[str, Any] = field(default_factory=dict)  # VQVAEConfig.to_dict(); {} = the preset's
+    steps: int = 600
+    batch_size: int = 4
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.5, 0.9)
+    seed: int = 0
+    device: str = "auto"
+    ckpt_every: int = 200
+    log_every: int = 10
+    val_every: int = 200
+    dead_window: int = 50
+    restart_dead: bool = True
+    preview_objects: int = 4
+    deterministic: bool = True
+
+    @classmethod
+    def for_preset(cls, preset: str, store: Path, out: Path, **overrides) -> "TrainConfig":
+        from ..models.vqvae import get_preset
+
+        if preset not in DEFAULTS:
+            raise ConfigError(f"unknown --config {preset!r}; available: {', '.join(sorted(DEFAULTS))}")
+        model_over = overrides.pop("model", None) or {}
+        kw = {**DEFAULTS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(store=Path(store), out=Path(out), preset=preset, model=get_preset(preset, **model_over).to_dict(), **kw)
+
+    def model_config(self):
+        from ..models.vqvae import VQVAEConfig, get_preset
+
+        return VQVAEConfig.from_dict(self.model) if self.model else get_preset(self.preset)
+
+    def validate(self) -> None:
+        self.model_config().validate()
+        for name in ("steps", "batch_size", "ckpt_every", "log_every", "val_every", "dead_window"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(self, name)}")
+        if not 0 < self.lr < 1:
+            raise ConfigError(f"lr must be in (0, 1), got {self.lr}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["store"], d["out"], d["betas"] = str(self.store), str(self.out), list(self.betas)
+        d["model"] = self.model_config().to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        kw = {k: v for k, v in d.items() if k in known}
+        kw["store"], kw["out"] = Path(kw["store"]), Path(kw["out"])
+        if "betas" in kw:
+            kw["betas"] = tuple(kw["betas"])
+        return cls(**kw)
+
+    @classmethod
+    def load(cls, path: Path) -> "TrainConfig":
+        """TrainConfig of a run folder's (or a file's) config.json."""
+        p = Path(path)
+        p = p / "config.json" if p.is_dir() else p
+        return cls.from_dict(json.loads(p.read_text()))
+
+    def identity(self) -> dict[str, Any]:
+        """What a resumed run must share with the stored one (steps may grow, the device may change)."""
+        d = self.to_dict()
+        for k in ("steps", "device", "out", "store", "preview_objects"):
+            d.pop(k)
+        return d
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    out: Path
+    step: int
+    resumed_from: int
+    checkpoint: Path
+    metrics: dict[str, float]
+    preview: Path | None
+    seconds: float
+
+
+def _set_determinism(seed: int, deterministic: bool) -> None:
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    if deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def _check_store(cfg: TrainConfig, mcfg) -> tuple[Any, Any]:
+    from ..data import SdfDataset
+
+    train = SdfDataset(cfg.store, "train")
+    val = SdfDataset(cfg.store, "val")
+    if train.resolution != mcfg.resolution:
+        raise ConfigError(f"store {cfg.store} holds {train.resolution}³ T-SDFs, the {cfg.preset!r} model expects "
+                          f"{mcfg.resolution}³; use a store made with `--resolution {mcfg.resolution}`")
+    if len(train) == 0:
+        raise ConfigError(f"store {cfg.store} has no ok T-SDF in the train split (train / recon_train); "
+                          "see `t2s-data info`")
+    return train, val
+
+
+def _read_metrics(path: Path, upto: int) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
+
+
+def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
+    tmp.replace(path)
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def validate_model(model, dataset, device, batch_size: int = 4) -> dict[str, float]:
+    """Mean L1 (canonical units) and mean occupancy IoU over a data set (no gradients)."""
+    import torch
+
+    from ..metrics import occupancy_iou
+
+    if len(dataset) == 0:
+        return {"val_rec_loss": float("nan"), "val_iou": float("nan")}
+    was = model.training
+    model.eval()
+    l1, ious = [], []
+    with torch.no_grad():
+        for s in range(0, len(dataset), batch_size):
+            x = torch.stack([dataset[i][0] for i in range(s, min(len(dataset), s + batch_size))]).to(device)
+            rec = model(x)["rec"]
+            l1 += (rec - x).abs().flatten(1).mean(1).tolist()
+            for a, b in zip(rec[:, 0].cpu().numpy(), x[:, 0].cpu().numpy()):
+                ious.append(occupancy_iou(a, b))
+    model.train(was)
+    return {"val_rec_loss": float(np.mean(l1)), "val_iou": float(np.mean(ious))}
+
+
+def save_preview(model, dataset, device, path: Path, n: int, title: str = "") -> Path | None:
+    """PNG: per validation shape, the stored T-SDF's marching-cubes mesh above the decoded one."""
+    import torch
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from t2s_data.preview import marching_cubes_mesh, render_mesh
+
+    from ..metrics import occupancy_iou
+
+    n = min(n, len(dataset))
+    if n == 0:
+        return None
+    attrs = dataset.attrs
+    origin, h = attrs.get("grid_origin", [-1, -1, -1]), float(attrs.get("voxel_size", 2 / (dataset.resolution - 1)))
+    g = dataset._group()
+    ids = g["ids"]
+    fig = Figure(figsize=(3.2 * n, 6.4), dpi=90)
+    FigureCanvasAgg(fig)
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        for j in range(n):
+            x, index = dataset[j]
+            rec = model(x[None].to(device))["rec"][0, 0].cpu().numpy()
+            gt = x[0].numpy()
+            for row, (sdf, label) in enumerate(((gt, "stored"), (rec, "decoded"))):
+                ax = fig.add_subplot(2, n, row * n + j + 1, projection="3d")
+                try:
+                    v, f = marching_cubes_mesh(sdf, origin, h)
+                    render_mesh(ax, v, f, color=(0.6, 0.7, 0.9) if row == 0 else (0.9, 0.65, 0.5))
+                except ValueError:
+                    render_mesh(ax, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+                sub = f"IoU {occupancy_iou(rec, gt):.3f}" if row else str(ids[index])
+                ax.set_title(f"{label}: {sub}", fontsize=9)
+    model.train(was)
+    if title:
+        fig.suptitle(title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
+def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> TrainResult:
+    """Train (or resume) the VQ-VAE described by ``cfg``; returns the final step's metrics.
+
+    ``progress(total)``, if given, returns a context manager yielding ``advance(n)`` (as for stages).
+    """
+    import torch
+
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
+    from ..data import StepBatchSampler
+    from ..models.vqvae import VQVAE
+
+    cfg.validate()
+    t_start = time.perf_counter()
+    device = resolve_device(cfg.device)
+    mcfg = cfg.model_config()
+    train_ds, val_ds = _check_store(cfg, mcfg)
+    out = Path(cfg.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        old = TrainConfig.load(cfg_path)
+        if old.identity() != cfg.identity():
+            diff = {k: (old.identity().get(k), v) for k, v in cfg.identity().items() if old.identity().get(k) != v}
+            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
+                              "(stored, asked); rerun with the stored options or choose a new --out")
+    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+    _set_determinism(cfg.seed, cfg.deterministic)
+    model = VQVAE(mcfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
+    gen = torch.Generator().manual_seed(cfg.seed + 1)  # dead-code restarts
+    usage = torch.zeros(mcfg.n_embed, dtype=torch.int64)
+    step = 0
+    latest = latest_checkpoint(out)
+    if latest is not None:
+        ck = load_checkpoint(latest)
+        if ck.get("model_config") != mcfg.to_dict():
+            raise CheckpointError(f"{latest} holds another model config than --out's config.json; choose a new --out")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["generator"])
+        usage = ck["usage"].clone()
+        torch.set_rng_state(ck["torch_rng"])
+        step = int(ck["step"])
+        log.info("resuming from %s (step %d)", latest, step)
+    resumed_from = step
+    rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
+
+    sampler = StepBatchSampler(len(train_ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
+    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, num_workers=0)
+    last: dict[str, float] = {}
+    ck_path = latest
+    last_dead, restarted = 0, 0
+
+    def checkpoint(s: int) -> Path:
+        p = out / checkpoint_name(s)
+        save_checkpoint(p, {"model_name": "vqvae", "model_config": mcfg.to_dict(), "model": model.state_dict(),
+                            "optimizer": opt.state_dict(), "generator": gen.get_state(), "usage": usage.clone(),
+                            "torch_rng": torch.get_rng_state(), "step": s, "train_config": cfg.to_dict()})
+        _write_metrics(out / "metrics.csv", rows)
+        return p
+
+    from contextlib import nullcontext
+
+    model.train()
+    with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
+        for x, _idx in loader:
+            x = x.to(device)
+            o = model(x)
+            opt.zero_grad(set_to_none=True)
+            o["loss"].backward()
+            opt.step()
+            step += 1
+            codes = o["codes"].detach().flatten().cpu()
+            usage += torch.bincount(codes, minlength=mcfg.n_embed)
+            counts = torch.bincount(codes, minlength=mcfg.n_embed).double()
+            p = counts / counts.sum()
+            perplexity = float(torch.exp(-(p[p > 0] * p[p > 0].log()).sum()))
+            restarted = 0
+            if step % cfg.dead_window == 0:
+                dead = usage == 0
+                last_dead = int(dead.sum())
+                if cfg.restart_dead and last_dead:
+                    restarted = model.quantize.restart(dead, o["z"], gen)
+                usage.zero_()
+            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "loss": float(o["loss"]),
+                    "rec_loss": float(o["rec_loss"]), "codebook_loss": float(o["codebook_loss"]),
+                    "commitment_loss": float(o["commitment_loss"]), "perplexity": perplexity,
+                    "dead_codes": last_dead, "restarted_codes": restarted}
+            is_val = step % cfg.val_every == 0 or step == cfg.steps
+            if is_val:
+                last.update(validate_model(model, val_ds, device))
+            if step % cfg.log_every == 0 or is_val or restarted:
+                row = {k: (_fmt(v) if isinstance(v, float) else v) for k, v in last.items()}
+                row["seconds"] = f"{time.perf_counter() - t_start:.2f}"
+                rows.append(row)
+            if step % cfg.ckpt_every == 0 or step == cfg.steps:
+                ck_path = checkpoint(step)
+            advance(1)
+    if ck_path is None:  # nothing to do and no checkpoint yet cannot happen (steps ≥ 1), but be explicit
+        raise CheckpointError(f"no checkpoint was written to {out}")
+    if step == resumed_from and step > 0:  # already finished: report the stored validation
+        last = {**{k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}} if rows else {}
+    preview = None
+    if step > resumed_from:
+        preview = save_preview(model, val_ds, device, out / f"preview-step-{step:09d}.png", cfg.preview_objects,
+                               title=f"VQ-VAE ({cfg.preset}) step {step}: stored (top) vs decoded (bottom), val split")
+    return TrainResult(out, step, resumed_from, ck_path, {k: v for k, v in last.items() if isinstance(v, (int, float))},
+                       preview, time.perf_counter() - t_start)
+
+
+def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:
+    return replace(cfg, steps=steps)
