@@ -378,7 +378,12 @@ def test_demo_records():
     assert abs(counts["train"] - 0.8) < 0.05
     assert abs(counts["val"] - 0.1) < 0.05
     assert abs(counts["test"] - 0.1) < 0.05
-    assert [r.split for r in recs] == [deterministic_split(r.id) for r in recs]
+    # split by position: any limit holds 80/10/10 to within one object
+    for limit in (10, 23, 50, 60):
+        sub = reader.list(DatasetConfig(limit=limit))
+        assert [r.split for r in sub] == [r.split for r in recs[:limit]]
+        for name, frac in (("val", 0.1), ("test", 0.1)):
+            assert abs(sum(r.split == name for r in sub) - frac * limit) <= 1, (limit, name)
 
     assert _ids(reader.list(DatasetConfig(limit=3))) == _ids(recs[:3])
     only = reader.list(DatasetConfig(categories=("procedural",)))

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ConfigError, DatasetError
-from .base import DatasetConfig, MeshRecord, apply_limit, deterministic_split, read_split_json
+from .base import DatasetConfig, MeshRecord, apply_limit, read_split_json
 
 log = logging.getLogger(__name__)
 
@@ -106,8 +107,8 @@ class DemoReader:
 
     ids ``procedural/<name>``, ``pybullet/<relative path without suffix>``,
     ``pybullet/random_urdfs/<n>``; categories ``procedural``, ``pybullet``, ``random_urdfs``
-    (``config.categories`` keeps only those); split ``deterministic_split(id)`` or from a JSON
-    ``config.split_file``. ``config.root`` is not used. ``random_urdfs/168/168.obj`` is an empty
+    (``config.categories`` keeps only those); split by position (``position_split``: 80/10/10 for
+    any ``--limit``) or from a JSON ``config.split_file``. ``config.root`` is not used. ``random_urdfs/168/168.obj`` is an empty
     mesh and is kept: the loader fails that one object with a reason.
     """
 
@@ -126,8 +127,8 @@ class DemoReader:
         wanted = set(config.categories or CATEGORIES)
         splits = read_split_json(Path(config.split_file)) if config.split_file is not None else None
 
-        def split_of(oid: str) -> str:
-            return deterministic_split(oid) if splits is None else splits.get(oid, "")
+        def split_of(oid: str) -> str:  # by position below unless a split file is given
+            return "" if splits is None else splits.get(oid, "")
 
         records: list[MeshRecord] = []
         if "procedural" in wanted:
@@ -169,4 +170,15 @@ class DemoReader:
                     )
         if not records:
             raise DatasetError("the demo data set found no meshes in the pybullet_data folder")
+        if splits is None:
+            records = [dataclasses.replace(r, split=position_split(i)) for i, r in enumerate(records)]
         return apply_limit(records, config.limit)
+
+
+def position_split(index: int) -> str:
+    """Demo split by position in the listed order: every 10th from the 5th is val, from the 10th test.
+
+    Any ``--limit`` then holds 80/10/10 (to within one object), so a small demo store always
+    has held-out objects; the order is fixed by the installed pybullet_data.
+    """
+    return {4: "val", 9: "test"}.get(index % 10, "train")
