@@ -10,7 +10,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-MAX_DRAW_FACES = 20_000
+MAX_DRAW_FACES = 60_000
 """Above this many triangles a mesh is subsampled (evenly, every k-th face) before drawing."""
 FIGSIZE_IN = (14.0, 9.0)
 DPI = 100
