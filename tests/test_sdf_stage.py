@@ -292,3 +292,39 @@ def test_data_stage_does_not_import_torch(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_cli_on_abc_and_shapenet_layouts(tmp_path):
+    """The stage on the ActiveVT ABC and ShapeNet v2 layouts, as a user runs it."""
+    from test_datasets import MUG, _shapenet
+
+    abc = tmp_path / "abc"
+    (abc / "object_info").mkdir(parents=True)
+    for oid, size in (("0001", 1.0), ("0002", 2.0), ("0003", 0.5)):
+        trimesh.creation.box(extents=[size, 1.0, 0.7]).export(abc / "object_info" / f"{oid}.obj")
+    (abc / "objects").mkdir()
+    np.save(abc / "objects" / "data_split.npy",
+            {"recon_train": ["0001"], "auto_train": [], "RL_train": [], "valid": ["0002"], "test": ["0003"]})
+    store = tmp_path / "abc.zarr"
+    r = runner.invoke(app, ["sdf", "--dataset", "abc", "--root", str(abc), "--store", str(store), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    g = zarr.open_group(str(store), mode="r")
+    assert list(g["ids"][:]) == ["0001", "0002", "0003"]
+    assert list(g["split"][:]) == ["recon_train", "valid", "test"]
+    # box 2 x 1 x 0.7: the longest half-extent (x) maps to 0.9, so the box face sits at x = 0.9
+    sdf = g["sdf"][1]
+    h = 2 / 63
+    x = -1 + np.arange(64) * h
+    line = sdf[:, 32, 32]
+    inside = x[line < 0]
+    assert inside.min() == pytest.approx(-0.9, abs=h) and inside.max() == pytest.approx(0.9, abs=h)
+    assert np.allclose(np.abs(line), np.minimum(np.abs(np.abs(x) - 0.9), 0.2), atol=1e-6)
+
+    sn = _shapenet(tmp_path / "sn", 2, {"02876657": ["b1", "b2"], MUG: ["m1"], "03001627": ["c1"]})
+    store = tmp_path / "sn.zarr"
+    r = runner.invoke(app, ["sdf", "--dataset", "shapenet", "--root", str(sn), "--categories", "bottle,mug",
+                            "--store", str(store), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    g = zarr.open_group(str(store), mode="r")
+    assert list(g["ids"][:]) == ["02876657/b1", "02876657/b2", f"{MUG}/m1"]
+    assert list(g["category"][:]) == ["bottle", "bottle", "mug"]
