@@ -59,7 +59,15 @@ def run_tasks(
 
     cluster = None
     if execution.scheduler is not None:
-        client = Client(execution.scheduler, timeout="30s")
+        try:
+            client = Client(execution.scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            from .errors import ConfigError
+
+            raise ConfigError(
+                f"cannot reach the Dask scheduler at {execution.scheduler!r} ({type(exc).__name__}: {exc}); "
+                "start one (`dask scheduler`, then `dask worker ADDRESS --nthreads 1`) or drop --scheduler"
+            ) from None
     else:
         cluster = LocalCluster(
             n_workers=min(execution.n_workers(), len(tasks)),

@@ -328,3 +328,14 @@ def test_cli_on_abc_and_shapenet_layouts(tmp_path):
     g = zarr.open_group(str(store), mode="r")
     assert list(g["ids"][:]) == ["02876657/b1", "02876657/b2", f"{MUG}/m1"]
     assert list(g["category"][:]) == ["bottle", "bottle", "mug"]
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = runner.invoke(app, ["sdf", "--dataset", "demo", "--limit", "1", "--store", str(tmp_path / "a.zarr"),
+                            "--scheduler", f"tcp://127.0.0.1:{port}"])
+    assert r.exit_code == 2 and "cannot reach the Dask scheduler" in r.output
