@@ -28,11 +28,11 @@ def test_encode_writes_latents_and_codes(store, micro_run):
     from t2s_train.decode import decode_codes, decode_latent, latent_to_mesh
 
     res = run(EncodeConfig(store=store, checkpoint=micro_run, batch_size=5, device="cpu"), LOCAL)
-    assert res.ok == 24 and res.failed == 0 and res.exit_code == 0
+    assert res.ok == 16 and res.failed == 0 and res.exit_code == 0
     g = zarr.open_group(str(store), mode="r")
     lat, codes = g["latent"], g["latent_codes"]
-    assert lat.shape == (24, 3, 8, 8, 8) and lat.dtype == np.float32 and lat.chunks == (1, 3, 8, 8, 8)
-    assert codes.shape == (24, 8, 8, 8) and codes.dtype == np.int32 and codes.chunks == (1, 8, 8, 8)
+    assert lat.shape == (16, 3, 8, 8, 8) and lat.dtype == np.float32 and lat.chunks == (1, 3, 8, 8, 8)
+    assert codes.shape == (16, 8, 8, 8) and codes.dtype == np.int32 and codes.chunks == (1, 8, 8, 8)
     ck = latest_checkpoint(micro_run)
     sha = sha256_file(ck)
     assert lat.attrs["checkpoint_sha256"] == sha == codes.attrs["checkpoint_sha256"]
@@ -56,13 +56,13 @@ def test_encode_writes_latents_and_codes(store, micro_run):
         sdf, v, f = latent_to_mesh(model, lat[3])
         assert v.shape[1] == 3 and f.shape[1] == 3 and len(f)
     # a rerun skips everything; objects reset to pending are redone to the same bytes
-    assert run(EncodeConfig(store=store, checkpoint=micro_run, device="cpu"), LOCAL).skipped == 24
+    assert run(EncodeConfig(store=store, checkpoint=micro_run, device="cpu"), LOCAL).skipped == 16
     before = (lat[:].copy(), codes[:].copy())
     h = zarr.open_group(str(store), mode="r+")
     h["status/encode"][4:9] = 0
     h["latent"][5] = np.zeros((3, 8, 8, 8), np.float32)
     r = run(EncodeConfig(store=store, checkpoint=micro_run, batch_size=1, device="cpu"), LOCAL)
-    assert r.ok == 5 and r.skipped == 19
+    assert r.ok == 5 and r.skipped == 11
     assert np.allclose(h["latent"][:], before[0], atol=1e-5)  # one-by-one = batched (up to float rounding)
     assert np.array_equal(h["latent_codes"][:], before[1])
 
@@ -76,7 +76,7 @@ def test_other_checkpoint_needs_force_and_failures_are_recorded(store, micro_run
     with pytest.raises(StoreError, match="--force"):
         run(EncodeConfig(store=store, checkpoint=micro_run, device="cpu"), LOCAL)
     res = run(EncodeConfig(store=store, checkpoint=micro_run, device="cpu"), ExecConfig(workers=1, force=True, progress=False))
-    assert res.ok == 24
+    assert res.ok == 16
     # an object whose T-SDF failed fails here too, with the reason
     g = zarr.open_group(str(store), mode="r+")
     g["status/sdf"][2] = FAILED
@@ -91,10 +91,10 @@ def test_encode_on_dask_workers(store, micro_run):
 
     ref = store.with_name("ref.zarr")
     shutil.copytree(store, ref)
-    run(EncodeConfig(store=ref, checkpoint=micro_run, batch_size=12, device="cpu"), LOCAL)
-    res = run(EncodeConfig(store=store, checkpoint=micro_run, batch_size=12, device="cpu"),
+    run(EncodeConfig(store=ref, checkpoint=micro_run, batch_size=8, device="cpu"), LOCAL)
+    res = run(EncodeConfig(store=store, checkpoint=micro_run, batch_size=8, device="cpu"),
               ExecConfig(workers=2, progress=False))
-    assert res.ok == 24
+    assert res.ok == 16
     a, b = zarr.open_group(str(ref), mode="r"), zarr.open_group(str(store), mode="r")
     assert np.allclose(a["latent"][:], b["latent"][:], atol=1e-5)
     assert np.array_equal(a["latent_codes"][:], b["latent_codes"][:])

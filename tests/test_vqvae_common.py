@@ -29,8 +29,8 @@ def store64(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def store32(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("vq32") / "demo32.zarr"
-    res = run_sdf(SdfConfig(dataset="demo", store=path, data=DatasetConfig(limit=24), resolution=32), LOCAL)
-    assert res.ok == 24
+    res = run_sdf(SdfConfig(dataset="demo", store=path, data=DatasetConfig(limit=16), resolution=32), LOCAL)
+    assert res.ok == 16
     return path
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, StoreError
-from ..runner import ExecConfig, kernel_threads, run_tasks
+from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import FAILED, OK, begin_stage, open_store, stage_summary
 from .sdf import StageResult
 
@@ -191,8 +191,7 @@ def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) 
         g[f"status/{STAGE}"][int(i)] = FAILED
     todo = [int(i) for i in range(n) if sdf_status[i] == OK and status[i] != OK]
     batches = [todo[s:s + cfg.batch_size] for s in range(0, len(todo), cfg.batch_size)]
-    local = execution.scheduler is None and execution.n_workers() == 1
-    threads = kernel_threads(1 if local else execution.n_workers())
+    threads = kernel_threads_for(execution)
     tasks = [(str(store), b, str(ckpt), sha, device, threads) for b in batches]
     log.info("encode: %d objects, %d done before, %d to encode in %d batches", n, skipped, len(todo), len(batches))
     done = {"ok": 0}

@@ -79,9 +79,11 @@ class VQVAEConfig:
 PRESETS: dict[str, VQVAEConfig] = {
     # PROTOCOLS.md: channel multipliers [1, 2, 4] on base 64, codebook 8192 × 3, mid self-attention.
     "sdfusion": VQVAEConfig(),
-    # Trains on the demo set on 2 CPU cores in minutes: 8 base channels, 512 codes, same layout.
+    # Trains on the demo set on 2 CPU cores in minutes: same levels and blocks, 4 base channels,
+    # 512 codes, and no mid self-attention (over 16³ = 4096 tokens it cost ~40% of a CPU step).
     # input_scale 5 = 1/truncation feeds the network values in [-1, 1] (the loss stays in canonical units).
-    "tiny": VQVAEConfig(ch=8, ch_mult=(1, 2, 4), num_res_blocks=1, n_embed=512, norm_groups=4, input_scale=5.0),
+    "tiny": VQVAEConfig(ch=4, ch_mult=(1, 2, 4), num_res_blocks=1, n_embed=512, norm_groups=4, input_scale=5.0,
+                        mid_attention=False),
 }
 
 
