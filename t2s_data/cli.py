@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import json
 import logging
-import signal
 import sys
 from pathlib import Path
 from typing import Optional
@@ -13,16 +12,10 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .errors import T2SError
-from .ui import console, progress_bar
+from .ui import cli_boundary, console, progress_bar
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="t2s data pipeline: meshes -> T-SDFs -> simulated touch -> charts -> latents, in Zarr stores.")
-
-
-def _fail(exc: Exception) -> None:
-    console.print(f"[bold red]error:[/] {exc}")
-    raise typer.Exit(2)
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -56,25 +49,7 @@ def _print_summary(result) -> None:
         console.print(ft)
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
-def _interruptible(fn):
-    """Ctrl-C / SIGTERM: stop cleanly and say how to resume (finished objects are kept)."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        signal.signal(signal.SIGTERM, _raise_interrupt)
-        try:
-            return fn(*args, **kwargs)
-        except KeyboardInterrupt:
-            console.print("[yellow]interrupted[/]: finished objects are kept; rerun the same command to resume")
-            raise typer.Exit(130)
-        except T2SError as exc:
-            _fail(exc)
-
-    return wrapper
+_interruptible = cli_boundary("finished objects are kept")
 
 
 @app.command()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import signal
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
@@ -39,3 +41,34 @@ def progress_bar(description: str, total: int, enabled: bool = True) -> Iterator
             prog.update(task, rate=f"{speed:.2f} obj/s" if speed else "")
 
         yield advance
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def cli_boundary(kept: str) -> Callable:
+    """Decorator of CLI commands: typed errors in red with exit 2; Ctrl-C / SIGTERM exit 130.
+
+    ``kept`` says what an interruption keeps (e.g. "finished objects are kept").
+    """
+    import typer
+
+    from .errors import T2SError
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            signal.signal(signal.SIGTERM, _raise_interrupt)
+            try:
+                return fn(*args, **kwargs)
+            except KeyboardInterrupt:
+                console.print(f"[yellow]interrupted[/]: {kept}; rerun the same command to resume")
+                raise typer.Exit(130)
+            except T2SError as exc:
+                console.print(f"[bold red]error:[/] {exc}")
+                raise typer.Exit(2)
+
+        return wrapper
+
+    return decorate
