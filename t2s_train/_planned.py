@@ -10,9 +10,9 @@ def add_planned(app: typer.Typer, commands: dict[str, str]) -> None:
     for name, what in commands.items():
 
         def planned(name: str = name, what: str = what) -> None:
-            from rich.console import Console
+            from t2s_data.ui import console
 
-            Console(stderr=True).print(f"[yellow]{name}[/]: not built yet ({what}); see the open issues")
+            console.print(f"[yellow]{name}[/]: not built yet ({what}); see the open issues")
             raise typer.Exit(2)
 
         planned.__doc__ = f"[not built yet] {what}"
