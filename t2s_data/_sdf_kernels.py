@@ -48,6 +48,24 @@ def _sort_segment(order, s, c, points, axis):
 
 
 @njit(cache=True)
+def _split_node(order, points, axis, node, n_nodes, start, count, left, right, stack, sp):
+    """Median split of a tree node: sort its items along ``axis``, add two children, push them.
+
+    Shared by the triangle BVH and the cap-component tree. Returns (n_nodes, sp).
+    """
+    s, c = start[node], count[node]
+    _sort_segment(order, s, c, points, axis)
+    half = c // 2
+    a, b = n_nodes, n_nodes + 1
+    start[a], count[a] = s, half
+    start[b], count[b] = s + half, c - half
+    left[node], right[node] = a, b
+    stack[sp] = a
+    stack[sp + 1] = b
+    return n_nodes + 2, sp + 2
+
+
+@njit(cache=True)
 def build_bvh(tri):
     """BVH over triangles. tri : (F, 3, 3) float64.
 
@@ -102,16 +120,7 @@ def build_bvh(tri):
             axis = 1
         if chi[2] - clo[2] > chi[axis] - clo[axis]:
             axis = 2
-        _sort_segment(order, s, c, cen, axis)
-        half = c // 2
-        l_node, r_node = n_nodes, n_nodes + 1
-        n_nodes += 2
-        start[l_node], count[l_node] = s, half
-        start[r_node], count[r_node] = s + half, c - half
-        left[node], right[node] = l_node, r_node
-        stack[sp] = l_node
-        stack[sp + 1] = r_node
-        sp += 2
+        n_nodes, sp = _split_node(order, cen, axis, node, n_nodes, start, count, left, right, stack, sp)
     return lo[:n_nodes], hi[:n_nodes], left[:n_nodes], right[:n_nodes], start[:n_nodes], count[:n_nodes], order
 
 
@@ -478,16 +487,7 @@ def build_cap_tree(apex, radius, area):
                 lo[d] = min(lo[d], apex[members[q], d])
                 hi[d] = max(hi[d], apex[members[q], d])
         axis = int(np.argmax(hi - lo))
-        _sort_segment(members, s, c, apex, axis)
-        half = c // 2
-        a, b = n_nodes, n_nodes + 1
-        n_nodes += 2
-        start[a], count[a] = s, half
-        start[b], count[b] = s + half, c - half
-        left[node], right[node] = a, b
-        stack[sp] = a
-        stack[sp + 1] = b
-        sp += 2
+        n_nodes, sp = _split_node(members, apex, axis, node, n_nodes, start, count, left, right, stack, sp)
     return cen[:n_nodes], rad[:n_nodes], are[:n_nodes], left[:n_nodes], right[:n_nodes], comp[:n_nodes]
 
 
