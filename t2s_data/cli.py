@@ -47,16 +47,41 @@ def _print_summary(result) -> None:
         if len(result.failures) > 20:
             ft.add_row("…", f"{len(result.failures) - 20} more: t2s-data info {result.store}")
         console.print(ft)
+    from .store import in_process_only
+
+    if in_process_only(result.store):
+        console.print(f"[yellow]note:[/] {result.store} lives in this process's memory and is gone when it exits")
 
 
 _interruptible = cli_boundary("finished objects are kept")
+
+STORE_HELP = "store: a folder or an fsspec URL (file://, s3://, …; docs/stores.md, Store locations)"
+
+
+def store_location(value: str):
+    """A --store value as a location (a URL stays a string; a path becomes absolute)."""
+    from .store import store_location as location
+
+    return location(value)
+
+
+def _local_out(out: str) -> Path:
+    """--out of a preview: a local file (a URL is refused: previews are for a person to open)."""
+    from .errors import ConfigError
+    from .store import is_url
+
+    if is_url(out):
+        raise ConfigError(f"--out {out}: previews are written to a local file; give a path such as preview.png "
+                          "(the store itself may be a URL)")
+    return Path(out)
 
 
 @app.command()
 @_interruptible
 def sdf(
     dataset: str = typer.Option(..., "--dataset", "-d", help="data set reader: abc, shapenet, folder, demo"),
-    store: Path = typer.Option(..., "--store", "-s", help="Zarr store directory to create or resume"),
+    store: str = typer.Option(..., "--store", "-s",
+                              help="Zarr store to create or resume: a folder or an fsspec URL (file://, s3://, …)"),
     root: Optional[Path] = typer.Option(None, "--root", help="data set root folder (not needed for demo)"),
     categories: str = typer.Option("", "--categories", help="comma-separated category names or synset ids"),
     split_file: Optional[Path] = typer.Option(None, "--split-file", help="split file overriding the data set's own"),
@@ -79,7 +104,7 @@ def sdf(
 
     _setup_logging(verbose)
     cats = tuple(c.strip() for c in categories.split(",") if c.strip())
-    cfg = SdfConfig(dataset=dataset, store=store.expanduser().absolute(),
+    cfg = SdfConfig(dataset=dataset, store=store_location(store),
                     data=DatasetConfig(root=root.expanduser().absolute() if root else None, categories=cats,
                                        split_file=split_file, limit=limit),
                     resolution=resolution, truncation=truncation, normalisation=normalisation, dtype=dtype,
@@ -93,7 +118,7 @@ def sdf(
 @app.command()
 @_interruptible
 def encode(
-    store: Path = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
+    store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
     checkpoint: Path = typer.Option(..., "--checkpoint", help="VQ-VAE step-*.ckpt file or run folder (its latest)"),
     batch_size: int = typer.Option(8, "--batch-size", help="T-SDFs per encoder call (and per task)"),
     device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
@@ -107,7 +132,7 @@ def encode(
     from .stages.encode import EncodeConfig, run  # imports torch lazily: sdf/info/show stay torch-free
 
     _setup_logging(verbose)
-    cfg = EncodeConfig(store=store.expanduser().absolute(), checkpoint=checkpoint.expanduser(),
+    cfg = EncodeConfig(store=store_location(store), checkpoint=checkpoint.expanduser(),
                        batch_size=batch_size, device=device)
     result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, "encode"))
@@ -118,7 +143,7 @@ def encode(
 @app.command("render-touch")
 @_interruptible
 def render_touch(
-    store: Path = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
+    store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
     mode: str = typer.Option("grasp", "--mode", help="grasp (ActiveVT: 50 actions x 4 fingers) or poke (TouchSDF)"),
     pokes: int = typer.Option(20, "--pokes", help="poke mode: touches per object"),
     patch_points: int = typer.Option(256, "--patch-points", help="points kept per touch (resampled contact pixels)"),
@@ -135,7 +160,7 @@ def render_touch(
     from .stages.touch import TouchConfig, run, touch_summary
 
     _setup_logging(verbose)
-    cfg = TouchConfig(store=store.expanduser().absolute(), mode=mode, pokes=pokes, patch_points=patch_points,
+    cfg = TouchConfig(store=store_location(store), mode=mode, pokes=pokes, patch_points=patch_points,
                       min_contact_pixels=min_contact_pixels, seed=seed)
     result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, f"touch ({mode})"))
@@ -154,7 +179,7 @@ def render_touch(
 @app.command("render-view")
 @_interruptible
 def render_view(
-    store: Path = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
+    store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
     size: int = typer.Option(256, "--size", help="image width = height (pixels)"),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="local worker processes (default: all cores)"),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786"),
@@ -166,7 +191,7 @@ def render_view(
     from .stages.view import ViewConfig, run
 
     _setup_logging(verbose)
-    result = run(ViewConfig(store=store.expanduser().absolute(), size=size),
+    result = run(ViewConfig(store=store_location(store), size=size),
                  ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, "view"))
     _print_summary(result)
@@ -177,7 +202,7 @@ def render_view(
 @_interruptible
 def import_activevt(
     root: Path = typer.Option(..., "--root", help="ActiveVT data folder with grasp_info/, images_colourful/, point_cloud_info/"),
-    store: Path = typer.Option(..., "--store", "-s", help="store with the abc T-SDFs of the same objects (t2s-data sdf --dataset abc)"),
+    store: str = typer.Option(..., "--store", "-s", help="store with the abc T-SDFs of the same objects (t2s-data sdf --dataset abc)"),
     patch_points: int = typer.Option(256, "--patch-points", help="points kept per touch (resampled from ActiveVT's)"),
     seed: int = typer.Option(0, "--seed", help="seed of the patch resampling"),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="local worker processes (default: all cores)"),
@@ -190,7 +215,7 @@ def import_activevt(
     from .stages.activevt import ImportConfig, run
 
     _setup_logging(verbose)
-    cfg = ImportConfig(root=root.expanduser().absolute(), store=store.expanduser().absolute(),
+    cfg = ImportConfig(root=root.expanduser().absolute(), store=store_location(store),
                        patch_points=patch_points, seed=seed)
     result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, "import-activevt"))
@@ -271,7 +296,7 @@ app.add_typer(pipeline_app, name="pipeline")
 @app.command()
 @_interruptible
 def charts(
-    store: Path = typer.Option(..., "--store", "-s", help="store with touches (t2s-data render-touch)"),
+    store: str = typer.Option(..., "--store", "-s", help="store with touches (t2s-data render-touch)"),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="TouchCNN step-*.ckpt or run folder"),
     ground_truth: bool = typer.Option(False, "--ground-truth", help="charts fitted to the GT patches (charts_gt)"),
     points: bool = typer.Option(False, "--points", help="25 raw contact points per touch (charts_points)"),
@@ -293,7 +318,7 @@ def charts(
     if int(checkpoint is not None) + int(ground_truth) + int(points) != 1:
         raise typer.BadParameter("give exactly one of --checkpoint RUN, --ground-truth or --points")
     source = "checkpoint" if checkpoint is not None else "ground-truth" if ground_truth else "points"
-    cfg = ChartsConfig(store=store.expanduser().absolute(), source=source,
+    cfg = ChartsConfig(store=store_location(store), source=source,
                        checkpoint=checkpoint.expanduser() if checkpoint is not None else None, mode=mode,
                        batch_size=batch_size, device=device, fit_steps=fit_steps, threads=threads)
     result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
@@ -305,7 +330,7 @@ def charts(
 @app.command()
 @_interruptible
 def info(
-    store: Path = typer.Argument(..., help="store directory"),
+    store: str = typer.Argument(..., help=STORE_HELP),
     as_json: bool = typer.Option(False, "--json", help="machine-readable output (a stable contract)"),
 ) -> None:
     """Objects, splits, stages and their ok / failed / pending counts with failure reasons."""
@@ -332,9 +357,9 @@ def info(
 @app.command()
 @_interruptible
 def show(
-    store: Path = typer.Argument(..., help="store directory"),
+    store: str = typer.Argument(..., help=STORE_HELP),
     object_id: Optional[str] = typer.Option(None, "--id", help="object id (default: the first done object)"),
-    out: Path = typer.Option(..., "--out", "-o", help="PNG file to write"),
+    out: str = typer.Option(..., "--out", "-o", help="PNG file to write (a local path)"),
     touch: bool = typer.Option(False, "--touch", help="tactile contact sheet + patches on the object instead"),
     charts: bool = typer.Option(False, "--charts", help="the object's cached touch charts instead"),
     mode: Optional[str] = typer.Option(None, "--mode", help="with --touch: grasp or poke (default: what the store has)"),
@@ -342,6 +367,7 @@ def show(
     """PNG preview of an object: T-SDF slices and the marching-cubes mesh beside the input mesh (or --touch, --charts)."""
     from .show import show_object, show_touch
 
+    out = _local_out(out)
     if charts:
         from .stages.charts import charts_figure
 

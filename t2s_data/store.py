@@ -3,6 +3,11 @@
 Contract (docs/stores.md): one group per data set; every per-object array has the object index
 as its first axis and one object per chunk, so workers write disjoint chunks. A stage writes an
 object's data first and its status last; status 1 (ok) is never set before the data is on disk.
+
+A store location is a local folder (``Path``) or an fsspec URL (``str`` holding ``://``, e.g.
+``file:///data/abc.zarr``, ``s3://bucket/abc.zarr``, ``memory://demo.zarr``): ``store_location``
+turns a ``--store`` value into one, ``open_group`` opens either (plain paths exactly as before,
+URLs through zarr's ``FsspecStore``). docs/stores.md, "Store locations".
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Union
 
 import numpy as np
 
@@ -22,6 +27,9 @@ log = logging.getLogger(__name__)
 SCHEMA_VERSION = 1
 PENDING, OK, FAILED = 0, 1, 2
 STATUS_NAMES = {PENDING: "pending", OK: "ok", FAILED: "failed"}
+
+StoreLocation = Union[Path, str]
+"""A local store folder (Path) or an fsspec URL (str containing ``://``)."""
 
 
 def _zarr():
@@ -50,8 +58,95 @@ class ObjectTable:
     source: list[str]
 
 
-def _check_writable(path: Path) -> None:
+# --- locations: local folders and fsspec URLs ------------------------------------------------------
+
+def is_url(location: StoreLocation) -> bool:
+    """True for an fsspec URL (``scheme://…``, chained ``a::b://…`` too); a Path is never one."""
+    return isinstance(location, str) and "://" in location
+
+
+def store_location(value: str | Path) -> StoreLocation:
+    """A ``--store`` value as a location: a URL is kept as given (less a trailing ``/``), anything else
+    becomes an absolute Path (``~`` expanded). Pass a URL as ``str``: ``Path("s3://b/x")`` loses a ``/``."""
+    if is_url(value):
+        s = str(value)
+        return s if s.endswith("://") else s.rstrip("/")
+    return Path(value).expanduser().absolute()
+
+
+def as_location(value: StoreLocation) -> StoreLocation:
+    return value if is_url(value) else Path(value)
+
+
+def url_protocols(url: str) -> list[str]:
+    """The protocols of a URL, outermost first: ``simplecache::s3://b/x`` -> ['simplecache', 's3']."""
+    return [part.split("://", 1)[0] for part in url.split("::")]
+
+
+def in_process_only(location: StoreLocation) -> bool:
+    """A ``memory://`` store lives in the memory of one process: no worker process can see it."""
+    return is_url(location) and "memory" in url_protocols(location)
+
+
+def _storage_options(url: str) -> dict[str, Any]:
+    # fsspec's local filesystem creates parent folders only when asked (zarr-python issue 2808)
+    return {"auto_mkdir": True} if url.split("://", 1)[0] in ("file", "local") else {}
+
+
+def _url_fs(url: str):
+    """(filesystem, path) of a URL; StoreError naming the missing package or unknown protocol."""
+    from fsspec.core import url_to_fs
+
+    try:
+        return url_to_fs(url, **_storage_options(url))
+    except ImportError as exc:  # e.g. "Install s3fs to access S3"
+        raise StoreError(f"cannot open store {url}: {exc} (the fsspec backend of "
+                         f"{url_protocols(url)[-1]}:// is not installed)") from None
+    except (ValueError, TypeError) as exc:  # "Protocol not known: …"
+        raise StoreError(f"cannot open store {url}: {exc}; a --store is a local folder or an fsspec URL "
+                         "such as file:///data/x.zarr, s3://bucket/x.zarr, memory://x.zarr") from None
+
+
+def open_group(location: StoreLocation, mode: str = "r"):
+    """``zarr.open_group`` of a location (what stage workers call).
+
+    A plain path opens exactly as before (zarr's LocalStore, the fast path); a URL through
+    ``zarr.storage.FsspecStore`` (zarr wraps a synchronous fsspec filesystem such as file:// or
+    memory:// in fsspec's ``AsyncFileSystemWrapper``)."""
+    zarr = _zarr()
+    if not is_url(location):
+        return zarr.open_group(str(location), mode=mode)
+    from zarr.storage import FsspecStore
+
+    _url_fs(location)  # a typed error for an unknown protocol or a missing backend
+    store = FsspecStore.from_url(location, storage_options=_storage_options(location), read_only=mode == "r")
+    return zarr.open_group(store, mode=mode)
+
+
+def has_store(location: StoreLocation) -> bool:
+    """Whether the location holds a Zarr group (its zarr.json)."""
+    if not is_url(location):
+        return (Path(location) / "zarr.json").is_file()
+    fs, root = _url_fs(location)
+    return bool(fs.isfile(f"{root.rstrip('/')}/zarr.json"))
+
+
+def _check_writable(location: StoreLocation) -> None:
     """Create the store folder if needed and prove a file can be written there."""
+    if is_url(location):
+        fs, root = _url_fs(location)
+        root = root.rstrip("/")
+        if fs.isfile(root):
+            raise StoreError(f"store {location} exists and is not a Zarr group; choose another --store")
+        try:
+            probe = f"{root}/.t2s-write-probe"
+            fs.pipe_file(probe, b"")
+            fs.rm_file(probe)
+        except Exception as exc:  # permissions, credentials, network: the backend's own message
+            raise StoreError(f"store {location} is not writable ({type(exc).__name__}: {exc}); "
+                             "check the URL and its credentials, or choose another --store") from None
+        return
+    path = Path(location)
     if path.exists() and not path.is_dir():
         raise StoreError(f"store path {path} exists and is not a Zarr directory; choose another --store")
     try:
@@ -65,14 +160,17 @@ def _check_writable(path: Path) -> None:
         ) from None
 
 
-def open_store(path: Path, mode: str = "r"):
+def open_store(path: StoreLocation, mode: str = "r"):
     """Open an existing store group (mode 'r' or 'r+'); StoreError if it is not a t2s store."""
-    zarr = _zarr()
-    path = Path(path)
-    if not (path / "zarr.json").is_file():
-        raise StoreError(f"{path} is not a t2s store (no zarr.json); create it with `t2s-data sdf --store {path}`")
+    path = as_location(path)
+    if not has_store(path):
+        hint = " (a memory:// store lives only in the process that created it)" if in_process_only(path) else ""
+        raise StoreError(f"{path} is not a t2s store (no zarr.json){hint}; create it with "
+                         f"`t2s-data sdf --store {path}`")
     try:
-        g = zarr.open_group(str(path), mode=mode)
+        g = open_group(path, mode=mode)
+    except StoreError:
+        raise
     except Exception as exc:
         raise StoreError(f"cannot open store {path}: {exc}") from exc
     if g.attrs.get("t2s_schema_version") is None:
@@ -80,15 +178,34 @@ def open_store(path: Path, mode: str = "r"):
     return g
 
 
-def create_or_check_objects(path: Path, dataset: dict[str, Any], table: ObjectTable, force: bool):
+def check_workers(location: StoreLocation, execution):
+    """The ExecConfig to run a stage on this store with; ConfigError where its workers cannot reach it.
+
+    A memory:// store is visible to this process only: ``--workers`` > 1 or ``--scheduler`` is
+    refused, and the default (``workers=None``, all cores) runs in-process.
+    """
+    if not in_process_only(location):
+        return execution
+    from dataclasses import replace
+
+    from .errors import ConfigError
+
+    if execution.scheduler is not None or (execution.workers is not None and execution.workers > 1):
+        asked = f"--scheduler {execution.scheduler}" if execution.scheduler else f"--workers {execution.workers}"
+        raise ConfigError(f"store {location} is in this process's memory, which Dask worker processes cannot "
+                          f"see ({asked}); run with --workers 1, or use a store that every worker can reach "
+                          "(a local folder, file:///…, or an object store URL such as s3://…)")
+    return replace(execution, workers=1)
+
+
+def create_or_check_objects(path: StoreLocation, dataset: dict[str, Any], table: ObjectTable, force: bool):
     """Create the store with its object table, or check that an existing one lists the same objects.
 
     A store that lists other objects is refused (or, with force, rebuilt from scratch).
     """
-    zarr = _zarr()
-    path = Path(path)
+    path = as_location(path)
     _check_writable(path)
-    if (path / "zarr.json").is_file():
+    if has_store(path):
         g = open_store(path, "r+")
         stored = [str(x) for x in g["ids"][:]]
         if stored == list(table.ids):
@@ -100,7 +217,7 @@ def create_or_check_objects(path: Path, dataset: dict[str, Any], table: ObjectTa
             )
         log.warning("rebuilding store %s: object list changed (--force)", path)
     n = len(table.ids)
-    g = zarr.open_group(str(path), mode="w")
+    g = open_group(path, mode="w")
     g.attrs.update({
         "t2s_schema_version": SCHEMA_VERSION,
         "dataset": dataset,
@@ -167,7 +284,7 @@ def stage_summary(g, stage: str) -> dict[str, Any]:
     }
 
 
-def store_info(path: Path) -> dict[str, Any]:
+def store_info(path: StoreLocation) -> dict[str, Any]:
     """The machine-readable summary of `t2s-data info --json`."""
     g = open_store(path, "r")
     stages = {name: stage_summary(g, name) for name in g.attrs.get("stages", {})}

@@ -33,7 +33,7 @@ import numpy as np
 from ..errors import ConfigError, DatasetError, MeshError, StoreError
 from ..runner import ExecConfig
 from ..sensor import SensorConfig
-from ..store import OK, begin_stage, open_store, stage_summary
+from ..store import OK, begin_stage, check_workers, has_store, open_group, open_store, stage_summary, store_location
 from ._common import objects_to_do, record_failure, run_objects
 from .sdf import StageResult
 from .touch import NO_INTERSECTION, NO_TOUCH, TOUCH, TouchConfig, _arrays, _resample, sim_to_canonical
@@ -64,7 +64,7 @@ class ImportConfig:
     """Everything that determines the imported arrays (stored as the stage's config)."""
 
     root: Path
-    store: Path
+    store: Path  # or an fsspec URL (str)
     patch_points: int = 256  # K points kept per touch, as render-touch --patch-points
     seed: int = 0  # seed of the resampling to K points (and to 30,000 GT points when a file holds another count)
     sensor: SensorConfig = field(default_factory=SensorConfig)
@@ -294,10 +294,8 @@ def _require_sdf(g, store: Path, root: Path) -> np.ndarray:
 
 def process_object(store_path: str, index: int, cfg: ImportConfig) -> dict[str, Any]:
     """Read one object's ActiveVT files and write its arrays (runs on a worker)."""
-    import zarr
-
     t0 = time.perf_counter()
-    g = zarr.open_group(store_path, mode="r+")
+    g = open_group(store_path, "r+")
     try:
         oid = str(g["ids"][index])
         obj = read_object(Path(cfg.root), oid)
@@ -338,11 +336,12 @@ def process_object(store_path: str, index: int, cfg: ImportConfig) -> dict[str, 
 def run(cfg: ImportConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Import every object of the store that has an ok T-SDF; the others fail with the reason."""
     t0 = time.perf_counter()
-    cfg = ImportConfig(root=Path(cfg.root).expanduser().absolute(), store=Path(cfg.store).expanduser().absolute(),
+    cfg = ImportConfig(root=Path(cfg.root).expanduser().absolute(), store=store_location(cfg.store),
                        patch_points=cfg.patch_points, seed=cfg.seed, sensor=cfg.sensor)
     cfg.validate()
     store = cfg.store
-    if not (store / "zarr.json").is_file():
+    execution = check_workers(store, execution)
+    if not has_store(store):
         raise StoreError(f"{store} is not a t2s store yet; run `t2s-data sdf --dataset abc --root {cfg.root} "
                          f"--store {store}` first")
     g = open_store(store, "r+")

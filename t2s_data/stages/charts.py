@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import ConfigError, StoreError
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
-from ..store import FAILED, OK, begin_stage, open_store, stage_summary
+from ..store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 from .sdf import StageResult
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ def stage_name(mode: str, source: str) -> str:
 
 @dataclass(frozen=True)
 class ChartsConfig:
-    store: Path
+    store: Path  # or an fsspec URL (str)
     source: str = "checkpoint"
     checkpoint: Path | None = None  # a step-*.ckpt file or a TouchCNN run folder (its latest)
     mode: str = "grasp"
@@ -141,13 +141,11 @@ def process_batch(store_path: str, indices: list[int], cfg_d: dict[str, Any], ck
 
 def _process(store_path: str, indices: list[int], cfg_d: dict[str, Any], ckpt: str | None, sha: str | None,
              device: str, t0: float) -> dict[str, Any]:
-    import zarr
-
     from t2s_train.charts import chart_to_world, fit_charts, sensor_to_world, world_to_sensor
     from t2s_train.recipes.touchcnn import object_scale, tactile_images
 
     mode, source, name, stage = cfg_d["mode"], cfg_d["source"], cfg_d["array"], cfg_d["stage"]
-    g = zarr.open_group(store_path, mode="r+")
+    g = open_group(store_path, "r+")
     grp = g[f"touch/{mode}"]
     results: dict[int, str] = {}
 
@@ -246,7 +244,8 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
 
     cfg.validate()
     t0 = time.perf_counter()
-    store = Path(cfg.store)
+    store = as_location(cfg.store)
+    execution = check_workers(store, execution)
     g = open_store(store, "r+")
     if f"touch/{cfg.mode}/status" not in g:
         raise StoreError(f"store {store} has no touches (`touch/{cfg.mode}`); run "
@@ -331,7 +330,7 @@ def charts_figure(store: Path, object_id: str | None, out: Path, array: str = "c
 
     from ..store import find_object
 
-    g = open_store(Path(store), "r")
+    g = open_store(store, "r")
     if array not in g:
         raise StoreError(f"store {store} has no `{array}`; run `t2s-data charts --store {store} ...` first")
     i = find_object(g, object_id) if object_id is not None else 0

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ConfigError, StoreError
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
-from ..store import FAILED, OK, begin_stage, open_store, stage_summary
+from ..store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 from .sdf import StageResult
 
 log = logging.getLogger(__name__)
@@ -28,7 +28,7 @@ _MODELS: dict[tuple[str, str, str], Any] = {}  # per worker process: (path, sha,
 
 @dataclass(frozen=True)
 class EncodeConfig:
-    store: Path
+    store: Path  # or an fsspec URL (str)
     checkpoint: Path  # a step-*.ckpt file or a run folder (its latest checkpoint)
     batch_size: int = 8
     device: str = "auto"
@@ -113,11 +113,10 @@ def encode_batch(model, sdf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def process_batch(store_path: str, indices: list[int], ckpt: str, sha: str, device: str, threads: int) -> dict[str, Any]:
     """Encode and write a batch of objects (runs on a worker). Returns {indices, ok, failed, seconds}."""
     import torch
-    import zarr
 
     t0 = time.perf_counter()
     torch.set_num_threads(threads)
-    g = zarr.open_group(store_path, mode="r+")
+    g = open_group(store_path, "r+")
     results: dict[int, str] = {}
 
     def write(i: int, z: np.ndarray, c: np.ndarray) -> None:
@@ -166,7 +165,8 @@ def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) 
 
     cfg.validate()
     t0 = time.perf_counter()
-    store = Path(cfg.store)
+    store = as_location(cfg.store)
+    execution = check_workers(store, execution)
     g = open_store(store, "r+")
     if "sdf" not in g or "status/sdf" not in g:
         raise StoreError(f"store {store} has no T-SDFs (array `sdf`); run `t2s-data sdf --store {store} ...` first")

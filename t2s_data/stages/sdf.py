@@ -14,7 +14,8 @@ import numpy as np
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
-from ..store import FAILED, OK, ObjectTable, begin_stage, create_or_check_objects, stage_summary
+from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_stage, check_workers,
+                     create_or_check_objects, open_group, stage_summary)
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +29,7 @@ class SdfConfig:
     """Everything that determines the stage's output (stored in the store's attrs)."""
 
     dataset: str
-    store: Path
+    store: Path  # or an fsspec URL (str), docs/stores.md "Store locations"
     data: DatasetConfig = field(default_factory=DatasetConfig)
     resolution: int = 64
     truncation: float = 0.2
@@ -73,7 +74,7 @@ class StageResult:
     skipped: int
     seconds: float
     failures: list[dict[str, str]]
-    store: Path
+    store: StoreLocation
 
     @property
     def exit_code(self) -> int:
@@ -121,14 +122,12 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
 
 def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
     """Compute and write one object (runs on a worker). Returns {index, status, error, seconds}."""
-    import zarr
-
     from ..meshio import load_record
     from ..normalize import normalise
     from ..tsdf import compute_tsdf
 
     t0 = time.perf_counter()
-    g = zarr.open_group(store_path, mode="r+")
+    g = open_group(store_path, "r+")
     try:
         V, F, sha = load_record(record, max_faces=cfg.max_faces)
         norm = normalise(V, F, cfg.normalisation, cfg.seed)
@@ -167,6 +166,7 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
     passes a rich progress bar (``t2s_data.ui.progress_bar``).
     """
     cfg.validate()
+    execution = check_workers(cfg.store, execution)
     t0 = time.perf_counter()
     records = get_reader(cfg.dataset).list(cfg.data)
     table = ObjectTable(
@@ -202,7 +202,7 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
     summary = stage_summary(g, STAGE)
     _record_input_digest(g, n)
     return StageResult(STAGE, n, done["ok"], summary["failed"], skipped, time.perf_counter() - t0,
-                       summary["failures"], Path(cfg.store))
+                       summary["failures"], as_location(cfg.store))
 
 
 def _record_input_digest(g, n: int) -> None:

@@ -27,7 +27,7 @@ from ..runner import ExecConfig, kernel_threads_for
 from ..sensor import SensorConfig, quantise_depth
 from ..sim import GraspConfig
 from ..sphere import N_ACTIONS
-from ..store import OK, begin_stage, open_store, stage_summary
+from ..store import OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 from ._common import objects_to_do, record_failure, run_objects
 from .sdf import StageResult
 
@@ -45,7 +45,7 @@ def stage_name(mode: str) -> str:
 
 @dataclass(frozen=True)
 class TouchConfig:
-    store: Path
+    store: Path  # or an fsspec URL (str)
     mode: str = "grasp"
     pokes: int = 20  # poke mode: touches per object
     poke_radius: float = 0.55  # poke start distance, × bbox diagonal
@@ -249,13 +249,11 @@ def _ensure_arrays(g, cfg: TouchConfig, n: int, force: bool) -> None:
 
 def process_object(store_path: str, index: int, cfg: TouchConfig, threads: int) -> dict[str, Any]:
     """Simulate and write one object (runs on a worker). Returns {index, status, error, seconds}."""
-    import zarr
-
     from ..meshio import load_record
 
     t0 = time.perf_counter()
     stage = stage_name(cfg.mode)
-    g = zarr.open_group(store_path, mode="r+")
+    g = open_group(store_path, "r+")
     base = f"touch/{cfg.mode}"
     try:
         rec = _record(g, index)
@@ -297,7 +295,7 @@ def process_object(store_path: str, index: int, cfg: TouchConfig, threads: int) 
         return {**record_failure(g, stage, index, exc, t0, log), "touches": 0}
 
 
-def require_sdf(g, store: Path) -> np.ndarray:
+def require_sdf(g, store) -> np.ndarray:
     """The `sdf` stage's status array, or a StoreError naming the stage to run first."""
     if "status/sdf" not in g or "sim_center" not in g:
         raise StoreError(f"store {store} has no T-SDF stage; run `t2s-data sdf --store {store} --dataset ...` first")
@@ -309,7 +307,8 @@ def run(cfg: TouchConfig, execution: ExecConfig = ExecConfig(), progress=None) -
     """Run the stage on every object with an ok T-SDF; objects without one fail with the reason."""
     cfg.validate()
     t0 = time.perf_counter()
-    store = Path(cfg.store)
+    store = as_location(cfg.store)
+    execution = check_workers(store, execution)
     g = open_store(store, "r+")
     sdf_status = require_sdf(g, store)
     n = int(g.attrs["objects"])

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ConfigError, MeshError
 from ..runner import ExecConfig
-from ..store import OK, begin_stage, open_store, stage_summary
+from ..store import OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 from ._common import objects_to_do, record_failure, run_objects
 from .sdf import StageResult
 from .touch import _record, require_sdf
@@ -29,7 +29,7 @@ STAGE = "view"
 
 @dataclass(frozen=True)
 class ViewConfig:
-    store: Path
+    store: Path  # or an fsspec URL (str)
     size: int = 256
     fov_deg: float = 60.0
     eye: tuple[float, float, float] = (-0.3, 0.0, 0.3)
@@ -82,12 +82,10 @@ def render_view(V_sim: np.ndarray, F: np.ndarray, cfg: ViewConfig) -> np.ndarray
 
 
 def process_object(store_path: str, index: int, cfg: ViewConfig) -> dict[str, Any]:
-    import zarr
-
     from ..meshio import load_record
 
     t0 = time.perf_counter()
-    g = zarr.open_group(store_path, mode="r+")
+    g = open_group(store_path, "r+")
     try:
         V, F, sha = load_record(_record(g, index), max_faces=cfg.max_faces)
         if sha != str(g["source_sha256"][index]):
@@ -106,7 +104,8 @@ def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) ->
 
     cfg.validate()
     t0 = time.perf_counter()
-    store = Path(cfg.store)
+    store = as_location(cfg.store)
+    execution = check_workers(store, execution)
     g = open_store(store, "r+")
     sdf_status = require_sdf(g, store)
     n = int(g.attrs["objects"])
