@@ -8,7 +8,6 @@ from typing import Optional
 
 import typer
 
-from ._planned import add_planned
 from ._cli_util import guarded
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Train Touch2Shape models on a t2s store.")
@@ -27,17 +26,38 @@ def vqvae(
     seed: int = typer.Option(0, "--seed", help="seed of initialisation, batch order and code restarts"),
     ckpt_every: int = typer.Option(200, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     val_every: int = typer.Option(200, "--val-every", help="validation IoU every N steps (and at the end)"),
+    warmup: Optional[int] = typer.Option(None, "--warmup", help="linear learning-rate warm-up steps (default: the config's)"),
+    schedule: Optional[str] = typer.Option(None, "--schedule", help="after warm-up: constant or cosine (default: the config's)"),
+    surface_weight: Optional[float] = typer.Option(None, "--surface-weight",
+                                                   help="extra L1 weight of voxels near the surface (default: the config's)"),
+    surface_band: Optional[float] = typer.Option(None, "--surface-band",
+                                                 help="half-width of that band in voxels (default: the config's)"),
+    sign_weight: Optional[float] = typer.Option(None, "--sign-weight",
+                                                help="weight of the occupancy (sign) BCE term (default: the config's)"),
+    sign_scale: Optional[float] = typer.Option(None, "--sign-scale",
+                                               help="its logit is −sdf / (SCALE voxels) (default: the config's)"),
+    augment: Optional[bool] = typer.Option(None, "--augment/--no-augment",
+                                           help="random axis permutations and flips (default: the config's)"),
+    ch: Optional[int] = typer.Option(None, "--ch", help="base channels of the model (default: the config's)"),
+    n_embed: Optional[int] = typer.Option(None, "--n-embed", help="codebook size (default: the config's)"),
+    threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
     """Train the 3D VQ-VAE on a store's T-SDFs (resumes from the latest checkpoint in --out)."""
+    import torch
     from rich.table import Table
 
     from t2s_data.ui import console, progress_bar
 
     from .recipes.vqvae import TrainConfig, run
 
+    if threads > 0:
+        torch.set_num_threads(threads)
+    model = {k: v for k, v in {"ch": ch, "n_embed": n_embed}.items() if v is not None}
     cfg = TrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(), steps=steps,
                                  batch_size=batch_size, lr=lr, seed=seed, device=device, ckpt_every=ckpt_every,
-                                 val_every=val_every)
+                                 val_every=val_every, warmup=warmup, schedule=schedule, surface_weight=surface_weight,
+                                 surface_band=surface_band, sign_weight=sign_weight, sign_scale=sign_scale,
+                                 augment=augment, model=model)
     res = run(cfg, progress=functools.partial(progress_bar, f"vqvae ({config})"))
     t = Table(title=f"vqvae ({config}): {res.out}")
     for col in ("step", "resumed from", "loss", "rec L1", "dead codes", "val L1", "val IoU", "time"):
@@ -212,9 +232,54 @@ def fusion(
     console.print(f"checkpoint [green]{res.checkpoint}[/]")
 
 
-add_planned(app, {
-    "policy": "DQN exploration policy",
-})
+@app.command()
+@guarded
+def policy(
+    store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents and grasp charts (train split)"),
+    diffusion: Path = typer.Option(..., "--diffusion", help="t2s-train diffusion run (mode T or TV) that reconstructs"),
+    out: Path = typer.Option(..., "--out", "-o", help="run folder: config.json, step-*.ckpt, metrics.csv"),
+    contrastive: Optional[Path] = typer.Option(None, "--contrastive",
+                                               help="t2s-train contrastive run: its latent encoder gives the state "
+                                                    "(default: the latent average-pooled to 2³)"),
+    config: str = typer.Option("tiny", "--config", "-c", help="tiny or paper"),
+    budget: int = typer.Option(5, "--budget", help="grasps per episode"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="episodes per train object (default: the config's)"),
+    envs: Optional[int] = typer.Option(None, "--envs", help="objects stepped together (default: the config's)"),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="replay batch (default: the config's)"),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: the config's)"),
+    gamma: Optional[float] = typer.Option(None, "--gamma", help="discount γ of Eq. 6 [0.9]"),
+    sample_steps: Optional[int] = typer.Option(None, "--sample-steps", help="DDIM steps of each state's latent"),
+    split: str = typer.Option("train", "--split", help="objects trained on (train, val, test, all; comma list)"),
+    seed: int = typer.Option(0, "--seed", help="seed of the Q network, ε-greedy, replay draws and x_T"),
+    device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
+    threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
+) -> None:
+    """Train the DQN grasp policy (Eqs. 5-6; resumes from the latest checkpoint in --out)."""
+    import torch
+    from rich.table import Table
+
+    from t2s_data.ui import console, progress_bar
+
+    from .recipes.policy import PolicyTrainConfig, run
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    recon = {"sample_steps": sample_steps} if sample_steps is not None else {}
+    cfg = PolicyTrainConfig.for_preset(config, store.expanduser().absolute(), diffusion.expanduser().absolute(),
+                                       out.expanduser().absolute(),
+                                       contrastive=contrastive.expanduser().absolute() if contrastive else None,
+                                       budget=budget, epochs=epochs, envs=envs, batch_size=batch_size, lr=lr,
+                                       gamma=gamma, split=split, seed=seed, device=device, recon=recon)
+    res = run(cfg, progress=functools.partial(progress_bar, f"policy ({config}) rounds"))
+    t = Table(title=f"policy ({config}): {res.out}")
+    for col in ("round", "resumed from", "episodes", "ε", "DQN loss", "mean reward", "time"):
+        t.add_column(col, justify="right")
+    m = res.metrics
+    f = lambda k, fmt="{:.4g}": fmt.format(m[k]) if k in m else "—"  # noqa: E731
+    t.add_row(str(res.step), str(res.resumed_from), str(res.episodes), f("epsilon", "{:.2f}"), f("loss"),
+              f("reward", "{:.2f}"), f"{res.seconds:.1f} s")
+    console.print(t)
+    console.print(f"checkpoint [green]{res.checkpoint}[/]")
 
 
 def main() -> None:

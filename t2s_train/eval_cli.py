@@ -8,7 +8,6 @@ from typing import Optional
 import typer
 
 from ._cli_util import guarded
-from ._planned import add_planned
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
@@ -168,9 +167,66 @@ def ablation(
     console.print(f"table [green]{out / 'ablation.csv'}[/]")
 
 
-add_planned(app, {
-    "policy": "Random / Even / Oracle / RL grasp policies",
-})
+@app.command()
+@guarded
+def policy(
+    store: Path = typer.Option(..., "--store", "-s", help="t2s store with T-SDFs, latents and grasp charts"),
+    diffusion: list[Path] = typer.Option(..., "--diffusion",
+                                         help="t2s-train diffusion run; repeat it for a T and a TV column"),
+    out: Path = typer.Option(..., "--out", "-o", help="report folder: index.md, table.csv, per_object.csv, PNGs"),
+    policies: str = typer.Option("random,even,oracle,rl", "--policies", help="comma list of random, even, oracle, rl"),
+    budget: int = typer.Option(5, "--budget", help="grasps per object (PROTOCOLS.md: 5)"),
+    policy_run: Optional[Path] = typer.Option(None, "--policy-run", help="t2s-train policy run (for rl)"),
+    contrastive: Optional[Path] = typer.Option(None, "--contrastive",
+                                               help="state encoder for rl if the policy run names none"),
+    vqvae: Optional[Path] = typer.Option(None, "--vqvae", help="VQ-VAE run (default: the one the diffusion names)"),
+    split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
+    limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
+    sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
+    points: int = typer.Option(2000, "--points", help="surface samples per shape for the Chamfer"),
+    draws: int = typer.Option(1, "--draws", help="Chamfer averaged over this many seeded draws"),
+    seed: int = typer.Option(0, "--seed", help="seed of x_T, CD samples and the Random / Even draws"),
+    gallery: int = typer.Option(2, "--gallery", help="objects shown in gallery.png (0: none)"),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
+    threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
+) -> None:
+    """Random / Even / Oracle / RL grasp policies: CD after --budget grasps / CD with none (paper's table)."""
+    import functools
+
+    import torch
+    from rich.table import Table
+
+    from t2s_data.ui import console, progress_bar
+
+    from .policy.evaluate import PolicyEvalConfig, run
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    cfg = PolicyEvalConfig(store.expanduser().absolute(), tuple(d.expanduser().absolute() for d in diffusion),
+                           out.expanduser().absolute(), tuple(p.strip() for p in policies.split(",") if p.strip()),
+                           budget, policy_run.expanduser().absolute() if policy_run else None,
+                           contrastive.expanduser().absolute() if contrastive else None,
+                           vqvae.expanduser().absolute() if vqvae else None, split, limit,
+                           {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed}, seed,
+                           gallery, device)
+    res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))
+    modes = res.summary["modes"]
+    t = Table(title=f"CD after {budget} grasps / CD with none × 100 %: {res.summary['objects']} objects ({split})")
+    t.add_column("policy")
+    for m in modes:
+        t.add_column(f"{m} ratio %", justify="right")
+        t.add_column(f"{m} CD(0)", justify="right")
+        t.add_column(f"{m} CD({budget})", justify="right")
+    t.add_column("paper ABC T %", justify="right")
+    for r in res.table:
+        cells = []
+        for m in modes:
+            cells += [f"{r[f'{m}_ratio_pct']:.2f}", f"{r[f'{m}_cd_0']:.4g}", f"{r[f'{m}_cd_{budget}']:.4g}"]
+        t.add_row(r["policy"], *cells, "—" if r["paper_T_abc"] is None else f"{r['paper_T_abc']:.2f}")
+    console.print(t)
+    console.print(f"unit: {res.summary['unit']}; " + ", ".join(
+        f"{k}: {'yes' if v else 'no'}" for k, v in res.summary["checks"].items()))
+    console.print(f"report [green]{res.out / 'index.md'}[/] ({res.seconds:.1f} s)")
 
 
 def main() -> None:

@@ -1,0 +1,450 @@
+"""The grasp environment of the exploration policy (paper Section 3.3) over a t2s store.
+
+Notation (one object, budget b grasps, A actions of the store's grasp sphere):
+
+    a_1 … a_n          the grasps tried so far (distinct action indices in [0, A))
+    c_n                the diffusion's condition from those grasps' stored charts (`charts`,
+                       order-free: the touch tokens enter cross-attention without a position, so
+                       the grasps are put in ascending order and a set has one condition)
+    z^n                the denoised latent: DDIM (``sample_steps``, η = 0, guidance s) from the
+                       object's own x_T (seeded by the object id: every policy and every candidate
+                       action of one object starts from the same noise, so two grasp sets differ
+                       only by their condition); z^0 uses no grasp
+    L_diff(n)          ‖ε − ε_θ(√ᾱ_t z_0 + √(1 − ᾱ_t) ε, t, c_n)‖² averaged over ``loss_draws``
+                       fixed (t, ε) pairs of the object (t stratified over [0, T)), z_0 its
+                       stored `latent` (Eq. 2 evaluated, not sampled)
+    state s_n          (g(z^0), g(z^n)): the contrastive latent encoder g (``encode_latent`` of a
+                       `t2s-train contrastive` run) on the initial and current denoised latents;
+                       the Q network adds an embedding of each action (agents.QNetwork)
+    reward (Eq. 5)     R_n = 1 if L_diff(n − 1) − L_diff(n) ≥ 0 else 0
+    mask               tried actions cannot be chosen again
+    CD(n)              Chamfer of the VQ-VAE-decoded z^n against the ground truth (ActiveVT units
+                       when the store has its sim transforms, else L2 in the canonical frame)
+
+Everything an object and a grasp set determine is cached in ``Reconstructor`` (latent, loss,
+feature, CD), keyed by (object index, sorted actions). Rows of different objects and sets are
+batched together. Grasps come from the store only: objects without ok `charts` are refused
+(simulating grasps on the fly is not built).
+"""
+
+from __future__ import annotations
+
+import logging
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import CheckpointError, ConfigError, StoreError
+
+log = logging.getLogger(__name__)
+
+Key = tuple[int, tuple[int, ...]]
+
+
+def key_of(index: int, actions: Iterable[int]) -> Key:
+    return int(index), tuple(sorted(int(a) for a in actions))
+
+
+@dataclass(frozen=True)
+class ReconSettings:
+    """How a grasp set becomes a reconstruction and a score (docs/models.md, "Exploration policy")."""
+
+    sample_steps: int = 10  # DDIM steps (PROTOCOLS.md uses 100–200; 10 keeps Oracle affordable on CPU)
+    guidance: float = 1.0  # classifier-free guidance s (1 = conditional only)
+    loss_draws: int = 4  # (t, ε) pairs of L_diff per object
+    points: int = 2000  # surface samples per shape for the CD
+    draws: int = 1  # CD averaged over this many seeded draws
+    seed: int = 0  # of x_T, the loss draws and the CD samples
+    batch_size: int = 8  # rows per UNet / decoder call
+
+    def validate(self) -> None:
+        for k in ("sample_steps", "loss_draws", "points", "draws", "batch_size"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"--{k.replace('_', '-')} must be ≥ 1, got {getattr(self, k)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ReconSettings":
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+class PooledLatent(torch.nn.Module):
+    """State encoder without a contrastive run: the scaled latent average-pooled to 2³ cells (C · 8 features)."""
+
+    def __init__(self, latent_scale: float):
+        super().__init__()
+        self.register_buffer("latent_scale", torch.tensor(float(latent_scale)))
+
+    @torch.no_grad()
+    def encode_latent(self, latent: torch.Tensor) -> torch.Tensor:
+        z = torch.as_tensor(latent).float().to(self.latent_scale.device) * self.latent_scale
+        return torch.nn.functional.adaptive_avg_pool3d(z, 2).flatten(1)
+
+
+def load_state_encoder(contrastive: Path | None, latent_shape: Sequence[int], latent_scale: float,
+                       latent_sha256: str | None, device) -> tuple[torch.nn.Module, int, str]:
+    """(encoder with ``encode_latent``, feature dim, description) of a contrastive run, or the pooled fallback."""
+    if contrastive is None:
+        enc = PooledLatent(latent_scale).to(device)
+        return enc, int(latent_shape[0]) * 8, "latent average-pooled to 2³ (no --contrastive)"
+    from ..recipes.contrastive import load_contrastive
+
+    cl, payload = load_contrastive(contrastive, device)
+    if list(payload.get("latent_shape", [])) != list(latent_shape):
+        raise CheckpointError(f"--contrastive {contrastive} was trained on latents {tuple(payload.get('latent_shape', []))}"
+                              f", the diffusion's are {tuple(latent_shape)}; train it on this store's latents")
+    if latent_sha256 and payload.get("latent_sha256") and payload["latent_sha256"] != latent_sha256:
+        raise CheckpointError(f"--contrastive {contrastive} was trained on latents of another VQ-VAE checkpoint than "
+                              "the diffusion's")
+    return cl, int(cl.latent.config.dim), f"contrastive latent encoder {payload['path']}"
+
+
+class Reconstructor:
+    """A store + a diffusion run: per (object, grasp set) the latent z^n, L_diff, state feature and CD, cached.
+
+    ``need_decoder``: load the VQ-VAE (for CDs / T-SDFs); training the policy needs only losses and
+    features. ``contrastive``: the state encoder's run (None: ``PooledLatent``).
+    """
+
+    def __init__(self, store: Path, diffusion: Path, settings: ReconSettings | None = None,
+                 contrastive: Path | None = None, vqvae: Path | None = None, need_decoder: bool = True,
+                 device: str | torch.device = "cpu"):
+        from t2s_data.store import OK, open_store
+
+        from ..checkpoint import load_vqvae
+        from ..recipes.diffusion import MODES, load_diffusion
+        from ..reconstruct import _touch_fingers
+
+        self.settings = settings or ReconSettings()
+        self.settings.validate()
+        self.store, self.device = Path(store), torch.device(device)
+        g = self.g = open_store(self.store, "r")
+        self.model, self.sched, self.payload = load_diffusion(diffusion, self.device)
+        self.diffusion_path = Path(diffusion)
+        self.mode = self.model.mode
+        self.sources = MODES[self.mode]
+        mcfg = self.payload["model_config"]
+        self.max_grasps = int(mcfg["token_cfg"]["max_grasps"])
+        if "touch" not in self.sources:
+            raise ConfigError(f"--diffusion {diffusion} is a mode-{self.mode} model without touch: a grasp policy "
+                              "needs a touch-conditioned diffusion (mode T or TV)")
+        if "charts" not in g:
+            raise StoreError(f"store {self.store} has no `charts`; run `t2s-data render-touch --store {self.store} "
+                             f"--mode grasp` and `t2s-data charts --store {self.store} --checkpoint RUN` first "
+                             "(simulating grasps on the fly is not built)")
+        if "latent" not in g:
+            raise StoreError(f"store {self.store} has no `latent`; run `t2s-data encode --store {self.store} "
+                             "--checkpoint RUN` (the VQ-VAE the diffusion was trained on) first")
+        want_f, have_f = _touch_fingers(mcfg), int(g["charts"].shape[2])
+        if want_f != have_f:
+            raise CheckpointError(f"the diffusion's touch tokens expect {want_f} charts per grasp, store "
+                                  f"{self.store} has {have_f}")
+        if "view" in self.sources and "view/rgb" not in g:
+            raise StoreError(f"mode {self.mode} needs `view/rgb`; run `t2s-data render-view --store {self.store}`")
+        want_sha, have_sha = self.payload.get("latent_sha256"), g["latent"].attrs.get("checkpoint_sha256")
+        if want_sha and have_sha and want_sha != have_sha:
+            raise CheckpointError(f"the store's latents come from another VQ-VAE checkpoint than the diffusion's "
+                                  f"(sha256 {have_sha[:12]}… vs {want_sha[:12]}…); use the store it was trained on")
+        self.n_actions = int(g["charts"].shape[1])
+        self.ids = [str(x) for x in g["ids"][:]]
+        self.splits = np.asarray([str(x) for x in g["split"][:]])
+        ok = np.ones(len(self.ids), bool)
+        for st in ("sdf", "encode", "charts") + (("view",) if "view" in self.sources else ()):
+            if f"status/{st}" in g:
+                ok &= g[f"status/{st}"][:] == OK
+        self.ok = ok
+        ucfg = self.model.unet.config
+        self.latent_shape = (ucfg.in_channels,) + (ucfg.latent_size,) * 3
+        if tuple(g["latent"].shape[1:]) != self.latent_shape:
+            raise CheckpointError(f"the diffusion samples latents {self.latent_shape}, store {self.store} holds "
+                                  f"{tuple(g['latent'].shape[1:])}")
+        self.encoder, self.feature_dim, self.encoder_desc = load_state_encoder(
+            contrastive, self.latent_shape, float(self.model.latent_scale), want_sha, self.device)
+        self.contrastive = contrastive
+        self.vqvae = None
+        if need_decoder:
+            vq_path = vqvae or Path(self.payload.get("vqvae_checkpoint", ""))
+            if not vq_path or not Path(vq_path).exists():
+                raise CheckpointError(f"the diffusion's VQ-VAE checkpoint {vq_path or '?'} does not exist; give the "
+                                      "run that encoded its latents with --vqvae")
+            self.vqvae = load_vqvae(vq_path, self.device)[0]
+        self._gt: dict[int, tuple[list[np.ndarray], Any]] = {}
+        self._lat: dict[Key, torch.Tensor] = {}
+        self._loss: dict[Key, float] = {}
+        self._feat: dict[Key, torch.Tensor] = {}
+        self._cd: dict[Key, float] = {}
+        self._charts: dict[int, np.ndarray] = {}
+        self.counts = {"samples": 0, "loss_rows": 0, "decodes": 0}
+        has_sim = all(k in g for k in ("norm_center", "norm_scale", "sim_center", "sim_scale"))
+        self.frame, self.units = ("sim", "activevt") if has_sim else ("canonical", "l2")
+
+    # ------------------------------------------------------------------ objects
+    def objects(self, split: str) -> np.ndarray:
+        """Indices of the ok objects of ``split`` (a comma list of train, val, test, or all)."""
+        from ..data import SPLITS
+
+        names = [s.strip() for s in split.split(",") if s.strip()]
+        sel = np.zeros(len(self.ids), bool)
+        for s in names:
+            if s == "all":
+                sel[:] = True
+            elif s in SPLITS:
+                sel |= np.isin(self.splits, SPLITS[s])
+            else:
+                raise ConfigError(f"unknown split {s!r}; available: {', '.join([*SPLITS, 'all'])} (comma-separated)")
+        return np.flatnonzero(sel & self.ok).astype(np.int64)
+
+    def check_object(self, index: int) -> None:
+        if not self.ok[index]:
+            raise StoreError(f"object {self.ids[index]} of {self.store} has no ok T-SDF, latent and charts (grasps "
+                             "are read from the store; simulating grasps on the fly is not built: run `t2s-data "
+                             "render-touch` and `t2s-data charts` for it)")
+
+    def unit(self) -> str:
+        from ..shape_metrics import UNITS
+
+        return UNITS[self.units] + ("" if self.units == "activevt" else " (canonical frame)")
+
+    def _seed(self, index: int, what: int) -> int:
+        return int(np.random.SeedSequence([self.settings.seed, zlib.crc32(self.ids[index].encode()), what])
+                   .generate_state(1)[0])
+
+    def _object_charts(self, index: int) -> np.ndarray:
+        if index not in self._charts:
+            self._charts[index] = np.asarray(self.g["charts"][index], np.float32)
+        return self._charts[index]
+
+    def condition(self, rows: Sequence[Key]) -> dict[str, Any]:
+        from ..recipes.diffusion import touch_condition
+
+        for i, acts in rows:
+            if len(acts) > self.max_grasps:
+                raise ConfigError(f"{len(acts)} grasps: the diffusion {self.diffusion_path} was trained with at most "
+                                  f"{self.max_grasps}; lower --budget")
+            if any(not 0 <= a < self.n_actions for a in acts):
+                raise ConfigError(f"actions {acts} out of range [0, {self.n_actions})")
+        cond: dict[str, Any] = {"touch": np.stack([touch_condition(self._object_charts(i), list(a), self.max_grasps)
+                                                   for i, a in rows])}
+        if "view" in self.sources:
+            cond["view"] = np.stack([np.asarray(self.g["view/rgb"][i]) for i, _ in rows])
+        return cond
+
+    # ------------------------------------------------------------------ latents z^n
+    @torch.no_grad()
+    def _sample(self, rows: Sequence[Key]) -> torch.Tensor:
+        from ..diffusion import classifier_free_guidance, ddim_sample
+
+        s = self.settings
+        x_T = torch.cat([torch.randn((1,) + self.latent_shape, generator=torch.Generator().manual_seed(self._seed(i, 1)))
+                         for i, _ in rows]).to(self.device)
+        cond = {k: torch.as_tensor(v) for k, v in self.condition(rows).items()}
+        ctx = self.model.context(cond, train=False)
+
+        def eps_fn(x, t):
+            e_c = self.model(x, t, ctx)
+            return e_c if s.guidance == 1.0 else classifier_free_guidance(self.model(x, t, None), e_c, s.guidance)
+
+        z = ddim_sample(eps_fn, x_T.shape, self.sched, s.sample_steps, eta=0.0, x_T=x_T, device=self.device)
+        self.counts["samples"] += len(rows)
+        return (z / self.model.latent_scale).float()
+
+    def latents(self, rows: Sequence[Key]) -> list[torch.Tensor]:
+        """z^n (C, r, r, r) in the store's latent units, per row (i, sorted actions)."""
+        rows = [key_of(*r) for r in rows]
+        todo = list(dict.fromkeys(r for r in rows if r not in self._lat))
+        bs = self.settings.batch_size
+        for b in range(0, len(todo), bs):
+            part = todo[b:b + bs]
+            for k, z in zip(part, self._sample(part)):
+                self._lat[k] = z.cpu()
+        return [self._lat[r] for r in rows]
+
+    # ------------------------------------------------------------------ L_diff (reward, Eq. 5)
+    def _loss_draws(self, index: int):
+        K, T = self.settings.loss_draws, self.sched.T
+        gen = torch.Generator().manual_seed(self._seed(index, 2))
+        t = ((torch.arange(K, dtype=torch.float64) + torch.rand(K, generator=gen, dtype=torch.float64)) * T / K).long()
+        eps = torch.randn((K,) + self.latent_shape, generator=gen)
+        return t.clamp_(0, T - 1), eps
+
+    @torch.no_grad()
+    def losses(self, rows: Sequence[Key]) -> list[float]:
+        """L_diff of each row (its object's K fixed (t, ε) pairs, conditional model)."""
+        rows = [key_of(*r) for r in rows]
+        todo = list(dict.fromkeys(r for r in rows if r not in self._loss))
+        K = self.settings.loss_draws
+        per = max(1, self.settings.batch_size // K) if K <= self.settings.batch_size else 1
+        for b in range(0, len(todo), per):
+            part = todo[b:b + per]
+            z0s, ts, epss = [], [], []
+            for i, _ in part:
+                t, eps = self._loss_draws(i)
+                z0s.append(torch.from_numpy(np.asarray(self.g["latent"][i], np.float32))[None].expand(K, -1, -1, -1, -1))
+                ts.append(t)
+                epss.append(eps)
+            z0 = torch.cat(z0s).to(self.device) * self.model.latent_scale
+            t, eps = torch.cat(ts), torch.cat(epss).to(self.device)
+            ctx = self.model.context({k: torch.as_tensor(v) for k, v in self.condition(part).items()}, train=False)
+            ctx = ctx.repeat_interleave(K, dim=0)
+            pred = self.model(self.sched.q_sample(z0, eps, t), t.to(self.device), ctx)
+            err = ((pred - eps) ** 2).flatten(1).mean(1).view(len(part), K).mean(1)
+            self.counts["loss_rows"] += len(part) * K
+            for k, v in zip(part, err.cpu().tolist()):
+                self._loss[k] = float(v)
+        return [self._loss[r] for r in rows]
+
+    # ------------------------------------------------------------------ state features
+    @torch.no_grad()
+    def features(self, rows: Sequence[Key]) -> torch.Tensor:
+        """g(z^n) (n_rows, feature_dim) float32 on the CPU."""
+        rows = [key_of(*r) for r in rows]
+        todo = list(dict.fromkeys(r for r in rows if r not in self._feat))
+        if todo:
+            z = torch.stack(self.latents(todo))
+            f = self.encoder.encode_latent(z.to(self.device)).float().cpu()
+            for k, v in zip(todo, f):
+                self._feat[k] = v
+        return torch.stack([self._feat[r] for r in rows]) if rows else torch.zeros(0, self.feature_dim)
+
+    # ------------------------------------------------------------------ decoded shapes and CD
+    def _require_decoder(self):
+        if self.vqvae is None:
+            raise ConfigError("this Reconstructor was built without the VQ-VAE (need_decoder=False)")
+        return self.vqvae
+
+    @torch.no_grad()
+    def sdfs(self, rows: Sequence[Key]) -> np.ndarray:
+        """Decoded T-SDFs (n, R, R, R) float32 (not cached: 1 MB each at 64³)."""
+        vq = self._require_decoder()
+        z = torch.stack(self.latents(rows)) if rows else torch.zeros((0,) + self.latent_shape)
+        out = []
+        for b in range(0, len(z), self.settings.batch_size):
+            out.append(vq.decode(z[b:b + self.settings.batch_size].to(self.device))[:, 0].float().cpu().numpy())
+            self.counts["decodes"] += len(out[-1])
+        return np.concatenate(out) if out else np.zeros((0,) * 4, np.float32)
+
+    def _gt_points(self, index: int):
+        """(GT samples per draw in the score frame, canonical → frame map)."""
+        if index not in self._gt:
+            from ..metric_eval import Degenerate, StoreSource
+
+            src = StoreSource(self.store)
+            oid = self.ids[index]
+            try:
+                shape = src.load(oid)
+            except Degenerate as exc:
+                raise StoreError(f"ground truth of {oid} is unusable: {exc}") from None
+            to_frame = src.transform(oid, shape, self.frame)
+            pts = [to_frame(shape.sample(self.settings.points, np.random.default_rng(self._seed(index, 10 + d))))
+                   for d in range(self.settings.draws)]
+            self._gt[index] = (pts, to_frame)
+        return self._gt[index]
+
+    def score_sdf(self, index: int, sdf: np.ndarray) -> float:
+        """CD of one predicted T-SDF of object ``index`` (penalty of metric_eval for an empty mesh)."""
+        from t2s_data.preview import marching_cubes_mesh
+
+        from ..metric_eval import MetricConfig, penalty_value
+        from ..metrics import sample_surface
+        from ..shape_metrics import CHAMFER_SCALE, chamfer_l2
+
+        gts, to_frame = self._gt_points(index)
+        a = self.g["sdf"].attrs
+        R = sdf.shape[0]
+        origin = np.asarray(a.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64)
+        voxel = float(a.get("voxel_size", 2.0 / (R - 1))) * (self.g["sdf"].shape[1] - 1) / (R - 1)
+        scale = CHAMFER_SCALE if self.units == "activevt" else 1.0
+        try:
+            v, f = marching_cubes_mesh(sdf, origin, voxel)
+            vals = []
+            for d, g in enumerate(gts):
+                p = to_frame(sample_surface(v, f, self.settings.points, np.random.default_rng(self._seed(index, 20 + d))))
+                vals.append(scale * chamfer_l2(p, g))
+        except ValueError:  # no zero crossing / no area: metric_eval's documented penalty
+            cfg = MetricConfig("cd", Path("."), Path("."), units=self.units)
+            vals = [penalty_value(cfg, g) for g in gts]
+        return float(np.mean(vals))
+
+    def cds(self, rows: Sequence[Key]) -> list[float]:
+        """CD(n) of each row (decoded, meshed, scored), cached."""
+        rows = [key_of(*r) for r in rows]
+        todo = list(dict.fromkeys(r for r in rows if r not in self._cd))
+        bs = self.settings.batch_size
+        for b in range(0, len(todo), bs):
+            part = todo[b:b + bs]
+            for k, s in zip(part, self.sdfs(part)):
+                self._cd[k] = self.score_sdf(k[0], s)
+        return [self._cd[r] for r in rows]
+
+
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class Observation:
+    """What the agent sees of one object after n grasps: (g(z^0), g(z^n)) and the tried actions."""
+
+    index: int
+    actions: tuple[int, ...]
+    f0: torch.Tensor  # (D,)
+    fn: torch.Tensor  # (D,)
+    mask: np.ndarray  # (A,) bool, True = tried (not allowed)
+
+
+class GraspEnv:
+    """Episodes of ``budget`` grasps over objects of a Reconstructor, stepped together (one batch per step).
+
+    ``reset(indices)`` starts one episode per index; ``step(actions)`` applies one action per
+    running episode and returns (observations, rewards Eq. 5, done). Choosing a tried action or one
+    out of range raises ConfigError (the policy must respect the mask).
+    """
+
+    def __init__(self, recon: Reconstructor, budget: int):
+        if budget < 1:
+            raise ConfigError(f"--budget must be ≥ 1, got {budget}")
+        if budget > recon.max_grasps:
+            raise ConfigError(f"--budget {budget}: the diffusion was trained with at most {recon.max_grasps} grasps")
+        if budget > recon.n_actions:
+            raise ConfigError(f"--budget {budget} exceeds the store's {recon.n_actions} actions")
+        self.recon, self.budget = recon, budget
+        self.obs: list[Observation] = []
+
+    def _observe(self, rows: Sequence[Key]) -> list[Observation]:
+        f0 = self.recon.features([(i, ()) for i, _ in rows])
+        fn = self.recon.features(rows)
+        out = []
+        for k, (i, acts) in enumerate(rows):
+            m = np.zeros(self.recon.n_actions, bool)
+            m[list(acts)] = True
+            out.append(Observation(int(i), tuple(acts), f0[k], fn[k], m))
+        return out
+
+    def reset(self, indices: Sequence[int]) -> list[Observation]:
+        for i in indices:
+            self.recon.check_object(int(i))
+        self.obs = self._observe([(int(i), ()) for i in indices])
+        return self.obs
+
+    def step(self, actions: Sequence[int]) -> tuple[list[Observation], list[float], bool]:
+        if len(actions) != len(self.obs):
+            raise ConfigError(f"{len(actions)} actions for {len(self.obs)} running episodes")
+        rows_prev, rows_next = [], []
+        for o, a in zip(self.obs, actions):
+            a = int(a)
+            if not 0 <= a < self.recon.n_actions or o.mask[a]:
+                raise ConfigError(f"action {a} is out of range or already tried for object {self.recon.ids[o.index]}")
+            rows_prev.append(key_of(o.index, o.actions))
+            rows_next.append((o.index, o.actions + (a,)))
+        l_prev, l_next = self.recon.losses(rows_prev), self.recon.losses(rows_next)
+        rewards = [reward(lp, ln) for lp, ln in zip(l_prev, l_next)]
+        self.obs = self._observe(rows_next)
+        return self.obs, rewards, len(self.obs[0].actions) >= self.budget if self.obs else True
+
+
+def reward(loss_prev: float, loss_next: float) -> float:
+    """Eq. 5: R = 1 if L_diff(n − 1) − L_diff(n) ≥ 0 else 0."""
+    return 1.0 if loss_prev - loss_next >= 0 else 0.0

@@ -1,0 +1,299 @@
+"""Training recipe of the DQN exploration policy (issue 7, paper Section 3.3, Eqs. 5–6).
+
+One round (``envs`` train objects, one episode each, stepped together; t2s_train.policy):
+
+1. reset: s_0 = (g(z^0), g(z^0)) per object (env.GraspEnv; z^0 = DDIM without grasps);
+2. for n = 1 … budget: a_n ε-greedy on Q(s_{n−1}, ·) over the untried actions; s_n from the
+   grasp's stored charts; R_n = Eq. 5 (1 when L_diff does not increase); the transition goes to the
+   replay buffer; then ``updates_per_step`` Adam steps on Eq. 6 with batches of ``batch_size``
+   from the buffer, the target network copied from Q every ``target_every`` updates.
+
+An epoch is one episode per train object (objects in a permutation seeded by (seed, epoch)); ε
+decays linearly over the first ``eps_decay`` episodes. All draws of round r come from
+generators seeded by (seed, r); checkpoints (every ``ckpt_every`` rounds and at the end) hold Q,
+the target, Adam, the replay buffer and the environment's loss/feature caches, so a resumed run
+repeats an uninterrupted one exactly. The run folder holds ``config.json`` (``PolicyTrainConfig``),
+``step-*.ckpt`` (``model_name: "policy"``; step = rounds done) and ``metrics.csv`` (one row per round).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..errors import CheckpointError, ConfigError, StoreError
+
+log = logging.getLogger(__name__)
+
+MODEL_NAME = "policy"
+METRIC_COLUMNS = ["step", "epoch", "episodes", "epsilon", "loss", "reward", "return", "q_mean", "updates",
+                  "seconds"]
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    # PROTOCOLS.md, Touch2Shape training: policy 200 epochs, lr 3e-4, batch 16
+    "paper": {"epochs": 200, "lr": 3e-4, "batch_size": 16, "envs": 16, "updates_per_step": 4, "eps_decay": 100_000,
+              "recon": {"sample_steps": 50, "loss_draws": 8}},
+    # CPU, minutes, ~24 demo train objects: every env step costs one 10-step DDIM sample per object
+    "tiny": {"epochs": 3, "lr": 1e-3, "batch_size": 16, "envs": 8, "updates_per_step": 8, "eps_decay": 48,
+             "recon": {"sample_steps": 10, "loss_draws": 4}},
+}
+
+
+@dataclass(frozen=True)
+class PolicyTrainConfig:
+    """Everything that determines a policy training run (written to config.json)."""
+
+    store: Path
+    diffusion: Path
+    out: Path
+    contrastive: Path | None = None  # state encoder (None: the pooled latent, env.PooledLatent)
+    preset: str = "tiny"
+    budget: int = 5
+    epochs: int = 3
+    envs: int = 8
+    batch_size: int = 16
+    lr: float = 1e-3
+    gamma: float = 0.9
+    eps_start: float = 1.0
+    eps_end: float = 0.1
+    eps_decay: int = 48  # episodes over which ε decays linearly (then eps_end; independent of --epochs)
+    replay_size: int = 10_000
+    updates_per_step: int = 8
+    target_every: int = 20
+    hidden: int = 128
+    action_dim: int = 16
+    recon: dict[str, Any] = field(default_factory=dict)  # env.ReconSettings
+    split: str = "train"
+    seed: int = 0
+    device: str = "auto"
+    ckpt_every: int = 1  # rounds
+
+    @classmethod
+    def for_preset(cls, preset: str, store: Path, diffusion: Path, out: Path, **overrides) -> "PolicyTrainConfig":
+        if preset not in DEFAULTS:
+            raise ConfigError(f"unknown --config {preset!r}; available: {', '.join(sorted(DEFAULTS))}")
+        d = {k: v for k, v in DEFAULTS[preset].items()}
+        recon = {**d.pop("recon"), **(overrides.pop("recon", None) or {})}
+        kw = {**d, **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(store=Path(store), diffusion=Path(diffusion), out=Path(out), preset=preset, recon=recon, **kw)
+
+    def validate(self) -> None:
+        from ..policy.env import ReconSettings
+
+        for k in ("budget", "epochs", "envs", "batch_size", "replay_size", "updates_per_step", "target_every",
+                  "hidden", "action_dim", "ckpt_every"):
+            if getattr(self, k) < 1:
+                raise ConfigError(f"--{k.replace('_', '-')} must be ≥ 1, got {getattr(self, k)}")
+        if not 0 < self.lr < 1:
+            raise ConfigError(f"--lr must be in (0, 1), got {self.lr}")
+        if not 0 <= self.gamma <= 1:
+            raise ConfigError(f"--gamma must be in [0, 1], got {self.gamma}")
+        if not (0 <= self.eps_end <= self.eps_start <= 1 and self.eps_decay >= 0):
+            raise ConfigError(f"need 0 ≤ eps_end ≤ eps_start ≤ 1 and eps_decay ≥ 0 episodes, got {self.eps_start}, "
+                              f"{self.eps_end}, {self.eps_decay}")
+        ReconSettings.from_dict(self.recon).validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k in ("store", "diffusion", "out", "contrastive"):
+            d[k] = None if d[k] is None else str(d[k])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PolicyTrainConfig":
+        kw = {k: v for k, v in d.items() if k in {f.name for f in fields(cls)}}
+        for k in ("store", "diffusion", "out", "contrastive"):
+            if kw.get(k) is not None:
+                kw[k] = Path(kw[k])
+        return cls(**kw)
+
+    @classmethod
+    def load(cls, path: Path) -> "PolicyTrainConfig":
+        p = Path(path)
+        return cls.from_dict(json.loads((p / "config.json" if p.is_dir() else p).read_text()))
+
+    def identity(self) -> dict[str, Any]:
+        """What a resumed run must share with the stored one (epochs may grow, the device may change)."""
+        d = self.to_dict()
+        for k in ("epochs", "device", "out", "store", "diffusion", "contrastive", "ckpt_every"):
+            d.pop(k)
+        return d
+
+
+@dataclass(frozen=True)
+class PolicyTrainResult:
+    out: Path
+    step: int  # rounds done
+    resumed_from: int
+    checkpoint: Path
+    metrics: dict[str, float]
+    seconds: float
+    parameters: int
+    episodes: int
+
+
+def round_plan(n_objects: int, envs: int, epochs: int, seed: int) -> list[tuple[int, list[int]]]:
+    """(epoch, positions into the train objects) of every round: per epoch a permutation seeded by (seed, epoch)."""
+    plan = []
+    for e in range(epochs):
+        perm = torch.randperm(n_objects, generator=torch.Generator().manual_seed(seed * 1_000_003 + e)).tolist()
+        for b in range(0, n_objects, envs):
+            plan.append((e, perm[b:b + envs]))
+    return plan
+
+
+def _metrics_io(path: Path, rows=None, upto: int | None = None):
+    if rows is None:
+        if not path.is_file():
+            return []
+        with open(path, newline="") as f:
+            return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
+    tmp.replace(path)
+
+
+def _cache_state(recon) -> dict[str, Any]:
+    return {"loss": [[k[0], list(k[1]), v] for k, v in recon._loss.items()],
+            "feat": [[k[0], list(k[1]), v] for k, v in recon._feat.items()]}
+
+
+def _load_cache(recon, d: dict[str, Any]) -> None:
+    for i, a, v in d.get("loss", []):
+        recon._loss[(int(i), tuple(a))] = float(v)
+    for i, a, v in d.get("feat", []):
+        recon._feat[(int(i), tuple(a))] = v
+
+
+def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) -> PolicyTrainResult:
+    """Train (or resume) the DQN grasp policy of ``cfg``; returns the last round's metrics."""
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
+    from ..policy.agents import QNetwork, ReplayBuffer, copy_target, dqn_loss, epsilon_at, epsilon_greedy
+    from ..policy.env import GraspEnv, ReconSettings, Reconstructor
+
+    cfg.validate()
+    t0 = time.perf_counter()
+    device = resolve_device(cfg.device)
+    settings = ReconSettings.from_dict({**cfg.recon, "seed": cfg.recon.get("seed", cfg.seed)})
+    recon = Reconstructor(cfg.store, cfg.diffusion, settings, contrastive=cfg.contrastive, need_decoder=False,
+                          device=device)
+    env = GraspEnv(recon, cfg.budget)
+    objs = recon.objects(cfg.split)
+    if not len(objs):
+        raise StoreError(f"store {cfg.store} has no ok object (T-SDF, latent, charts) in split {cfg.split!r}; see "
+                         "`t2s-data info`")
+    out = Path(cfg.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        old = PolicyTrainConfig.load(cfg_path).identity()
+        if old != cfg.identity():
+            diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
+            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
+                              "(stored, asked); rerun with the stored options or choose a new --out")
+    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+
+    torch.manual_seed(cfg.seed)
+    q_net = QNetwork(recon.feature_dim, recon.n_actions, cfg.hidden, cfg.action_dim).to(device)
+    target = copy_target(q_net)
+    opt = torch.optim.Adam(q_net.parameters(), lr=cfg.lr)
+    replay = ReplayBuffer(cfg.replay_size, recon.feature_dim, recon.n_actions)
+    plan = round_plan(len(objs), cfg.envs, cfg.epochs, cfg.seed)
+    step, updates, episodes = 0, 0, 0
+    latest = latest_checkpoint(out)
+    if latest is not None:
+        ck = load_checkpoint(latest)
+        if ck.get("model_name") != MODEL_NAME or ck.get("model_config") != q_net.model_config():
+            raise CheckpointError(f"{latest} holds another model than --out's config.json (e.g. another feature "
+                                  "size); choose a new --out")
+        q_net.load_state_dict(ck["model"])
+        target.load_state_dict(ck["target"])
+        opt.load_state_dict(ck["optimizer"])
+        replay.load_state_dict(ck["replay"])
+        _load_cache(recon, ck.get("cache", {}))
+        step, updates, episodes = int(ck["step"]), int(ck["updates"]), int(ck["episodes"])
+        log.info("resuming from %s (round %d)", latest, step)
+    resumed_from = step
+    rows = _metrics_io(out / "metrics.csv", upto=step)
+    ck_path, last = latest, {}
+    # the initial states of all train objects, in fixed batches (the same in a resumed run)
+    recon.features([(int(i), ()) for i in objs])
+
+    def checkpoint(s: int) -> Path:
+        p = out / checkpoint_name(s)
+        save_checkpoint(p, {"model_name": MODEL_NAME, "model_config": q_net.model_config(), "model": q_net.state_dict(),
+                            "target": target.state_dict(), "optimizer": opt.state_dict(), "replay": replay.state_dict(),
+                            "cache": _cache_state(recon), "step": s, "updates": updates, "episodes": episodes,
+                            "train_config": cfg.to_dict(), "diffusion": str(cfg.diffusion), "mode": recon.mode,
+                            "contrastive": None if cfg.contrastive is None else str(cfg.contrastive),
+                            "state_encoder": recon.encoder_desc, "feature_dim": recon.feature_dim,
+                            "n_actions": recon.n_actions, "budget": cfg.budget, "recon": settings.to_dict()})
+        _metrics_io(out / "metrics.csv", rows)
+        return p
+
+    with (progress(len(plan) - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
+        while step < len(plan):
+            epoch, pos = plan[step]
+            rng = np.random.default_rng([cfg.seed, step, 17])
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 65_537)
+            eps = epsilon_at(episodes, cfg.eps_start, cfg.eps_end, cfg.eps_decay)
+            obs = env.reset([int(objs[p]) for p in pos])
+            rewards, losses, qs = [], [], []
+            done = False
+            while not done:
+                with torch.no_grad():
+                    q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs])).cpu()
+                qs.append(float(q.masked_fill(torch.as_tensor(np.stack([o.mask for o in obs])), float("nan"))
+                                .nanmean()))
+                acts = [epsilon_greedy(q[k], o.mask, eps, rng) for k, o in enumerate(obs)]
+                nxt, r, done = env.step(acts)
+                for o, a, rr, n in zip(obs, acts, r, nxt):
+                    replay.add(o.f0, o.fn, a, rr, n.fn, n.mask, done)
+                rewards += r
+                obs = nxt
+                if replay.size >= cfg.batch_size:
+                    q_net.train()
+                    for _ in range(cfg.updates_per_step):
+                        batch = {k: v.to(device) for k, v in replay.sample(cfg.batch_size, gen).items()}
+                        loss = dqn_loss(q_net, target, batch, cfg.gamma)
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                        opt.step()
+                        updates += 1
+                        losses.append(float(loss.detach()))
+                        if updates % cfg.target_every == 0:
+                            target.load_state_dict(q_net.state_dict())
+                    q_net.eval()
+            episodes += len(pos)
+            step += 1
+            last = {"step": step, "epoch": epoch, "episodes": episodes, "epsilon": eps,
+                    "loss": float(np.mean(losses)) if losses else float("nan"),
+                    "reward": float(np.mean(rewards)), "return": float(np.sum(rewards) / len(pos)),
+                    "q_mean": float(np.mean(qs)), "updates": updates}
+            rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
+                         "seconds": f"{time.perf_counter() - t0:.2f}"})
+            if step % cfg.ckpt_every == 0 or step == len(plan):
+                ck_path = checkpoint(step)
+            advance(1)
+    if ck_path is None:
+        raise CheckpointError(f"no checkpoint was written to {out}")
+    if step == resumed_from and rows:
+        last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
+    return PolicyTrainResult(out, step, resumed_from, ck_path, last, time.perf_counter() - t0,
+                             sum(p.numel() for p in q_net.parameters()), episodes)

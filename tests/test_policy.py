@@ -1,0 +1,221 @@
+"""Issue 7 exploration policy: grasp environment (Eq. 5), DQN (Eq. 6), baselines, t2s-train/t2s-eval policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+# the synthetic store (6 spheres, 16³, 6 actions × 2 fingers) and micro model sizes of the reconstruction tests
+from test_reconstruct import ACTIONS, FINGERS, MICRO_LATENT, MICRO_MOCO, MICRO_TOUCH, MICRO_UNET, N_OBJ, _make_store
+
+BUDGET = 3  # the micro diffusion is trained with max_grasps 3
+FAST = {"sample_steps": 3, "loss_draws": 2, "points": 300, "batch_size": 8}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    from t2s_train.recipes.contrastive import ContrastiveTrainConfig, run as run_cl
+    from t2s_train.recipes.diffusion import DiffusionTrainConfig, run as run_diff
+
+    d = tmp_path_factory.mktemp("policy")
+    store = _make_store(d / "s.zarr", d / "vq")
+    run_diff(DiffusionTrainConfig.for_preset("tiny", store, d / "diff", d / "vq", mode="T", steps=4, batch_size=2,
+                                             ckpt_every=4, device="cpu", max_grasps=BUDGET, unet=MICRO_UNET,
+                                             touch={"width": 4}))
+    run_cl(ContrastiveTrainConfig.for_preset("tiny", store, d / "cl", d / "vq", steps=4, batch_size=4, ckpt_every=4,
+                                             val_every=4, device="cpu", max_grasps=BUDGET, touch=MICRO_TOUCH,
+                                             latent=MICRO_LATENT, moco=MICRO_MOCO))
+    return {"dir": d, "store": store, "vq": d / "vq", "diff": d / "diff", "cl": d / "cl"}
+
+
+def _recon(env, **kw):
+    from t2s_train.policy.env import ReconSettings, Reconstructor
+
+    s = ReconSettings.from_dict({**FAST, **kw.pop("settings", {})})
+    return Reconstructor(env["store"], env["diff"], s, contrastive=kw.pop("contrastive", env["cl"]), device="cpu",
+                         **kw)
+
+
+# ------------------------------------------------------------------------------------------ equations
+def test_reward_dqn_loss_replay_and_baselines_by_hand():
+    from t2s_train.policy.agents import (EpisodeState, EvenPolicy, QNetwork, ReplayBuffer, dqn_loss, epsilon_at,
+                                         epsilon_greedy, masked_argmax)
+    from t2s_train.policy.env import reward
+
+    assert reward(1.0, 0.9) == 1.0 and reward(1.0, 1.0) == 1.0 and reward(0.9, 1.0) == 0.0  # Eq. 5
+    q = torch.tensor([[3.0, 5.0, 4.0], [1.0, 0.0, 2.0]])
+    mask = torch.tensor([[False, True, False], [False, False, True]])
+    assert masked_argmax(q, mask).tolist() == [2, 0]
+    # Eq. 6 on two transitions, the second terminal
+    torch.manual_seed(0)
+    net = QNetwork(4, 3, hidden=8, action_dim=2)
+    tgt = QNetwork(4, 3, hidden=8, action_dim=2)
+    b = {"f0": torch.randn(2, 4), "fn": torch.randn(2, 4), "fn_next": torch.randn(2, 4),
+         "action": torch.tensor([1, 2]), "reward": torch.tensor([1.0, 0.0]), "done": torch.tensor([0.0, 1.0]),
+         "mask_next": torch.tensor([[False, True, False], [True, True, True]])}
+    with torch.no_grad():
+        qa = net(b["f0"], b["fn"])[[0, 1], [1, 2]]
+        qn = tgt(b["f0"], b["fn_next"])[0, [0, 2]].max()
+        want = ((1.0 + 0.9 * qn - qa[0]) ** 2 + (0.0 - qa[1]) ** 2) / 2
+    assert torch.allclose(dqn_loss(net, tgt, b, 0.9), want, atol=1e-6)
+    rb = ReplayBuffer(3, 4, 3)
+    for k in range(5):
+        rb.add(torch.full((4,), k), torch.zeros(4), k % 3, 1.0, torch.zeros(4), np.zeros(3, bool), False)
+    assert rb.size == 3 and rb.ptr == 2 and rb.data["f0"][:, 0].tolist() == [3, 4, 2]  # ring buffer
+    rb2 = ReplayBuffer(3, 4, 3)
+    rb2.load_state_dict(rb.state_dict())
+    assert torch.equal(rb2.data["f0"], rb.data["f0"]) and rb2.ptr == 2
+    assert epsilon_at(0, 1.0, 0.1, 10) == 1.0 and epsilon_at(5, 1.0, 0.1, 10) == pytest.approx(0.55)
+    assert epsilon_at(50, 1.0, 0.1, 10) == 0.1
+    rng = np.random.default_rng(0)
+    m = np.array([True, False, True])
+    assert all(epsilon_greedy(torch.tensor([9.0, 0.0, 9.0]), m, e, rng) == 1 for e in (0.0, 1.0))
+
+    class Fake:  # the Even plan on ActiveVT's 50 actions: (0, 10, 20, 30, 40) + offset mod 50
+        n_actions, ids = 50, ["x"]
+
+    st = EpisodeState(Fake(), 0, 5, 0)
+    p = EvenPolicy()
+    p.start(st)
+    off = p._plan[0]
+    assert p._plan == [(off + k) % 50 for k in (0, 10, 20, 30, 40)]
+
+
+# ------------------------------------------------------------------------------------------ environment
+def test_env_state_mask_reward_and_shared_noise(env, tmp_path):
+    from t2s_train.errors import ConfigError, StoreError
+    from t2s_train.policy.env import GraspEnv, reward
+
+    r = _recon(env)
+    assert r.n_actions == ACTIONS and r.feature_dim == MICRO_LATENT["dim"] and r.units == "l2"
+    e = GraspEnv(r, BUDGET)
+    obs = e.reset([0, 1])
+    assert obs[0].f0.shape == (MICRO_LATENT["dim"],) and torch.equal(obs[0].f0, obs[0].fn) and not obs[0].mask.any()
+    obs, rew, done = e.step([2, 4])
+    assert obs[0].mask.tolist() == [False, False, True, False, False, False] and not done
+    assert rew[0] == reward(r.losses([(0, ())])[0], r.losses([(0, (2,))])[0]) and set(rew) <= {0.0, 1.0}
+    with pytest.raises(ConfigError, match="already tried"):
+        e.step([2, 0])
+    obs, _, _ = e.step([5, 0])
+    obs, _, done = e.step([1, 3])
+    assert done and obs[1].actions == (4, 0, 3)
+    # a set has one reconstruction whatever the order; every set of an object starts from the same x_T
+    z1, z2 = r.latents([(0, (5, 2)), (0, (2, 5))])
+    assert torch.equal(z1, z2)
+    n = r.counts["samples"]
+    r.latents([(0, (2, 5))])
+    assert r.counts["samples"] == n  # cached
+    alone = _recon(env, settings={"batch_size": 1})
+    assert torch.allclose(alone.latents([(0, (2, 5))])[0], z1, atol=1e-4)  # batching changes float rounding only
+    # the condition differs, the noise does not: with zero guidance weight the sets would coincide
+    flat = _recon(env, settings={"guidance": 0.0})
+    za, zb = flat.latents([(0, (1,)), (0, (3,))])
+    assert torch.allclose(za, zb, atol=1e-5)
+    with pytest.raises(ConfigError, match="at most 3"):
+        GraspEnv(r, 4)
+    nocharts = _make_store(tmp_path / "nc.zarr", env["vq"], charts=False)
+    with pytest.raises(StoreError, match="on the fly is not built"):
+        _recon({**env, "store": nocharts})
+
+
+def test_oracle_is_the_per_step_lower_bound_and_beats_baselines_at_one_grasp(env):
+    from t2s_train.policy.agents import OraclePolicy, make_policies, rollout
+
+    r = _recon(env, contrastive=None)
+    check = _recon(env, contrastive=None, settings={"batch_size": 1})  # recomputed without the shared cache
+    for i in range(N_OBJ):
+        acts = rollout(OraclePolicy(), r, i, BUDGET, 0)
+        assert len(set(acts)) == BUDGET
+        for n in range(BUDGET):
+            prev = tuple(acts[:n])
+            cands = [a for a in range(ACTIONS) if a not in prev]
+            cd = check.cds([(i, prev + (a,)) for a in cands])
+            chosen = cd[cands.index(acts[n])]
+            assert chosen <= min(cd) + 1e-6 * max(1.0, abs(min(cd))), (i, n, chosen, cd)
+        first = {p.name: rollout(p, r, i, BUDGET, 0)[0] for p in make_policies(["random", "even"])}
+        oracle1 = r.cds([(i, (acts[0],))])[0]
+        assert all(oracle1 <= r.cds([(i, (a,))])[0] for a in first.values())
+
+
+# ------------------------------------------------------------------------------------------ training
+def _train_cfg(env, out, epochs, **kw):
+    from t2s_train.recipes.policy import PolicyTrainConfig
+
+    kw = {"budget": BUDGET, "envs": 2, "batch_size": 4, "updates_per_step": 2, "target_every": 3, "hidden": 16,
+          "device": "cpu", "eps_decay": 4, "contrastive": env["cl"], "recon": FAST, **kw}
+    return PolicyTrainConfig.for_preset("tiny", env["store"], env["diff"], out, epochs=epochs, **kw)
+
+
+def test_training_is_deterministic_and_resume_equals_uninterrupted(env, tmp_path):
+    from t2s_train.policy.agents import load_q_network
+    from t2s_train.recipes.policy import run
+
+    a = run(_train_cfg(env, tmp_path / "a", 2))
+    assert a.step == 4 and a.episodes == 8  # 4 train objects, 2 per round, 2 epochs
+    b1 = run(_train_cfg(env, tmp_path / "b", 1))
+    b2 = run(_train_cfg(env, tmp_path / "b", 2))
+    assert b1.step == 2 and b2.resumed_from == 2 and b2.step == 4
+    qa, pa = load_q_network(tmp_path / "a")
+    qb, pb = load_q_network(tmp_path / "b")
+    for k, v in qa.state_dict().items():
+        assert torch.equal(v, qb.state_dict()[k]), k
+    assert pa["updates"] == pb["updates"] > 0 and pa["replay"]["size"] == BUDGET * 8
+    strip = lambda p: [ln.rsplit(",", 1)[0] for ln in p.read_text().splitlines()]  # noqa: E731  (drop seconds)
+    assert strip(tmp_path / "a" / "metrics.csv") == strip(tmp_path / "b" / "metrics.csv")
+    rows = (tmp_path / "a" / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("step,epoch,episodes,epsilon,loss,reward") and len(rows) == 5
+    assert 0.0 <= a.metrics["reward"] <= 1.0 and np.isfinite(a.metrics["loss"])
+    from t2s_train.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="another config"):
+        run(_train_cfg(env, tmp_path / "a", 2, lr=0.5))
+
+
+# ------------------------------------------------------------------------------------------ CLIs
+def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
+    import csv
+
+    from typer.testing import CliRunner
+
+    from t2s_train.cli import app as train_app
+    from t2s_train.eval_cli import app as eval_app
+
+    run_dir = tmp_path / "pol"
+    r = CliRunner().invoke(train_app, ["policy", "--store", str(env["store"]), "--diffusion", str(env["diff"]),
+                                       "--out", str(run_dir), "--budget", str(BUDGET), "--epochs", "1", "--envs", "4",
+                                       "--batch-size", "4", "--sample-steps", "2", "--device", "cpu",
+                                       "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    assert (run_dir / "config.json").is_file() and (run_dir / "step-000000001.ckpt").is_file()
+    rep = tmp_path / "report"
+    args = ["policy", "--store", str(env["store"]), "--diffusion", str(env["diff"]), "--budget", str(BUDGET),
+            "--split", "all", "--sample-steps", "2", "--points", "200", "--gallery", "1", "--device", "cpu",
+            "--threads", "1", "--out", str(rep)]
+    r = CliRunner().invoke(eval_app, args + ["--policies", "random,even,oracle,rl", "--policy-run", str(run_dir)])
+    assert r.exit_code == 0, r.output
+    for f in ("index.md", "table.csv", "per_object.csv", "cd_vs_grasps.png", "gallery.png", "report.json"):
+        assert (rep / f).is_file(), f
+    rows = list(csv.DictReader(open(rep / "per_object.csv")))
+    assert len(rows) == 4 * N_OBJ and {x["policy"] for x in rows} == {"random", "even", "oracle", "rl"}
+    for x in rows:
+        cd = [float(x[f"cd_{n}"]) for n in range(BUDGET + 1)]
+        assert float(x["ratio_pct"]) == pytest.approx(100 * cd[-1] / cd[0], rel=1e-9)
+        assert len(set(x["actions"].split())) == BUDGET
+    zero = {float(x["cd_0"]) for x in rows if x["id"] == "obj0"}
+    assert len(zero) == 1  # CD with no grasp is shared by every policy
+    md = (rep / "index.md").read_text()
+    assert "| oracle |" in md and "gallery.png" in md and "L2 Chamfer" in md
+    # rl without a policy run, an unknown policy: named errors, exit 2
+    r = CliRunner().invoke(eval_app, args + ["--policies", "rl"])
+    assert r.exit_code == 2 and "--policy-run" in r.output
+    r = CliRunner().invoke(eval_app, args + ["--policies", "random,greedy"])
+    assert r.exit_code == 2 and "greedy" in r.output and "oracle" in r.output
