@@ -358,7 +358,12 @@ def evaluate_object(cfg: MetricConfig, oid: str, pred_src, gt_src) -> dict[str, 
     return row
 
 
-_POOL_STATE: tuple | None = None  # (cfg, pred_src, gt_src), inherited by forked workers
+_POOL_STATE: tuple | None = None  # (cfg, pred_src, gt_src) of a worker process, opened by _init_worker
+
+
+def _init_worker(cfg: MetricConfig) -> None:
+    global _POOL_STATE
+    _POOL_STATE = (cfg, open_source(cfg.pred), open_source(cfg.gt))
 
 
 def _evaluate_pooled(oid: str) -> dict[str, Any]:
@@ -368,23 +373,24 @@ def _evaluate_pooled(oid: str) -> dict[str, Any]:
 
 def _evaluate_all(cfg: MetricConfig, ids: list[str], pred_src, gt_src):
     """Rows in the order of ``ids``. Objects are independent and seeded by id, so the rows are
-    identical whatever the number of worker processes (``cfg.jobs``; forked, where available)."""
+    identical whatever the number of worker processes (``cfg.jobs``).
+
+    Workers start from a fresh interpreter (forkserver where available, else spawn) and open the
+    sources themselves: a forked copy of a process that already ran zarr's I/O thread or torch's
+    thread pools (a pipeline that trained a model first) can deadlock.
+    """
     import multiprocessing as mp
     import os
 
-    global _POOL_STATE
     jobs = cfg.jobs if cfg.jobs is not None else (min(2, os.cpu_count() or 1) if len(ids) >= 4 else 1)
     jobs = min(jobs, len(ids))
-    if jobs <= 1 or "fork" not in mp.get_all_start_methods():
+    if jobs <= 1:
         for oid in ids:
             yield evaluate_object(cfg, oid, pred_src, gt_src)
         return
-    _POOL_STATE = (cfg, pred_src, gt_src)
-    try:
-        with mp.get_context("fork").Pool(jobs) as pool:
-            yield from pool.imap(_evaluate_pooled, ids, chunksize=1)
-    finally:
-        _POOL_STATE = None
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    with mp.get_context(method).Pool(jobs, initializer=_init_worker, initargs=(cfg,)) as pool:
+        yield from pool.imap(_evaluate_pooled, ids, chunksize=1)
 
 
 def _stats(values: list[float]) -> dict[str, Any]:

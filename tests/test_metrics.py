@@ -274,8 +274,8 @@ def test_cli_cd_on_folders(tmp_path, monkeypatch):
 def test_cli_subcommands_kept(tmp_path):
     r, text = _invoke(["--help"])
     assert r.exit_code == 0 and "vqvae" in text and "policy" in text and "--metric" in text
-    r, text = _invoke(["policy"])
-    assert r.exit_code == 2 and "not built yet" in text
+    r, text = _invoke(["policy"])  # a real command now: its required options are named
+    assert r.exit_code == 2 and "Missing option" in text
     r, text = _invoke(["vqvae", "--help"])
     assert r.exit_code == 0 and "--checkpoint" in text
     r, text = _invoke(["--metric", "emd", "--pred", str(tmp_path / "nope"), "--gt", str(tmp_path)])
