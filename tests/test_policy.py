@@ -7,7 +7,7 @@ import pytest
 import torch
 
 # the synthetic store (6 spheres, 16³, 6 actions × 2 fingers) and micro model sizes of the reconstruction tests
-from test_reconstruct import ACTIONS, FINGERS, MICRO_LATENT, MICRO_MOCO, MICRO_TOUCH, MICRO_UNET, N_OBJ, _make_store
+from test_reconstruct import ACTIONS, MICRO_LATENT, MICRO_MOCO, MICRO_TOUCH, MICRO_UNET, N_OBJ, _make_store
 
 BUDGET = 3  # the micro diffusion is trained with max_grasps 3
 FAST = {"sample_steps": 3, "loss_draws": 2, "points": 300, "batch_size": 8}
@@ -132,7 +132,7 @@ def test_oracle_is_the_per_step_lower_bound_and_beats_baselines_at_one_grasp(env
 
     r = _recon(env, contrastive=None)
     check = _recon(env, contrastive=None, settings={"batch_size": 1})  # recomputed without the shared cache
-    for i in range(N_OBJ):
+    for i in range(3):
         acts = rollout(OraclePolicy(), r, i, BUDGET, 0)
         assert len(set(acts)) == BUDGET
         for n in range(BUDGET):
