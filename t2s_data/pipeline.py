@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from .errors import ConfigError, T2SError
+from .errors import T2SError
 
 try:
     import tomllib
@@ -161,7 +161,7 @@ def data_stage_state(store: Path, stage: str, identity: dict[str, Any] | None) -
 
 @dataclass(frozen=True)
 class Opt:
-    """One option of a step kind. type: str, int, float, bool, path, list."""
+    """One option of a step kind. type: str, int, float, bool, path, list, paths (a list of paths)."""
 
     type: str
     default: Any = None
@@ -353,51 +353,6 @@ def _encode_state(cfg: Any) -> StepState:
     return st
 
 
-def _train_options() -> dict[str, Opt]:
-    from t2s_train.recipes.vqvae import TrainConfig
-
-    opts = options_from_dataclass(TrainConfig, exclude=("preset", "betas", "steps", "batch_size", "lr",
-                                                        "restart_dead"))
-    opts.update(config=Opt("str", "tiny"), steps=Opt("int"), batch_size=Opt("int"), lr=Opt("float"))
-    return opts
-
-
-def _train_build(opts: dict[str, Any]) -> Any:
-    from t2s_train.recipes.vqvae import TrainConfig
-
-    preset = opts.pop("config", "tiny")
-    cfg = TrainConfig.for_preset(preset, opts.pop("store"), opts.pop("out"), **opts)
-    cfg.validate()
-    return cfg
-
-
-def _train_state(cfg: Any) -> StepState:
-    from t2s_train.recipes.vqvae import TrainConfig
-
-    out = Path(cfg.out)
-    cks = _checkpoints(out)
-    if (out / "config.json").is_file():
-        try:
-            old = TrainConfig.load(out).identity()
-        except (ValueError, TypeError, KeyError) as exc:
-            return StepState("conflict", detail=f"{out}/config.json is unreadable ({exc}); choose another out")
-        if old != cfg.identity():
-            diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
-            return StepState("conflict", detail=f"{out} holds a run with another config "
-                                                f"{json.dumps(diff, default=str)} (stored, asked)")
-    last = cks[-1][0] if cks else 0
-    detail = f"step {last}/{cfg.steps}"
-    if cks and last >= cfg.steps:
-        return StepState("done", detail=detail)
-    return StepState("partial" if cks else "pending", detail=detail)
-
-
-def _train_run(cfg: Any, execution: Any, progress: Any) -> Any:
-    from t2s_train.recipes.vqvae import run
-
-    return run(cfg, progress=progress)
-
-
 def _eval_build(opts: dict[str, Any]) -> Any:
     from t2s_train.evaluate import EvalConfig
 
@@ -455,11 +410,12 @@ def _register_builtins() -> None:
     register_data_stage("encode", "t2s_data.stages.encode:EncodeConfig", "t2s_data.stages.encode:run",
                         extra_needs=lambda cfg: [Resource("run", Path(cfg.checkpoint))], default_workers=1,
                         state=_encode_state, summary="VQ-VAE latents of every object (t2s-data encode)")
-    register(StepKind(
-        "train-vqvae", "train the 3D VQ-VAE (t2s-train vqvae); done when its final checkpoint exists",
-        _train_options, _train_build, _train_run,
-        lambda cfg: [Resource("stage", Path(cfg.store), "sdf")],
-        lambda cfg: [Resource("run", Path(cfg.out))], _train_state, data=False))
+    from .pipeline_steps import register_all, register_training
+
+    register_training("train-vqvae", "train the 3D VQ-VAE (t2s-train vqvae); done when its final checkpoint exists",
+                      "t2s_train.recipes.vqvae:TrainConfig", "t2s_train.recipes.vqvae:run",
+                      positional=("store", "out"), needs=lambda cfg: [Resource("stage", Path(cfg.store), "sdf")])
+    register_all()
     register(StepKind(
         "eval-vqvae", "IoU / Chamfer of decoded shapes (t2s-eval vqvae --out OUT)",
         lambda: {**options_from_dataclass(_resolve("t2s_train.evaluate:EvalConfig")), "out": Opt("path", required=True)},
@@ -644,12 +600,12 @@ def _coerce(value: Any, opt: Opt, base: Path) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"a number expected, got {value!r}")
         return float(value)
-    if t == "list":
+    if t in ("list", "paths"):
         if isinstance(value, str):
-            return [v.strip() for v in value.split(",") if v.strip()]
+            value = [v.strip() for v in value.split(",") if v.strip()]
         if not isinstance(value, list):
             raise ValueError(f"a list expected, got {value!r}")
-        return value
+        return [_coerce(v, Opt("path"), base) for v in value] if t == "paths" else value
     if not isinstance(value, str):
         raise ValueError(f"a string expected, got {value!r}")
     return value
@@ -789,7 +745,8 @@ def _check_inputs(steps: list[Step], fname: str, check_conflicts: bool = True) -
                 continue
             hint = {"stage": f"add a step with stage = {_stage_kind(r.name)!r} writing store = \"{r.path}\" before it, "
                              "or point this step's store at a store that has it",
-                    "run": "add a `train-vqvae` step with out = that folder before it, or point checkpoint at an existing run",
+                    "run": "add the training step (train-vqvae, train-touch-cnn, train-diffusion, ...) with out = that "
+                           "folder before it, or point this option at an existing run",
                     "dir": "fix the path or set the variable that holds it, e.g. --set root=/data/...",
                     }.get(r.kind, "create it, or add a step that writes it before this one")
             errors.append(f"{fname}:{s.line}: {s.title}: needs {r.describe()}, which does not exist and no earlier "

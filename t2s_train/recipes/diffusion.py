@@ -407,6 +407,18 @@ def diffusion_loss(model: LatentDiffusion, scheduler, batch: dict[str, Any], gen
     return torch.mean((pred - scheduler.training_target(z0, eps, t)) ** 2)
 
 
+class _LossModule(nn.Module):
+    """``diffusion_loss`` as a module, so that DistributedDataParallel can wrap one forward = one loss."""
+
+    def __init__(self, model: LatentDiffusion, scheduler, p_uncond: float, p_modality: float, device):
+        super().__init__()
+        self.model, self.scheduler, self.p_uncond, self.p_modality, self.device = (model, scheduler, p_uncond,
+                                                                                   p_modality, device)
+
+    def forward(self, batch: dict[str, Any], generator: torch.Generator) -> torch.Tensor:
+        return diffusion_loss(self.model, self.scheduler, batch, generator, self.p_uncond, self.p_modality, self.device)
+
+
 def _read_metrics(path: Path, upto: int) -> list[dict[str, str]]:
     if not path.is_file():
         return []
@@ -425,15 +437,30 @@ def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None) -> DiffusionResult:
-    """Train (or resume) the diffusion model of ``cfg``; returns the last step's metrics."""
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
+    """Train (or resume) the diffusion model of ``cfg``; returns the last step's metrics.
+
+    Under ``torchrun`` the run is data-parallel (t2s_train/distributed.py): each rank takes its share
+    of a global batch of world_size × batch_size, gradients are averaged, rank 0 writes the run folder.
+    """
+    from .. import distributed as ddp
+    from ..checkpoint import resolve_device
+
+    cfg.validate()
+    t_start = time.perf_counter()
+    dist_ctx, device = ddp.setup(resolve_device(cfg.device))
+    try:
+        return _train(cfg, progress, dist_ctx, device, t_start)
+    finally:
+        ddp.teardown(dist_ctx)
+
+
+def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, t_start: float) -> DiffusionResult:
+    from .. import distributed as ddp
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, save_checkpoint
     from ..data import StepBatchSampler
     from ..diffusion import DDIMScheduler, ScheduleConfig
     from ..models.unet3d import parameter_count
 
-    cfg.validate()
-    t_start = time.perf_counter()
-    device = resolve_device(cfg.device)
     ds = LatentDataset(cfg.store, "train", MODES[cfg.mode])
     if len(ds) == 0:
         raise StoreError(f"store {cfg.store} has no object in the train split with an ok latent"
@@ -454,7 +481,10 @@ def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None)
             diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
             raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
                               "(stored, asked); rerun with the stored options or choose a new --out")
-    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if dist_ctx.is_main:
+        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if len(ds) < dist_ctx.world_size:
+        raise ConfigError(f"{len(ds)} training objects cannot be shared by {dist_ctx.world_size} data-parallel ranks")
 
     torch.manual_seed(cfg.seed)
     if cfg.deterministic:
@@ -481,8 +511,9 @@ def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None)
                            ds.latent_attrs.get("checkpoint_sha256"))
     resumed_from = step
     rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
-    sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
-    loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, num_workers=0)
+    sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
+    loader = torch.utils.data.DataLoader(ds, batch_sampler=ddp.ShardedBatches(sampler, dist_ctx), num_workers=0)
+    loss_fn = ddp.wrap(_LossModule(model, scheduler, cfg.p_uncond, cfg.p_modality, device), dist_ctx, device)
     ck_path, last = latest, {}
 
     def checkpoint(s: int) -> Path:
@@ -499,19 +530,24 @@ def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None)
     model.train()
     with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
         for batch in loader:
-            gen = step_generator(cfg.seed, step)
-            loss = diffusion_loss(model, scheduler, batch, gen, cfg.p_uncond, cfg.p_modality, device)
+            gen = step_generator(ddp.rank_seed(cfg.seed, dist_ctx), step)
+            loss = loss_fn(batch, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             step += 1
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr, "loss": float(loss.detach())}
+            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr,
+                    "loss": ddp.mean(float(loss.detach()), dist_ctx, device)}
             if step % cfg.log_every == 0 or step == cfg.steps:
                 rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
                              "seconds": f"{time.perf_counter() - t_start:.2f}"})
             if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                ck_path = checkpoint(step)
+                if dist_ctx.is_main:
+                    ck_path = checkpoint(step)
+                ddp.barrier(dist_ctx)
+                ck_path = out / checkpoint_name(step)
             advance(1)
+    ddp.check_in_sync(model, dist_ctx, device)
     if ck_path is None:
         raise CheckpointError(f"no checkpoint was written to {out}")
     if step == resumed_from and rows:

@@ -1,0 +1,346 @@
+"""Pipeline step kinds of the model side: training runs, chart caching, reconstruction, metrics, report.
+
+Registered into ``t2s_data.pipeline``'s registry when it is imported (docs/extending.md). Every
+training recipe of ``t2s_train.recipes`` has the same shape (a frozen config with ``for_preset``,
+``validate``, ``identity`` and ``load``; ``run(cfg, progress)``; a run folder with ``config.json``
+and ``step-*.ckpt``), so one factory, ``register_training``, makes a step kind of each.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from .pipeline import (Opt, Resource, StepKind, StepState, _checkpoints, _latest_checkpoint, _resolve,
+                       _store_attrs, data_stage_state, options_from_dataclass, register, register_data_stage)
+
+# ---------------------------------------------------------------------------------------------------
+# Training runs
+
+
+@dataclass(frozen=True)
+class TrainStep:
+    """A training step: the recipe's frozen config and the torch CPU threads to run it with (0 = default)."""
+
+    config: Any
+    threads: int = 0
+
+    def __getattr__(self, name: str) -> Any:  # store / out / ... of the recipe config
+        if name in ("config", "threads"):
+            raise AttributeError(name)
+        return getattr(self.config, name)
+
+
+def _train_state_of(config_cls: str) -> Callable[[TrainStep], StepState]:
+    def state(step: TrainStep) -> StepState:
+        cfg = step.config
+        cls = _resolve(config_cls)
+        out = Path(cfg.out)
+        if (out / "config.json").is_file():
+            try:
+                old = cls.load(out).identity()
+            except (ValueError, TypeError, KeyError) as exc:
+                return StepState("conflict", detail=f"{out}/config.json is unreadable ({exc}); choose another out")
+            new = cfg.identity()
+            if old != new:
+                diff = {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v}
+                diff.update({k: (v, None) for k, v in old.items() if k not in new})
+                return StepState("conflict", detail=f"{out} holds a run with another config "
+                                                    f"{json.dumps(diff, default=str)} (stored, asked)")
+        cks = _checkpoints(out)
+        last = cks[-1][0] if cks else 0
+        detail = f"step {last}/{cfg.steps}"
+        if cks and last >= cfg.steps:
+            return StepState("done", detail=detail)
+        return StepState("partial" if cks else "pending", detail=detail)
+
+    return state
+
+
+def register_training(name: str, summary: str, config: str, run: str, *, positional: tuple[str, ...],
+                      needs: Callable[[Any], list[Resource]], preset: str = "tiny") -> None:
+    """A step kind for a ``t2s-train`` recipe: options are the config's flat fields (unset ones take
+    the preset's defaults), ``config`` (the preset) and ``threads``; done when a checkpoint of the
+    final step exists in ``out``; a run folder holding another config is a conflict."""
+
+    def options() -> dict[str, Opt]:
+        cls = _resolve(config)
+        opts = {}
+        for k, o in options_from_dataclass(cls, exclude=("preset",)).items():
+            opts[k] = Opt(o.type, None, required=k in positional)
+        opts.update(config=Opt("str", preset), threads=Opt("int", 0))
+        return opts
+
+    def build(opts: dict[str, Any]) -> TrainStep:
+        cls = _resolve(config)
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
+        chosen = kw.pop("config", preset)
+        threads = int(kw.pop("threads", 0) or 0)
+        if threads < 0:
+            from .errors import ConfigError
+
+            raise ConfigError(f"threads must be ≥ 0, got {threads}")
+        pos = [kw.pop(k) for k in positional]
+        cfg = cls.for_preset(chosen, *pos, **kw)
+        cfg.validate()
+        return TrainStep(cfg, threads)
+
+    def run_step(step: TrainStep, execution: Any, progress: Any) -> Any:
+        import torch
+
+        before = torch.get_num_threads()
+        if step.threads:
+            torch.set_num_threads(step.threads)
+        try:
+            return _resolve(run)(step.config, progress=progress)
+        finally:
+            torch.set_num_threads(before)
+
+    register(StepKind(name, summary, options, build, run_step, lambda s: needs(s.config),
+                      lambda s: [Resource("run", Path(s.config.out))], _train_state_of(config), data=False))
+
+
+def _store(cfg: Any, *stages: str) -> list[Resource]:
+    return [Resource("stage", Path(cfg.store), s) for s in stages]
+
+
+def _run(path: Any) -> list[Resource]:
+    return [Resource("run", Path(path))] if path is not None else []
+
+
+def _diffusion_needs(cfg: Any) -> list[Resource]:
+    from t2s_train.recipes.diffusion import MODES
+
+    sources = MODES.get(cfg.mode, ())
+    stages = ["encode"] + (["charts"] if "touch" in sources else []) + (["view"] if "view" in sources else [])
+    return _store(cfg, *stages) + _run(cfg.vqvae) + _run(cfg.touch_encoder)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Reconstruction
+
+
+def _reconstruct_build(opts: dict[str, Any]) -> Any:
+    from t2s_train.reconstruct import ReconstructConfig
+
+    cfg = ReconstructConfig(**opts)
+    cfg.validate()
+    return cfg
+
+
+_RECON_VOLATILE = ("device", "force", "batch_size", "previews")
+
+
+def _reconstruct_state(cfg: Any) -> StepState:
+    import numpy as np
+
+    out = Path(cfg.out)
+    attrs = _store_attrs(out)
+    if attrs is None or "status/reconstruct" not in _arrays(out):
+        return StepState("pending")
+    stored = attrs.get("settings", {})
+    asked = cfg.to_dict()
+    diff = {k: (stored.get(k), v) for k, v in asked.items() if k not in _RECON_VOLATILE and stored.get(k) != v}
+    if diff:  # a reconstruction is a cache of its settings: redo it rather than refuse
+        return StepState("pending", detail=f"{out} holds other settings {json.dumps(diff, default=str)}")
+    import zarr
+
+    st = np.asarray(zarr.open_group(str(out), mode="r")["status/reconstruct"][:])
+    return StepState("done", int((st == 1).sum()), int((st == 2).sum()), 0,
+                     detail=f"{int((st == 1).sum())} ok, {int((st == 2).sum())} empty")
+
+
+def _arrays(path: Path) -> set[str]:
+    import zarr
+
+    try:
+        g = zarr.open_group(str(path), mode="r")
+    except (FileNotFoundError, ValueError, OSError):
+        return set()
+    return {p for p, _ in g.arrays()} | {f"{n}/{p}" for n, sub in g.groups() for p, _ in sub.arrays()}
+
+
+def _reconstruct_needs(cfg: Any) -> list[Resource]:
+    return _store(cfg, "sdf") + _run(cfg.diffusion) + _run(cfg.fusion) + _run(cfg.vqvae)
+
+
+def _reconstruct_run(cfg: Any, execution: Any, progress: Any) -> Any:
+    from dataclasses import replace
+
+    from t2s_train.reconstruct import run
+
+    # the step owns its output: settings changed (or the step reruns after its input changed) → rewrite
+    return run(replace(cfg, force=True), progress=progress)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Metrics (t2s-eval --metric cd|emd --out OUT)
+
+
+@dataclass(frozen=True)
+class MetricStep:
+    metric: Any  # t2s_train.metric_eval.MetricConfig
+    out: Path
+
+    @property
+    def summary(self) -> Path:
+        return self.out / f"{self.metric.metric}_summary.json"
+
+
+def _metric_build(opts: dict[str, Any]) -> MetricStep:
+    from t2s_train.metric_eval import MetricConfig
+
+    out = Path(opts.pop("out"))
+    cfg = MetricConfig(**opts).resolved()
+    return MetricStep(cfg, out)
+
+
+def _metric_state(step: MetricStep) -> StepState:
+    from dataclasses import asdict
+
+    try:
+        doc = json.loads(step.summary.read_text())
+    except (OSError, ValueError):
+        return StepState("pending")
+    asked = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(step.metric).items()}
+    if doc.get("config") != asked:
+        return StepState("pending", detail=f"{step.summary} is of other options")
+    s = doc["summary"]
+    return StepState("done", detail=f"{s['objects']} objects, mean {s['all']['mean']:.4g} {s['unit']}")
+
+
+def _metric_run(step: MetricStep, execution: Any, progress: Any) -> Any:
+    from t2s_train.metric_eval import run, write
+
+    holder: dict[str, Any] = {}
+
+    def on_start(n: int) -> None:
+        if progress is not None:
+            holder["cm"] = progress(n)
+            holder["advance"] = holder["cm"].__enter__()
+
+    try:
+        res = run(step.metric, progress=lambda n=1: holder.get("advance", lambda k=1: None)(n), on_start=on_start)
+    finally:
+        if "cm" in holder:
+            holder["cm"].__exit__(None, None, None)
+    write(res, step.out)
+    return res
+
+
+def _metric_needs(step: MetricStep) -> list[Resource]:
+    return [_pred_or_gt(step.metric.pred, "reconstruct"), _pred_or_gt(step.metric.gt, "sdf")]
+
+
+def _pred_or_gt(path: Path, stage: str) -> Resource:
+    p = Path(path)
+    if p.suffix == ".zarr" or (p / "zarr.json").exists():
+        return Resource("file", p) if stage == "reconstruct" else Resource("stage", p, stage)
+    return Resource("dir", p)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Report (report/index.md)
+
+
+def _report_build(opts: dict[str, Any]) -> Any:
+    from t2s_train.report import ReportConfig
+
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
+    if "curve" in kw:
+        kw["curve"] = tuple(Path(p) for p in kw["curve"])
+    cfg = ReportConfig(**kw)
+    cfg.validate()
+    return cfg
+
+
+def _report_state(cfg: Any) -> StepState:
+    from t2s_train.report import inputs_fingerprint
+
+    try:
+        stored = json.loads((Path(cfg.out) / "report.json").read_text())
+    except (OSError, ValueError):
+        return StepState("pending")
+    if stored.get("inputs") != inputs_fingerprint(cfg):
+        return StepState("pending", detail="its inputs changed since the report was written")
+    return StepState("done", detail=str(Path(cfg.out) / "index.md"))
+
+
+def _report_needs(cfg: Any) -> list[Resource]:
+    out = _store(cfg, "sdf")
+    if cfg.vqvae_eval is not None:
+        out.append(Resource("file", Path(cfg.vqvae_eval)))
+    out += [Resource("file", Path(p) / "cd_summary.json") for p in cfg.curve]
+    if cfg.policy is not None:
+        out.append(Resource("file", Path(cfg.policy)))
+    return out
+
+
+def _report_run(cfg: Any, execution: Any, progress: Any) -> Any:
+    from t2s_train.report import write_report
+
+    return write_report(cfg)
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+def _charts_needs(cfg: Any) -> list[Resource]:
+    return _run(cfg.checkpoint)
+
+
+def _charts_state(cfg: Any) -> StepState:
+    from .pipeline import _sha256
+
+    st = data_stage_state(Path(cfg.store), cfg.stage, None)
+    if st.state == "pending" or cfg.checkpoint is None:
+        return st
+    ckpt = _latest_checkpoint(Path(cfg.checkpoint)) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint)
+    if ckpt is None:
+        return StepState("pending", detail="waits for a checkpoint")
+    stored = (_store_attrs(Path(cfg.store)) or {}).get("stages", {}).get(cfg.stage, {}).get("config", {})
+    if stored.get("checkpoint_sha256") not in (None, _sha256(ckpt)):
+        return StepState("conflict", st.ok, st.failed, st.pending,
+                         f"the charts of {cfg.store} were predicted by another checkpoint than {ckpt}; "
+                         f"recompute with `t2s-data charts --store {cfg.store} --checkpoint {ckpt} --force`")
+    return st
+
+
+def register_all() -> None:
+    register_data_stage("charts", "t2s_data.stages.charts:ChartsConfig", "t2s_data.stages.charts:run",
+                        stage=lambda cfg: cfg.stage, needs=("sdf",), default_workers=1,
+                        extra_needs=lambda cfg: _store(cfg, f"touch-{cfg.mode}") + _charts_needs(cfg),
+                        state=_charts_state, summary="touch-chart cache from TouchCNN or GT fits (t2s-data charts)")
+    register_training("train-touch-cnn", "train TouchCNN, tactile image -> chart (t2s-train touch-cnn)",
+                      "t2s_train.recipes.touchcnn:TouchTrainConfig", "t2s_train.recipes.touchcnn:run",
+                      positional=("store", "out"), needs=lambda cfg: _store(cfg, f"touch-{cfg.mode}"))
+    register_training("train-contrastive", "contrastive touch / latent encoders, Eq. 3 (t2s-train contrastive)",
+                      "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
+                      positional=("store", "out", "vqvae"),
+                      needs=lambda cfg: _store(cfg, "encode", "charts") + _run(cfg.vqvae))
+    register_training("train-diffusion", "touch/view-conditioned latent diffusion, Eq. 2 (t2s-train diffusion)",
+                      "t2s_train.recipes.diffusion:DiffusionTrainConfig", "t2s_train.recipes.diffusion:run",
+                      positional=("store", "out", "vqvae"), needs=_diffusion_needs)
+    register_training("train-fusion", "touch-shape fusion decoder, Eq. 4 (t2s-train fusion)",
+                      "t2s_train.recipes.fusion:FusionTrainConfig", "t2s_train.recipes.fusion:run",
+                      positional=("store", "out", "vqvae"),
+                      needs=lambda cfg: _store(cfg, "encode", "touch-grasp") + _run(cfg.vqvae))
+    register(StepKind(
+        "reconstruct", "sample latents from touches (and view), decode, into a reconstruction store (t2s-reconstruct)",
+        lambda: options_from_dataclass(_resolve("t2s_train.reconstruct:ReconstructConfig"), exclude=("force",)),
+        _reconstruct_build, _reconstruct_run, _reconstruct_needs,
+        lambda cfg: [Resource("file", Path(cfg.out))], _reconstruct_state, data=False))
+    register(StepKind(
+        "eval-metric", "Chamfer / EMD of predictions against ground truth (t2s-eval --metric cd|emd --out OUT)",
+        lambda: {**options_from_dataclass(_resolve("t2s_train.metric_eval:MetricConfig")),
+                 "out": Opt("path", required=True)},
+        _metric_build, _metric_run, _metric_needs, lambda s: [Resource("file", s.summary)], _metric_state,
+        data=False))
+    register(StepKind(
+        "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE and CD tables, plots",
+        lambda: {**options_from_dataclass(_resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ())},
+        _report_build, _report_run, _report_needs,
+        lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False))
+

@@ -1,0 +1,297 @@
+"""The run report: ``OUT/index.md`` with the tables and PNGs of a pipeline's results.
+
+Written by the pipeline's ``report`` step (pipelines/demo.toml) from what the earlier steps left:
+
+- the store's stage summary (``t2s_data.store.store_info``: ok / failed / pending, failure reasons);
+- T-SDF previews (``t2s-data show``), a tactile contact sheet (``show --touch``) and, when the
+  store holds charts, the chart preview (``show --charts``) of the chosen objects;
+- the VQ-VAE evaluation (``t2s-eval vqvae --out``: IoU, Chamfer in ActiveVT units);
+- the reconstruction curve: one ``t2s-eval --metric cd --out DIR`` folder per number of grasps
+  (``curve``), each scoring a reconstruction store whose attrs say how many grasps it used: a table,
+  the CD-vs-grasps plot and a gallery (ground truth + the reconstruction after each number of grasps);
+- optionally a policy report (``t2s-eval policy``), linked.
+
+Nothing is recomputed here except the pictures; every number comes from a file an earlier step wrote.
+``report.json`` records the inputs' fingerprint, so the step reruns when any of them changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, StoreError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    store: Path
+    out: Path
+    vqvae_eval: Path | None = None  # the JSON of `t2s-eval vqvae --out`
+    curve: tuple[Path, ...] = ()  # `t2s-eval --metric cd --out DIR` folders, one per number of grasps
+    ids: tuple[str, ...] = ()  # objects previewed; default: the first `previews` ok objects
+    previews: int = 2
+    gallery: int = 4  # objects (rows) of the reconstruction gallery
+    policy: Path | None = None  # a `t2s-eval policy` report folder (index.md) or file, linked
+    title: str = "t2s report"
+
+    def validate(self) -> None:
+        if self.previews < 0 or self.gallery < 0:
+            raise ConfigError(f"previews and gallery must be ≥ 0, got {self.previews}, {self.gallery}")
+
+
+def _fingerprint_file(p: Path) -> str | None:
+    try:
+        return hashlib.sha256(Path(p).read_bytes()).hexdigest()[:16]
+    except OSError:
+        return None
+
+
+def inputs_fingerprint(cfg: ReportConfig) -> dict[str, Any]:
+    """Content hashes of every input the report reads (the store's root metadata holds each stage's config)."""
+    fp: dict[str, Any] = {"store": _fingerprint_file(Path(cfg.store) / "zarr.json")}
+    if cfg.vqvae_eval is not None:
+        fp["vqvae_eval"] = _fingerprint_file(Path(cfg.vqvae_eval))
+    fp["curve"] = [_fingerprint_file(Path(c) / "cd_summary.json") for c in cfg.curve]
+    if cfg.policy is not None:
+        p = Path(cfg.policy)
+        fp["policy"] = _fingerprint_file(p / "index.md" if p.is_dir() else p)
+    fp["options"] = {"ids": list(cfg.ids), "previews": cfg.previews, "gallery": cfg.gallery, "title": cfg.title}
+    return fp
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    grasps: int
+    objects: int
+    degenerate: int
+    mean: float
+    median: float
+    unit: str
+    pred: Path
+
+
+def read_curve(dirs: tuple[Path, ...]) -> list[CurvePoint]:
+    """One point per `t2s-eval --metric cd --out DIR` folder, sorted by the grasps its prediction used."""
+    import zarr
+
+    pts = []
+    for d in dirs:
+        path = Path(d) / "cd_summary.json"
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise StoreError(f"report: cannot read {path} ({exc}); run its eval-metric step first") from None
+        s = doc["summary"]
+        pred = Path(s["pred"])
+        try:
+            settings = dict(zarr.open_group(str(pred), mode="r").attrs.get("settings", {}))
+        except (FileNotFoundError, ValueError, OSError):
+            raise StoreError(f"report: {path} scores {pred}, which is not a reconstruction store") from None
+        if "touches" not in settings:
+            raise StoreError(f"report: {pred} does not record its number of grasps (attrs settings.touches)")
+        a = s["all"]
+        pts.append(CurvePoint(int(settings["touches"]), int(s["objects"]), len(s.get("degenerate", [])),
+                              float("nan") if a["mean"] is None else float(a["mean"]),
+                              float("nan") if a["median"] is None else float(a["median"]), s["unit"], pred))
+    return sorted(pts, key=lambda p: p.grasps)
+
+
+def plot_curve(points: list[CurvePoint], path: Path, title: str = "") -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    x = [p.grasps for p in points]
+    ax.plot(x, [p.mean for p in points], "o-", label="mean")
+    ax.plot(x, [p.median for p in points], "s--", label="median")
+    ax.set_xlabel("grasps")
+    ax.set_ylabel(points[0].unit if points else "CD", fontsize=8)
+    ax.set_xticks(x)
+    ax.set_title(title or "Chamfer distance vs number of grasps", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_gallery(gt_store: Path, points: list[CurvePoint], path: Path, rows: int) -> Path | None:
+    """Rows: objects (those in every reconstruction); columns: ground truth, then each number of grasps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import zarr
+
+    from t2s_data.preview import marching_cubes_mesh, render_mesh
+    from t2s_data.store import open_store
+
+    if not points or rows == 0:
+        return None
+    g = open_store(Path(gt_store), "r")
+    gt_ids = [str(x) for x in g["ids"][:]]
+    recs = [zarr.open_group(str(p.pred), mode="r") for p in points]
+    rec_ids = [[str(x) for x in r["ids"][:]] for r in recs]
+    common = [i for i in rec_ids[0] if all(i in ids for ids in rec_ids[1:]) and i in gt_ids][:rows]
+    if not common:
+        return None
+    a = g["sdf"].attrs
+    fig = plt.figure(figsize=(2.2 * (len(points) + 1), 2.3 * len(common)), dpi=90)
+    for r, oid in enumerate(common):
+        cells = [("ground truth", np.asarray(g["sdf"][gt_ids.index(oid)]), a)]
+        for p, rec, ids in zip(points, recs, rec_ids):
+            cells.append((f"{p.grasps} grasp{'s' * (p.grasps != 1)}", np.asarray(rec["sdf"][ids.index(oid)]),
+                          rec["sdf"].attrs))
+        for c, (label, sdf, attrs) in enumerate(cells):
+            ax = fig.add_subplot(len(common), len(cells), r * len(cells) + c + 1, projection="3d")
+            try:
+                v, f = marching_cubes_mesh(sdf, attrs["grid_origin"], float(attrs["voxel_size"]))
+                render_mesh(ax, v, f, color=(0.75, 0.75, 0.75) if c == 0 else (0.6, 0.7, 0.9))
+            except ValueError:
+                ax.text2D(0.5, 0.5, "empty", ha="center", transform=ax.transAxes)
+            ax.set_axis_off()
+            ax.set_title(label if r == 0 else "", fontsize=8)
+            if c == 0:
+                ax.text2D(0.0, 0.95, oid, fontsize=7, transform=ax.transAxes)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+
+
+def write_report(cfg: ReportConfig) -> Path:
+    """Write OUT/index.md (+ PNGs, report.json); returns the index path."""
+    from t2s_data.errors import T2SError
+    from t2s_data.show import show_object, show_touch
+    from t2s_data.store import OK, open_store, store_info
+
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = Path(cfg.store)
+    info = store_info(store)
+    g = open_store(store, "r")
+    ids = [str(x) for x in g["ids"][:]]
+    lines = [f"# {cfg.title}", "", f"Store `{store}`: {info['objects']} objects "
+             f"({', '.join(f'{k} {v}' for k, v in sorted(info['splits'].items()))}); "
+             f"written {time.strftime('%Y-%m-%d %H:%M:%S')}.", "", "## Stages", "",
+             "| stage | ok | failed | pending |", "|---|---:|---:|---:|"]
+    failures = []
+    for name, st in info["stages"].items():
+        lines.append(f"| {name} | {st['ok']} | {st['failed']} | {st['pending']} |")
+        failures += [(name, f["id"], f["error"]) for f in st["failures"]]
+    if failures:
+        lines += ["", f"Failed objects ({len(failures)}):", ""]
+        lines += [f"- `{oid}` ({stage}): {err}" for stage, oid, err in failures[:20]]
+        if len(failures) > 20:
+            lines.append(f"- … and {len(failures) - 20} more (`t2s-data info {store}`)")
+
+    chosen = list(cfg.ids)
+    if not chosen:
+        ok = g["status/sdf"][:] == OK
+        chosen = [ids[i] for i in np.flatnonzero(ok)[: cfg.previews]]
+    unknown = [i for i in chosen if i not in ids]
+    if unknown:
+        raise ConfigError(f"report: ids {unknown} are not objects of {store}")
+
+    def picture(title: str, fn, name: str) -> None:
+        try:
+            p = fn(out / name)
+        except (T2SError, ValueError) as exc:  # a preview that cannot be drawn is noted, not fatal
+            lines.extend([f"*{title}: not drawn ({exc})*", ""])
+            return
+        lines.extend([f"![{title}]({Path(p).name})", ""])
+
+    if chosen:
+        lines += ["", "## T-SDFs", ""]
+        for oid in chosen:
+            picture(f"T-SDF of {oid}", lambda p, oid=oid: show_object(store, oid, p), f"sdf-{_slug(oid)}.png")
+    touch_stages = [s for s in info["stages"] if s.startswith("touch-")]
+    if chosen and touch_stages:
+        lines += ["## Touches", ""]
+        for s in touch_stages:
+            st = info["stages"][s]
+            lines += [f"`{s}`: {st['ok']} objects simulated.", ""]
+        for oid in chosen[:1]:
+            picture(f"tactile contact sheet of {oid}", lambda p, oid=oid: show_touch(store, oid, p),
+                    f"touch-{_slug(oid)}.png")
+            if "charts" in g:
+                from t2s_data.stages.charts import charts_figure
+
+                picture(f"touch charts of {oid}", lambda p, oid=oid: charts_figure(store, oid, p),
+                        f"charts-{_slug(oid)}.png")
+
+    if cfg.vqvae_eval is not None:
+        try:
+            s = json.loads(Path(cfg.vqvae_eval).read_text())["summary"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise StoreError(f"report: cannot read the VQ-VAE evaluation {cfg.vqvae_eval} ({exc})") from None
+        lines += ["## VQ-VAE", "", f"Decoded {s.get('split', '?')} shapes of checkpoint `{s.get('checkpoint')}`:", "",
+                  "| objects | IoU mean | IoU min | Chamfer mean | Chamfer median | unit |",
+                  "|---:|---:|---:|---:|---:|---|",
+                  f"| {s.get('objects')} | {_fmt(s.get('iou_mean'), 3)} | {_fmt(s.get('iou_min'), 3)} | "
+                  f"{_fmt(s.get('chamfer_mean'))} | {_fmt(s.get('chamfer_median'))} | {s.get('chamfer_unit', '')} |", ""]
+
+    points = read_curve(tuple(cfg.curve)) if cfg.curve else []
+    if points:
+        lines += ["## Reconstruction vs grasps", "",
+                  f"Chamfer distance of the reconstructions ({points[0].unit}); degenerate (empty) predictions are "
+                  "scored with the documented penalty and counted.", "",
+                  "| grasps | objects | degenerate | CD mean | CD median | ratio to 0 grasps |", "|---:|---:|---:|---:|---:|---:|"]
+        base = next((p.mean for p in points if p.grasps == 0), None)
+        for p in points:
+            ratio = f"{100 * p.mean / base:.1f} %" if base and math.isfinite(p.mean) else "—"
+            lines.append(f"| {p.grasps} | {p.objects} | {p.degenerate} | {_fmt(p.mean)} | {_fmt(p.median)} | {ratio} |")
+        lines.append("")
+        plot_curve(points, out / "cd-vs-grasps.png")
+        lines += ["![CD vs grasps](cd-vs-grasps.png)", ""]
+        gal = plot_gallery(store, points, out / "gallery.png", cfg.gallery)
+        if gal is not None:
+            lines += ["Reconstructions after 0… grasps (first column: ground truth):", "", "![gallery](gallery.png)", ""]
+
+    if cfg.policy is not None:
+        p = Path(cfg.policy)
+        target = p / "index.md" if p.is_dir() else p
+        if not target.exists():
+            raise StoreError(f"report: policy report {target} does not exist; run `t2s-eval policy --out {p}` first")
+        lines += ["## Exploration policies", "", f"See [{target.name}]({_relative(target, out)}).", ""]
+
+    index = out / "index.md"
+    index.write_text("\n".join(lines).rstrip() + "\n")
+    (out / "report.json").write_text(json.dumps({"inputs": inputs_fingerprint(cfg),
+                                                 "seconds": time.perf_counter() - t0}, indent=2) + "\n")
+    log.info("report written to %s", index)
+    return index
+
+
+def _slug(oid: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in oid)
+
+
+def _relative(target: Path, base: Path) -> str:
+    import os
+
+    return os.path.relpath(Path(target).absolute(), Path(base).absolute())
