@@ -1,0 +1,157 @@
+"""Pipeline step kinds of the model side (issue 8): training steps, eval-metric, report; demo.toml checked whole."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from t2s_data.pipeline import PipelineError, load, run, status
+from test_diffusion import _make_store
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_demo_pipeline_declares_every_stage(tmp_path):
+    p = load(Path(__file__).parent.parent / "pipelines" / "demo.toml", {"workdir": str(tmp_path)})
+    kinds = [s.kind.name for s in p.steps]
+    for k in ("sdf", "render-touch", "charts", "train-touch-cnn", "train-vqvae", "encode", "train-diffusion",
+              "reconstruct", "eval-metric", "report"):
+        assert k in kinds, k
+    assert kinds.count("reconstruct") == kinds.count("eval-metric") == 6  # 0…5 grasps
+    assert kinds[-1] == "report" and len(p.steps[-1].config.curve) == 6
+    assert {st.state for _, st in status(p)} == {"pending"}
+    assert not (tmp_path / "demo.zarr").exists()  # checking runs nothing
+
+
+TRAIN = """\
+[vars]
+workdir = "w"
+lr = 0.002
+
+[[step]]
+stage = "train-diffusion"
+store = "{store}"
+vqvae = "{vq}"
+out = "runs/diff"
+mode = "T"
+steps = 2
+batch_size = 2
+max_grasps = 3
+lr = "${{lr}}"
+device = "cpu"
+threads = 1
+"""
+
+
+def test_training_step_runs_skips_and_refuses_another_config(tmp_path):
+    import zarr
+
+    store = _make_store(tmp_path / "s.zarr")
+    g = zarr.open_group(str(store), mode="r+")
+    g.attrs["stages"] = {"encode": {"config": {}}, "charts": {"config": {}}}  # as the stages record themselves
+    vq = tmp_path / "vq"
+    vq.mkdir()
+    (vq / "step-000000001.ckpt").write_bytes(b"")  # the synthetic latents name no checkpoint
+    f = tmp_path / "p.toml"
+    f.write_text(TRAIN.format(store=store, vq=vq))
+    res = run(load(f))
+    assert [o.action for o in res.outcomes] == ["ran"]
+    out = tmp_path / "w" / "runs" / "diff"
+    assert (out / "step-000000002.ckpt").is_file()
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["preset"] == "tiny" and cfg["lr"] == 0.002 and cfg["mode"] == "T" and cfg["steps"] == 2
+    assert [o.action for o in run(load(f)).outcomes] == ["skipped"]
+    with pytest.raises(PipelineError, match="another config"):
+        load(f, {"lr": "0.001"})
+    f.write_text(TRAIN.format(store=store, vq=vq).replace("threads = 1", "thredas = 1"))
+    with pytest.raises(PipelineError, match=r"p.toml:\d+.*unknown option 'thredas'.*did you mean 'threads'"):
+        load(f)
+
+
+REPORT = """\
+[vars]
+workdir = "w"
+
+[[step]]
+name = "cd-0"
+stage = "eval-metric"
+metric = "cd"
+pred = "{r0}"
+gt = "{store}"
+points = 2000
+draws = 1
+out = "eval/cd-0"
+
+[[step]]
+name = "cd-1"
+stage = "eval-metric"
+metric = "cd"
+pred = "{r1}"
+gt = "{store}"
+points = 2000
+draws = 1
+out = "eval/cd-1"
+
+[[step]]
+stage = "report"
+store = "{store}"
+out = "report"
+curve = ["eval/cd-1", "eval/cd-0"]
+gallery = 2
+"""
+
+
+def _recon(path: Path, gt: Path, touches: int, offset: float) -> Path:
+    """A reconstruction store holding the ground truth's T-SDF shifted by ``offset`` (0: exact)."""
+    import zarr
+
+    g = zarr.open_group(str(gt), mode="r")
+    ids = [str(x) for x in g["ids"][:]]
+    r = zarr.open_group(str(path), mode="w")
+    r.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "settings": {"touches": touches}})
+    r.create_array("ids", shape=(len(ids),), dtype=str, chunks=(len(ids),), fill_value="")[:] = \
+        np.asarray(ids, dtype=object)
+    sdf = np.asarray(g["sdf"][:], np.float32) + offset
+    a = r.create_array("sdf", data=sdf, chunks=(1,) + sdf.shape[1:])
+    a.attrs.update(dict(g["sdf"].attrs))
+    r.create_array("status/reconstruct", data=np.ones(len(ids), np.uint8))
+    return path
+
+
+def test_eval_and_report_steps(tmp_path):
+    from t2s_data.datasets import DatasetConfig
+    from t2s_data.stages.sdf import SdfConfig, run as run_sdf
+
+    store = tmp_path / "demo.zarr"
+    run_sdf(SdfConfig(data=DatasetConfig(limit=3), dataset="demo", store=store, resolution=32))
+    r0 = _recon(tmp_path / "g0.zarr", store, 0, 0.04)
+    r1 = _recon(tmp_path / "g1.zarr", store, 1, 0.0)
+    f = tmp_path / "r.toml"
+    f.write_text(REPORT.format(store=store, r0=r0, r1=r1))
+    res = run(load(f))
+    assert [o.action for o in res.outcomes] == ["ran", "ran", "ran"]
+    w = tmp_path / "w"
+    s0 = json.loads((w / "eval/cd-0/cd_summary.json").read_text())["summary"]
+    s1 = json.loads((w / "eval/cd-1/cd_summary.json").read_text())["summary"]
+    assert s1["all"]["mean"] < 0.6 * s0["all"]["mean"]  # the exact T-SDF scores better than the shrunk one
+    text = (w / "report" / "index.md").read_text()
+    rows = [ln for ln in text.splitlines() if ln.startswith("| 0 |") or ln.startswith("| 1 |")]
+    assert rows[0].split("|")[4].strip() == f"{s0['all']['mean']:.4g}"  # sorted by grasps, numbers from the JSON
+    assert rows[1].split("|")[4].strip() == f"{s1['all']['mean']:.4g}"
+    assert "| sdf | 3 | 0 | 0 |" in text
+    for png in ("cd-vs-grasps.png", "gallery.png"):
+        assert (w / "report" / png).stat().st_size > 5000 and f"]({png})" in text
+    assert [o.action for o in run(load(f)).outcomes] == ["skipped"] * 3
+    _recon(r1, store, 1, 0.01)  # a changed prediction: its score and the report are redone
+    (w / "eval/cd-1/cd_summary.json").unlink()
+    assert [o.action for o in run(load(f)).outcomes] == ["skipped", "ran", "ran"]
