@@ -58,14 +58,14 @@ class Resource:
     """
 
     kind: str
-    path: Path
+    path: Path | str  # a str only for a store at an fsspec URL
     name: str = ""
 
     def exists(self) -> bool:
-        p = Path(self.path)
         if self.kind == "stage":
-            attrs = _store_attrs(p)
+            attrs = _store_attrs(self.path)
             return attrs is not None and self.name in attrs.get("stages", {})
+        p = Path(self.path)
         if self.kind == "run":
             return p.is_file() or _latest_checkpoint(p) is not None
         if self.kind == "dir":
@@ -119,10 +119,21 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _store_attrs(path: Path) -> dict[str, Any] | None:
-    """The root attributes of a store (read from its zarr.json, no zarr import), or None."""
+def _loc(store: Any) -> Any:
+    """A store location: an fsspec URL (str) kept as given, anything else a Path."""
+    return store if isinstance(store, str) and "://" in store else Path(store)
+
+
+def _store_attrs(path: Any) -> dict[str, Any] | None:
+    """The root attributes of a store (its zarr.json, read without zarr; through fsspec for a URL), or None."""
     try:
-        meta = json.loads((Path(path) / "zarr.json").read_text())
+        if isinstance(path, str) and "://" in path:
+            import fsspec
+
+            with fsspec.open(path.rstrip("/") + "/zarr.json", "rt") as f:
+                meta = json.loads(f.read())
+        else:
+            meta = json.loads((Path(path) / "zarr.json").read_text())
     except (OSError, ValueError):
         return None
     return meta.get("attributes", {})
@@ -268,7 +279,7 @@ def register_data_stage(name: str, config: str, run: str, *, stage: str | Callab
     stage_of = stage if callable(stage) else (lambda cfg, s=stage or name: s)
 
     def _needs(cfg: Any) -> list[Resource]:
-        out = [Resource("stage", Path(cfg.store), n) for n in needs]
+        out = [Resource("stage", _loc(cfg.store), n) for n in needs]
         return out + (extra_needs(cfg) if extra_needs else [])
 
     register(StepKind(
@@ -277,8 +288,8 @@ def register_data_stage(name: str, config: str, run: str, *, stage: str | Callab
         build=build or (lambda opts: _build_from_dataclass(_resolve(config))(opts)),
         run=lambda cfg, execution, progress: _resolve(run)(cfg, execution, progress),
         needs=_needs,
-        produces=lambda cfg: [Resource("stage", Path(cfg.store), stage_of(cfg))],
-        state=state or (lambda cfg: data_stage_state(Path(cfg.store), stage_of(cfg), cfg.identity())),
+        produces=lambda cfg: [Resource("stage", _loc(cfg.store), stage_of(cfg))],
+        state=state or (lambda cfg: data_stage_state(_loc(cfg.store), stage_of(cfg), cfg.identity())),
         default_workers=default_workers,
     ))
 
@@ -306,7 +317,7 @@ def _sdf_build(opts: dict[str, Any]) -> Any:
 
 
 def _sdf_state(cfg: Any) -> StepState:
-    attrs = _store_attrs(Path(cfg.store))
+    attrs = _store_attrs(_loc(cfg.store))
     if attrs is not None:
         want = {"name": cfg.dataset, "root": str(cfg.data.root) if cfg.data.root else None,
                 "categories": list(cfg.data.categories), "limit": cfg.data.limit,
@@ -323,7 +334,7 @@ def _sdf_state(cfg: Any) -> StepState:
         if diff:
             return StepState("conflict", detail=f"store {cfg.store} holds another object list {json.dumps(diff)} "
                                                 "(stored, asked)")
-    return data_stage_state(Path(cfg.store), "sdf", cfg.identity())
+    return data_stage_state(_loc(cfg.store), "sdf", cfg.identity())
 
 
 def _sdf_needs(cfg: Any) -> list[Resource]:
@@ -342,10 +353,10 @@ def _encode_state(cfg: Any) -> StepState:
     ckpt = _latest_checkpoint(Path(cfg.checkpoint))
     if ckpt is None:
         return StepState("pending", detail="waits for a checkpoint")
-    st = data_stage_state(Path(cfg.store), "encode", None)
+    st = data_stage_state(_loc(cfg.store), "encode", None)
     if st.state == "pending":
         return st
-    stored = (_store_attrs(Path(cfg.store)) or {}).get("stages", {}).get("encode", {}).get("config", {})
+    stored = (_store_attrs(_loc(cfg.store)) or {}).get("stages", {}).get("encode", {}).get("config", {})
     if stored.get("checkpoint_sha256") != _sha256(ckpt):
         return StepState("conflict", st.ok, st.failed, st.pending,
                          f"the latents of {cfg.store} were written by another checkpoint than {ckpt}; "
@@ -400,7 +411,7 @@ def _register_builtins() -> None:
     register(StepKind(
         "sdf", "meshes of a data set -> normalised 64³ T-SDFs (t2s-data sdf)", _sdf_options, _sdf_build,
         lambda cfg, ex, pr: _resolve("t2s_data.stages.sdf:run")(cfg, ex, pr), _sdf_needs,
-        lambda cfg: [Resource("stage", Path(cfg.store), "sdf")], _sdf_state))
+        lambda cfg: [Resource("stage", _loc(cfg.store), "sdf")], _sdf_state))
     register_data_stage("render-touch", "t2s_data.stages.touch:TouchConfig", "t2s_data.stages.touch:run",
                         stage=_touch_stage, summary="simulated grasps or pokes (t2s-data render-touch)")
     register_data_stage("render-view", "t2s_data.stages.view:ViewConfig", "t2s_data.stages.view:run",
@@ -414,13 +425,13 @@ def _register_builtins() -> None:
 
     register_training("train-vqvae", "train the 3D VQ-VAE (t2s-train vqvae); done when its final checkpoint exists",
                       "t2s_train.recipes.vqvae:TrainConfig", "t2s_train.recipes.vqvae:run",
-                      positional=("store", "out"), needs=lambda cfg: [Resource("stage", Path(cfg.store), "sdf")])
+                      positional=("store", "out"), needs=lambda cfg: [Resource("stage", _loc(cfg.store), "sdf")])
     register_all()
     register(StepKind(
         "eval-vqvae", "IoU / Chamfer of decoded shapes (t2s-eval vqvae --out OUT)",
         lambda: {**options_from_dataclass(_resolve("t2s_train.evaluate:EvalConfig")), "out": Opt("path", required=True)},
         _eval_build, _eval_run,
-        lambda s: [Resource("stage", Path(s.eval.store), "sdf"), Resource("run", Path(s.eval.checkpoint))],
+        lambda s: [Resource("stage", _loc(s.eval.store), "sdf"), Resource("run", Path(s.eval.checkpoint))],
         lambda s: [Resource("file", s.json)], _eval_state, data=False))
 
 
@@ -577,6 +588,8 @@ def _coerce(value: Any, opt: Opt, base: Path) -> Any:
     if t == "path":
         if not isinstance(value, str):
             raise ValueError(f"a path (string) expected, got {value!r}")
+        if "://" in value:  # an fsspec URL (a store location, docs/stores.md): kept as given
+            return value.rstrip("/") if not value.endswith("://") else value
         p = Path(value).expanduser()
         return Path(os.path.normpath(p if p.is_absolute() else base / p))
     if t == "bool":

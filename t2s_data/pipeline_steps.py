@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .pipeline import (Opt, Resource, StepKind, StepState, _checkpoints, _latest_checkpoint, _resolve,
+from .pipeline import (Opt, Resource, StepKind, StepState, _checkpoints, _latest_checkpoint, _loc, _resolve,
                        _store_attrs, data_stage_state, options_from_dataclass, register, register_data_stage)
 
 # ---------------------------------------------------------------------------------------------------
@@ -103,7 +103,7 @@ def register_training(name: str, summary: str, config: str, run: str, *, positio
 
 
 def _store(cfg: Any, *stages: str) -> list[Resource]:
-    return [Resource("stage", Path(cfg.store), s) for s in stages]
+    return [Resource("stage", _loc(cfg.store), s) for s in stages]
 
 
 def _run(path: Any) -> list[Resource]:
@@ -294,13 +294,13 @@ def _charts_needs(cfg: Any) -> list[Resource]:
 def _charts_state(cfg: Any) -> StepState:
     from .pipeline import _sha256
 
-    st = data_stage_state(Path(cfg.store), cfg.stage, None)
+    st = data_stage_state(_loc(cfg.store), cfg.stage, None)
     if st.state == "pending" or cfg.checkpoint is None:
         return st
     ckpt = _latest_checkpoint(Path(cfg.checkpoint)) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint)
     if ckpt is None:
         return StepState("pending", detail="waits for a checkpoint")
-    stored = (_store_attrs(Path(cfg.store)) or {}).get("stages", {}).get(cfg.stage, {}).get("config", {})
+    stored = (_store_attrs(_loc(cfg.store)) or {}).get("stages", {}).get(cfg.stage, {}).get("config", {})
     if stored.get("checkpoint_sha256") not in (None, _sha256(ckpt)):
         return StepState("conflict", st.ok, st.failed, st.pending,
                          f"the charts of {cfg.store} were predicted by another checkpoint than {ckpt}; "

@@ -155,3 +155,34 @@ def test_eval_and_report_steps(tmp_path):
     _recon(r1, store, 1, 0.01)  # a changed prediction: its score and the report are redone
     (w / "eval/cd-1/cd_summary.json").unlink()
     assert [o.action for o in run(load(f)).outcomes] == ["skipped", "ran", "ran"]
+
+
+URL = """\
+[[step]]
+stage = "sdf"
+dataset = "demo"
+limit = 2
+resolution = 32
+store = "{store}"
+
+[[step]]
+stage = "render-view"
+store = "{store}"
+size = 32
+"""
+
+
+@pytest.mark.parametrize("scheme", ["file", "memory"])
+def test_pipeline_on_a_store_url(tmp_path, scheme):
+    """A pipeline whose store is an fsspec URL: the checks, the run and the skip read the store through fsspec."""
+    import zarr
+
+    url = f"file://{tmp_path}/u.zarr" if scheme == "file" else f"memory://t2s-pipeline-{tmp_path.name}/u.zarr"
+    f = tmp_path / "u.toml"
+    f.write_text(URL.format(store=url))
+    p = load(f)
+    assert p.steps[0].config.store == url  # kept as given, not made a path of the pipeline's folder
+    assert [o.action for o in run(p).outcomes] == ["ran", "ran"]
+    assert [o.action for o in run(load(f)).outcomes] == ["skipped", "skipped"]
+    g = zarr.open_group(url, mode="r")
+    assert g["status/sdf"][:].tolist() == [1, 1] and g["view/rgb"].shape == (2, 32, 32, 3)
