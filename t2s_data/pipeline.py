@@ -62,9 +62,9 @@ class Resource:
     name: str = ""
 
     def exists(self) -> bool:
-        if self.kind == "stage":
+        if self.kind == "stage":  # name "a|b": either stage will do
             attrs = _store_attrs(self.path)
-            return attrs is not None and self.name in attrs.get("stages", {})
+            return attrs is not None and any(n in attrs.get("stages", {}) for n in self.name.split("|"))
         p = Path(self.path)
         if self.kind == "run":
             return p.is_file() or _latest_checkpoint(p) is not None
@@ -72,9 +72,14 @@ class Resource:
             return p.is_dir()
         return p.exists()
 
+    def keys(self) -> list[tuple[str, str, str]]:
+        """The (kind, path, name) keys that satisfy this need (one per alternative stage)."""
+        names = self.name.split("|") if self.kind == "stage" else [self.name]
+        return [(self.kind, str(self.path), n) for n in names]
+
     def describe(self) -> str:
         if self.kind == "stage":
-            return f"stage {self.name!r} in store {self.path}"
+            return " or ".join(f"stage {n!r}" for n in self.name.split("|")) + f" in store {self.path}"
         if self.kind == "run":
             return f"a checkpoint (step-*.ckpt) in {self.path}"
         return f"{'folder' if self.kind == 'dir' else 'file'} {self.path}"
@@ -753,10 +758,10 @@ def _check_inputs(steps: list[Step], fname: str, check_conflicts: bool = True) -
     for s in steps:
         needs = s.kind.needs(s.config)
         for r in needs:
-            key = (r.kind, str(r.path), r.name)
-            if key in produced or r.exists():
+            if any(k in produced for k in r.keys()) or r.exists():
                 continue
-            hint = {"stage": f"add a step with stage = {_stage_kind(r.name)!r} writing store = \"{r.path}\" before it, "
+            kinds = " or ".join(repr(_stage_kind(n)) for n in r.name.split("|"))
+            hint = {"stage": f"add a step with stage = {kinds} writing store = \"{r.path}\" before it, "
                              "or point this step's store at a store that has it",
                     "run": "add the training step (train-vqvae, train-touch-cnn, train-diffusion, ...) with out = that "
                            "folder before it, or point this option at an existing run",
@@ -764,7 +769,7 @@ def _check_inputs(steps: list[Step], fname: str, check_conflicts: bool = True) -
                     }.get(r.kind, "create it, or add a step that writes it before this one")
             errors.append(f"{fname}:{s.line}: {s.title}: needs {r.describe()}, which does not exist and no earlier "
                           f"step produces; {hint}")
-        depends_on_unfinished = any((r.kind, str(r.path), r.name) in unfinished for r in needs)
+        depends_on_unfinished = any(k in unfinished for r in needs for k in r.keys())
         st = None
         if not depends_on_unfinished:
             st = safe_state(s)
@@ -859,7 +864,7 @@ def run(pipeline: Pipeline, execution: Any = None, progress: Callable[[str], Any
     outcomes: list[StepOutcome] = []
     changed: set[tuple] = set()  # resources rewritten in this call
     for s in pipeline.steps:
-        needs = {(r.kind, str(r.path), r.name) for r in s.kind.needs(s.config)}
+        needs = {k for r in s.kind.needs(s.config) for k in r.keys()}
         produces = [(r.kind, str(r.path), r.name) for r in s.kind.produces(s.config)]
         before = safe_state(s)
         strict_retry = s.kind.data and s.fail_on_object_errors and bool(before.failed)  # retry the failed ones

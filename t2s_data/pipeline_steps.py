@@ -110,6 +110,11 @@ def _run(path: Any) -> list[Resource]:
     return [Resource("run", Path(path))] if path is not None else []
 
 
+def _touch(cfg: Any, mode: str = "grasp") -> list[Resource]:
+    """Simulated touches of ``mode``; grasps may also be ActiveVT's imported ones (same arrays)."""
+    return _store(cfg, "touch-grasp|import-activevt" if mode == "grasp" else f"touch-{mode}")
+
+
 def _diffusion_needs(cfg: Any) -> list[Resource]:
     from t2s_train.recipes.diffusion import MODES
 
@@ -311,11 +316,11 @@ def _charts_state(cfg: Any) -> StepState:
 def register_all() -> None:
     register_data_stage("charts", "t2s_data.stages.charts:ChartsConfig", "t2s_data.stages.charts:run",
                         stage=lambda cfg: cfg.stage, needs=("sdf",), default_workers=1,
-                        extra_needs=lambda cfg: _store(cfg, f"touch-{cfg.mode}") + _charts_needs(cfg),
+                        extra_needs=lambda cfg: _touch(cfg, cfg.mode) + _charts_needs(cfg),
                         state=_charts_state, summary="touch-chart cache from TouchCNN or GT fits (t2s-data charts)")
     register_training("train-touch-cnn", "train TouchCNN, tactile image -> chart (t2s-train touch-cnn)",
                       "t2s_train.recipes.touchcnn:TouchTrainConfig", "t2s_train.recipes.touchcnn:run",
-                      positional=("store", "out"), needs=lambda cfg: _store(cfg, f"touch-{cfg.mode}"))
+                      positional=("store", "out"), needs=lambda cfg: _touch(cfg, cfg.mode))
     register_training("train-contrastive", "contrastive touch / latent encoders, Eq. 3 (t2s-train contrastive)",
                       "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
                       positional=("store", "out", "vqvae"),
@@ -326,7 +331,7 @@ def register_all() -> None:
     register_training("train-fusion", "touch-shape fusion decoder, Eq. 4 (t2s-train fusion)",
                       "t2s_train.recipes.fusion:FusionTrainConfig", "t2s_train.recipes.fusion:run",
                       positional=("store", "out", "vqvae"),
-                      needs=lambda cfg: _store(cfg, "encode", "touch-grasp") + _run(cfg.vqvae))
+                      needs=lambda cfg: _store(cfg, "encode") + _touch(cfg) + _run(cfg.vqvae))
     register(StepKind(
         "reconstruct", "sample latents from touches (and view), decode, into a reconstruction store (t2s-reconstruct)",
         lambda: options_from_dataclass(_resolve("t2s_train.reconstruct:ReconstructConfig"), exclude=("force",)),
