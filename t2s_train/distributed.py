@@ -150,3 +150,13 @@ def check_in_sync(model: nn.Module, ctx: DistContext, device: torch.device) -> N
         dist.all_reduce(hi, op=dist.ReduceOp.MAX)
     if float(hi - lo) > 1e-9 * max(1.0, abs(float(s))):
         raise RuntimeError(f"data-parallel ranks diverged: parameter sums span [{float(lo)}, {float(hi)}]")
+
+
+def require_single_process(command: str, why: str) -> None:
+    """ConfigError when launched by torchrun with more than one process (for recipes that are not data-parallel)."""
+    ctx = from_env()
+    if ctx.enabled and ctx.world_size > 1:
+        from .errors import ConfigError
+
+        raise ConfigError(f"{command} is not data-parallel ({why}); run it as one process, not under torchrun with "
+                          f"WORLD_SIZE={ctx.world_size} (docs/distributed.md)")

@@ -242,3 +242,29 @@ def test_bad_inputs(touch_store, touch_run, tmp_path):
         S.run(S.ChartsConfig(store=touch_store, checkpoint=tmp_path / "g7.ckpt"), LOCAL)
     with pytest.raises(Exception, match="exactly one"):
         S.ChartsConfig(store=touch_store).validate()
+
+
+def test_recipe_one_rank_ddp_path_equals_the_plain_run(touch_store, tmp_path, monkeypatch):
+    """TouchCNN under torchrun with one process (gloo): the same weights as a plain run."""
+    import socket
+
+    import torch
+
+    from t2s_train.checkpoint import load_checkpoint
+    from t2s_train.recipes.touchcnn import TouchTrainConfig, run
+
+    def cfg(out):
+        return TouchTrainConfig.for_preset("tiny", touch_store, out, steps=2, batch_size=4, chart_samples=200,
+                                           device="cpu", ckpt_every=2, val_every=2, threads=1)
+
+    run(cfg(tmp_path / "plain"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for k, v in {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": "0", "WORLD_SIZE": "1",
+                 "LOCAL_RANK": "0"}.items():
+        monkeypatch.setenv(k, v)
+    run(cfg(tmp_path / "ddp"))
+    a, b = (load_checkpoint(tmp_path / x / "step-000000002.ckpt")["model"] for x in ("plain", "ddp"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)

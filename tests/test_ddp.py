@@ -100,3 +100,13 @@ def test_two_ranks_under_torchrun(store, vq, tmp_path):
     assert m0["loss"] == pytest.approx(m1["loss"], rel=1e-9)  # the logged loss is the mean over the ranks
     assert sorted(p.name for p in out.glob("step-*.ckpt")) == ["step-000000002.ckpt", "step-000000004.ckpt"]
     assert len(_losses(out)) == 4 and json.loads((out / "config.json").read_text())["batch_size"] == 2
+
+
+def test_recipes_that_are_not_data_parallel_refuse_several_ranks(monkeypatch, tmp_path):
+    from t2s_train.errors import ConfigError
+    from t2s_train.recipes.contrastive import ContrastiveTrainConfig, run
+
+    for k, v in {"RANK": "0", "WORLD_SIZE": "2", "LOCAL_RANK": "0"}.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(ConfigError, match="not data-parallel.*WORLD_SIZE=2"):
+        run(ContrastiveTrainConfig.for_preset("tiny", tmp_path / "s.zarr", tmp_path / "o", tmp_path / "vq"))

@@ -243,7 +243,11 @@ def retrieval_top1(model, ds: ChartLatentDataset, max_grasps: int) -> tuple[floa
 
 
 def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = None) -> ContrastiveResult:
-    """Train (or resume) the contrastive touch encoder of ``cfg``."""
+    """Train (or resume) the contrastive touch encoder of ``cfg`` (one process: docs/distributed.md)."""
+    from ..distributed import require_single_process
+
+    require_single_process("t2s-train contrastive", "MoCo's queue and momentum encoder would need keys gathered "
+                                                    "from every rank")
     from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
     from ..data import StepBatchSampler
     from ..models.touch_tokens import select_grasps

@@ -242,16 +242,30 @@ def _metrics_io(path: Path, rows=None, upto: int | None = None):
 
 
 def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) -> FusionResult:
-    """Train (or resume) the fusion decoder of ``cfg``."""
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, load_vqvae, resolve_device, \
-        save_checkpoint
+    """Train (or resume) the fusion decoder of ``cfg``.
+
+    Under ``torchrun`` the run is data-parallel (t2s_train/distributed.py): each rank takes its share
+    of a global batch of world_size × batch_size objects, rank 0 validates and writes the run folder.
+    """
+    from .. import distributed as ddp
+    from ..checkpoint import resolve_device
+
+    cfg.validate()
+    t0 = time.perf_counter()
+    dist_ctx, device = ddp.setup(resolve_device(cfg.device))
+    try:
+        return _train(cfg, progress, dist_ctx, device, t0)
+    finally:
+        ddp.teardown(dist_ctx)
+
+
+def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> FusionResult:
+    from .. import distributed as ddp
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, load_vqvae, save_checkpoint
     from ..data import StepBatchSampler
     from ..models.fusion import FusionConfig, FusionDecoder
     from .diffusion import _vqvae_for_latents
 
-    cfg.validate()
-    t0 = time.perf_counter()
-    device = resolve_device(cfg.device)
     ds, val = FusionDataset(cfg.store, "train"), FusionDataset(cfg.store, "val")
     if len(ds) == 0:
         raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and grasps; see "
@@ -276,7 +290,10 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
             diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
             raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
                               "(stored, asked); rerun with the stored options or choose a new --out")
-    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if dist_ctx.is_main:
+        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if len(ds) < dist_ctx.world_size:
+        raise ConfigError(f"{len(ds)} training objects cannot be shared by {dist_ctx.world_size} data-parallel ranks")
 
     torch.manual_seed(cfg.seed)
     model = FusionDecoder.from_vqvae(vqvae, FusionConfig.from_dict(cfg.fusion)).to(device)
@@ -294,8 +311,9 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
         step = int(ck["step"])
     resumed_from = step
     rows = _metrics_io(out / "metrics.csv", upto=step)
-    sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
-    loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, num_workers=0)
+    sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
+    loader = torch.utils.data.DataLoader(ds, batch_sampler=ddp.ShardedBatches(sampler, dist_ctx), num_workers=0)
+    net = ddp.wrap(model, dist_ctx, device)
     ck_path, last = latest, {}
 
     def checkpoint(s: int) -> Path:
@@ -311,27 +329,31 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
     model.train()
     with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
         for batch in loader:
-            gen = step_generator(cfg.seed, step)
+            gen = step_generator(ddp.rank_seed(cfg.seed, dist_ctx), step)
             B = batch["latent"].shape[0]
             counts = torch.randint(cfg.min_grasps, cfg.max_grasps + 1, (B,), generator=gen)
             acts = [torch.randperm(ds.actions, generator=gen)[: int(c)].tolist() for c in counts]
             occ = occupancy_batch(batch["points"], batch["status"], acts, ds.resolution, ds.origin, ds.voxel)
-            pred = model(batch["latent"].to(device), occ.to(device))[:, 0]
+            pred = net(batch["latent"].to(device), occ.to(device))[:, 0]
             loss = (pred - batch["sdf"].to(device)).abs().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             step += 1
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr, "loss": float(loss.detach()),
-                    "lambda": float(np.mean(model.lambdas))}
-            if step % cfg.val_every == 0 or step == cfg.steps:
+            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr,
+                    "loss": ddp.mean(float(loss.detach()), dist_ctx, device), "lambda": float(np.mean(model.lambdas))}
+            if (step % cfg.val_every == 0 or step == cfg.steps) and dist_ctx.is_main:
                 last["val_l1"], last["val_l1_vqvae"] = evaluate(model, vqvae, val, cfg.max_grasps, device)
             if step % cfg.log_every == 0 or step == cfg.steps or "val_l1" in last:
                 rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
                              "seconds": f"{time.perf_counter() - t0:.2f}"})
             if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                ck_path = checkpoint(step)
+                if dist_ctx.is_main:
+                    checkpoint(step)
+                ddp.barrier(dist_ctx)
+                ck_path = out / checkpoint_name(step)
             advance(1)
+    ddp.check_in_sync(model, dist_ctx, device)
     if ck_path is None:
         raise CheckpointError(f"no checkpoint was written to {out}")
     if step == resumed_from and rows:

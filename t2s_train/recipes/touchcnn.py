@@ -344,16 +344,31 @@ def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def run(cfg: TouchTrainConfig, progress: Callable[[int], Any] | None = None) -> TouchTrainResult:
-    """Train (or resume) TouchCNN as described by ``cfg``; returns the final step's metrics."""
-    import torch
+    """Train (or resume) TouchCNN as described by ``cfg``; returns the final step's metrics.
 
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
-    from ..data import StepBatchSampler
-    from ..models.touchcnn import TouchCNN
+    Under ``torchrun`` the run is data-parallel (t2s_train/distributed.py): each rank takes its share
+    of a global batch of world_size × batch_size touches, rank 0 validates and writes the run folder.
+    """
+    from .. import distributed as ddp
+    from ..checkpoint import resolve_device
 
     cfg.validate()
     t_start = time.perf_counter()
-    device = resolve_device(cfg.device)
+    dist_ctx, device = ddp.setup(resolve_device(cfg.device))
+    try:
+        return _train(cfg, progress, dist_ctx, device, t_start)
+    finally:
+        ddp.teardown(dist_ctx)
+
+
+def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) -> TouchTrainResult:
+    import torch
+
+    from .. import distributed as ddp
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, save_checkpoint
+    from ..data import StepBatchSampler
+    from ..models.touchcnn import TouchCNN
+
     mcfg = cfg.model_config()
     train = load_touches(cfg.store, "train", cfg.mode)
     val = load_touches(cfg.store, "val", cfg.mode)
@@ -375,7 +390,8 @@ def run(cfg: TouchTrainConfig, progress: Callable[[int], Any] | None = None) -> 
             diff = {k: (old.identity().get(k), v) for k, v in cfg.identity().items() if old.identity().get(k) != v}
             raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
                               "(stored, asked); rerun with the stored options or choose a new --out")
-    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    if dist_ctx.is_main:
+        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -398,7 +414,8 @@ def run(cfg: TouchTrainConfig, progress: Callable[[int], Any] | None = None) -> 
         log.info("resuming from %s (step %d)", latest, step)
     resumed_from = step
     rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
-    sampler = StepBatchSampler(len(train), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
+    sampler = StepBatchSampler(len(train), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
+    net = ddp.wrap(model, dist_ctx, device)
     ck_path = latest
     last: dict[str, float] = {}
 
@@ -412,38 +429,43 @@ def run(cfg: TouchTrainConfig, progress: Callable[[int], Any] | None = None) -> 
 
     model.train()
     with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        for idx in sampler:
+        for idx in ddp.ShardedBatches(sampler, dist_ctx):
             idx = np.asarray(idx, np.int64)
             img = to_input(train.images[idx], device)
             gt = torch.as_tensor(train.points[idx], device=device)
             lr = cfg.lr_at(step)
             for group in opt.param_groups:
                 group["lr"] = lr
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 7)
-            cd = chart_chamfer_mm2(model(img), gt, cfg.chart_samples, gen)
+            gen = torch.Generator().manual_seed(ddp.rank_seed(cfg.seed, dist_ctx) * 1_000_003 + step + 7)
+            cd = chart_chamfer_mm2(net(img), gt, cfg.chart_samples, gen)
             loss = CD_SCALE * 1e-6 * cd.mean()  # 9000 × Chamfer in metres²
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             step += 1
             last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": lr,
-                    "loss": float(loss.detach()), "chamfer_mm2": float(cd.detach().mean())}
+                    "loss": ddp.mean(float(loss.detach()), dist_ctx, device),
+                    "chamfer_mm2": ddp.mean(float(cd.detach().mean()), dist_ctx, device)}
             is_val = step % cfg.val_every == 0 or step == cfg.steps
-            if is_val:
+            if is_val and dist_ctx.is_main:
                 last.update(evaluate(model, val, device, cfg.chart_samples))
             if step % cfg.log_every == 0 or is_val:
                 row = {k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()}
                 row["seconds"] = f"{time.perf_counter() - t_start:.2f}"
                 rows.append(row)
             if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                ck_path = checkpoint(step)
+                if dist_ctx.is_main:
+                    checkpoint(step)
+                ddp.barrier(dist_ctx)
+                ck_path = out / checkpoint_name(step)
             advance(1)
+    ddp.check_in_sync(model, dist_ctx, device)
     if ck_path is None:
         raise CheckpointError(f"no checkpoint was written to {out}")
     if step == resumed_from and rows:
         last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
     preview = None
-    if step > resumed_from:  # validation touches (train ones when the val split has none)
+    if step > resumed_from and dist_ctx.is_main:  # validation touches (train ones when the val split has none)
         shown, which = (val, "val") if len(val) else (train, "train (no val touches)")
         preview = save_preview(model, shown, device, out / f"preview-step-{step:09d}.png", cfg.preview_touches,
                                title=f"TouchCNN ({cfg.preset}) step {step}: GT patch (black), predicted chart "
