@@ -74,6 +74,15 @@ def setup(device: torch.device) -> tuple[DistContext, torch.device]:
     return DistContext(ctx.rank, ctx.world_size, ctx.local_rank, True, owns), device
 
 
+def launch(device: torch.device, train):
+    """``train(context, device)`` inside the process group of a torchrun launch (joined, then left)."""
+    ctx, device = setup(device)
+    try:
+        return train(ctx, device)
+    finally:
+        teardown(ctx)
+
+
 def teardown(ctx: DistContext) -> None:
     import torch.distributed as dist
 

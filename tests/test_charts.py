@@ -244,10 +244,8 @@ def test_bad_inputs(touch_store, touch_run, tmp_path):
         S.ChartsConfig(store=touch_store).validate()
 
 
-def test_recipe_one_rank_ddp_path_equals_the_plain_run(touch_store, tmp_path, monkeypatch):
+def test_recipe_one_rank_ddp_path_equals_the_plain_run(touch_store, tmp_path, request):
     """TouchCNN under torchrun with one process (gloo): the same weights as a plain run."""
-    import socket
-
     import torch
 
     from t2s_train.checkpoint import load_checkpoint
@@ -258,12 +256,7 @@ def test_recipe_one_rank_ddp_path_equals_the_plain_run(touch_store, tmp_path, mo
                                            device="cpu", ckpt_every=2, val_every=2, threads=1)
 
     run(cfg(tmp_path / "plain"))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    for k, v in {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": "0", "WORLD_SIZE": "1",
-                 "LOCAL_RANK": "0"}.items():
-        monkeypatch.setenv(k, v)
+    request.getfixturevalue("torchrun_one_rank")  # after the plain run: from here on, torchrun's environment
     run(cfg(tmp_path / "ddp"))
     a, b = (load_checkpoint(tmp_path / x / "step-000000002.ckpt")["model"] for x in ("plain", "ddp"))
     for k in a:

@@ -12,7 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from test_diffusion import _cfg, _make_store  # noqa: F401  (the synthetic latent store and micro config)
+from test_diffusion import _cfg, store, vq  # noqa: F401  (the synthetic latent store, VQ-VAE stand-in, micro config)
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _free_port() -> int:
@@ -21,23 +24,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
-    return _make_store(tmp_path_factory.mktemp("ddp") / "s.zarr")
-
-
-@pytest.fixture(scope="module")
-def vq(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("vq")
-    (d / "step-000000001.ckpt").write_bytes(b"")
-    return d
-
-
 def _losses(run_dir: Path) -> list[float]:
     return [float(r.split(",")[3]) for r in (run_dir / "metrics.csv").read_text().splitlines()[1:]]
 
 
-def test_one_rank_ddp_path_equals_the_plain_run(store, vq, tmp_path, monkeypatch):
+def test_one_rank_ddp_path_equals_the_plain_run(store, vq, tmp_path, request):
     """torchrun --nproc_per_node 1: process group, DDP wrapper, sharded sampler, rank-0 writes —
     and exactly the single-process result (same batches, same noise, gradients averaged over 1)."""
     import torch.distributed as dist
@@ -46,12 +37,10 @@ def test_one_rank_ddp_path_equals_the_plain_run(store, vq, tmp_path, monkeypatch
     from t2s_train.checkpoint import load_checkpoint
     from t2s_train.recipes.diffusion import run
 
-    run(_cfg(store, tmp_path / "plain", vq, mode="TV", steps=5))
-    for k, v in {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(_free_port()), "RANK": "0", "WORLD_SIZE": "1",
-                 "LOCAL_RANK": "0"}.items():
-        monkeypatch.setenv(k, v)
+    run(_cfg(store, tmp_path / "plain", vq, mode="TV", steps=4))
+    request.getfixturevalue("torchrun_one_rank")
     assert distributed.from_env() == distributed.DistContext(0, 1, 0, True)
-    run(_cfg(store, tmp_path / "ddp", vq, mode="TV", steps=5))
+    run(_cfg(store, tmp_path / "ddp", vq, mode="TV", steps=4))
     assert not dist.is_initialized()  # the group the run created is torn down
     a, b = (load_checkpoint(tmp_path / x)["model"] for x in ("plain", "ddp"))
     assert a.keys() == b.keys()

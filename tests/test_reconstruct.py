@@ -295,10 +295,8 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     env["fusion"] = tmp_path / "fu"
 
 
-def test_fusion_one_rank_ddp_path_equals_the_plain_run(env, tmp_path, monkeypatch):
+def test_fusion_one_rank_ddp_path_equals_the_plain_run(env, tmp_path, request):
     """The fusion recipe under torchrun with one process (gloo): the same weights as a plain run."""
-    import socket
-
     from t2s_train.checkpoint import load_checkpoint
     from t2s_train.recipes.fusion import FusionTrainConfig, run
 
@@ -307,12 +305,7 @@ def test_fusion_one_rank_ddp_path_equals_the_plain_run(env, tmp_path, monkeypatc
                                             device="cpu", val_every=3, ckpt_every=3)
 
     run(cfg(tmp_path / "plain"))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    for k, v in {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": "0", "WORLD_SIZE": "1",
-                 "LOCAL_RANK": "0"}.items():
-        monkeypatch.setenv(k, v)
+    request.getfixturevalue("torchrun_one_rank")  # after the plain run: from here on, torchrun's environment
     run(cfg(tmp_path / "ddp"))
     a, b = (load_checkpoint(tmp_path / x / "step-000000003.ckpt")["model"] for x in ("plain", "ddp"))
     for k in a:

@@ -447,11 +447,7 @@ def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None)
 
     cfg.validate()
     t_start = time.perf_counter()
-    dist_ctx, device = ddp.setup(resolve_device(cfg.device))
-    try:
-        return _train(cfg, progress, dist_ctx, device, t_start)
-    finally:
-        ddp.teardown(dist_ctx)
+    return ddp.launch(resolve_device(cfg.device), lambda dist_ctx, device: _train(cfg, progress, dist_ctx, device, t_start))
 
 
 def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, t_start: float) -> DiffusionResult:

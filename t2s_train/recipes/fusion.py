@@ -252,11 +252,7 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
 
     cfg.validate()
     t0 = time.perf_counter()
-    dist_ctx, device = ddp.setup(resolve_device(cfg.device))
-    try:
-        return _train(cfg, progress, dist_ctx, device, t0)
-    finally:
-        ddp.teardown(dist_ctx)
+    return ddp.launch(resolve_device(cfg.device), lambda dist_ctx, device: _train(cfg, progress, dist_ctx, device, t0))
 
 
 def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> FusionResult:
