@@ -194,6 +194,7 @@ def policy(
     import functools
 
     import torch
+    from rich.markup import escape
     from rich.table import Table
 
     from t2s_data.ui import console, progress_bar
@@ -224,7 +225,7 @@ def policy(
             cells += [f"{r[f'{m}_ratio_pct']:.2f}", f"{r[f'{m}_cd_0']:.4g}", f"{r[f'{m}_cd_{budget}']:.4g}"]
         t.add_row(r["policy"], *cells, "—" if r["paper_T_abc"] is None else f"{r['paper_T_abc']:.2f}")
     console.print(t)
-    console.print(f"unit: {res.summary['unit']}; " + ", ".join(
+    console.print(f"unit: {escape(res.summary['unit'])}; " + ", ".join(
         f"{k}: {'yes' if v else 'no'}" for k, v in res.summary["checks"].items()))
     console.print(f"report [green]{res.out / 'index.md'}[/] ({res.seconds:.1f} s)")
 
