@@ -17,7 +17,7 @@ from test_vqvae_common import MICRO, micro_config, micro_run, store32, store64  
 QUALITY_STEPS = 40
 """Steps of the in-test tiny run (about a minute on 2 cores). The bound checked here is the weaker one:
 the held-out L1 falls below 0.7 × the untrained model's. The IoU of longer runs, measured by a command,
-is in docs/benchmarks.md (0.684 on the 3 val shapes after 260 steps; the issue's 0.8 is not reached yet)."""
+is in docs/benchmarks.md (0.929 on the 5 val shapes after the default 250 steps; the issue's bar is 0.8)."""
 
 
 def _losses(run_dir: Path) -> list[tuple]:
@@ -44,6 +44,39 @@ def test_sdfusion_config_builds_and_backprops():
     g = model.encoder.conv_in.weight.grad
     assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0  # straight-through reaches the encoder
     assert model.quantize.embedding.weight.grad.abs().sum() > 0  # the codebook term trains the codes
+
+
+def test_tiny_config_has_no_normalisation_and_starts_as_a_unit_gain_path():
+    """tiny: no GroupNorm; convs std 1/√fan_in, residual branches start at zero (docs/models.md)."""
+    from t2s_train.models.vqvae import ResnetBlock, VQVAE, get_preset
+
+    torch.manual_seed(0)
+    tiny = VQVAE(get_preset("tiny"))
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in tiny.modules())
+    blocks = [m for m in tiny.modules() if isinstance(m, ResnetBlock)]
+    assert blocks and all(b.conv2.weight.abs().sum() == 0 for b in blocks)
+    w = tiny.encoder.down[1][-1].conv.weight  # a stride-2 conv, fan-in 4·2·27
+    assert w.std().item() == pytest.approx(1 / np.sqrt(w[0].numel()), rel=0.15)
+    x = torch.from_numpy(_analytic_tsdfs(64)[:1])[:, None]
+    with torch.no_grad():
+        z = tiny.encode(x)
+    assert 0.05 < z.std().item() < 20  # the signal neither vanishes nor explodes through the untrained encoder
+    assert any(isinstance(m, torch.nn.GroupNorm) for m in VQVAE(get_preset("tiny", norm_groups=4)).modules())
+
+
+def test_unnormalised_training_is_deterministic(store32, tmp_path):
+    """Two seeded runs of the micro model without normalisation (as tiny): the same loss curve and weights."""
+    from t2s_train.checkpoint import load_checkpoint
+    from t2s_train.recipes.vqvae import TrainConfig, run
+
+    kw = {"steps": 4, "batch_size": 2, "ckpt_every": 4, "val_every": 4, "log_every": 1, "dead_window": 2,
+          "device": "cpu", "preview_objects": 1}
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for out in runs:
+        run(TrainConfig.for_preset("tiny", store32, out, model=dict(MICRO, norm_groups=0), **kw))
+    assert _losses(runs[0]) == _losses(runs[1]) and len(_losses(runs[0])) == 4
+    wa, wb = (load_checkpoint(r)["model"] for r in runs)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_config_round_trip_and_straight_through():
@@ -95,6 +128,7 @@ def test_training_is_deterministic_and_resumes_to_the_same_result(store32, tmp_p
     assert cfg == micro_config(store32, c, steps=6).__class__.from_dict(cfg.to_dict())
     assert cfg.model["ch"] == 4 and cfg.lr == 2e-3 and tuple(cfg.betas) == (0.5, 0.9)
     assert cfg.augment and cfg.surface_weight == 4.0 and cfg.model["input_scale"] == 5.0
+    assert cfg.sign_weight == 0.1 and TrainConfig.for_preset("tiny", c, c).model["norm_groups"] == 0
     from t2s_train.errors import ConfigError
 
     with pytest.raises(ConfigError, match="another config"):
@@ -133,8 +167,8 @@ def test_tiny_training_reaches_iou_on_held_out_shapes(store64, tmp_path):
 
 
 OVERFIT_STEPS = 120
-"""Steps of the in-test overfit of two analytic 32³ T-SDFs on one torch thread (about 40 s; measured IoU
-sphere 0.971, torus 0.948 after 120 steps; 0.957 / 0.917 after 100)."""
+"""Steps of the in-test overfit of two analytic 32³ T-SDFs on one torch thread (about 35 s; measured IoU
+sphere 0.929, torus 0.927 after 120 steps with the current recipe: no GroupNorm, sign term)."""
 
 
 def _analytic_tsdfs(R: int = 32) -> np.ndarray:
@@ -217,7 +251,24 @@ def test_schedule_augmentation_and_crops():
     far = ~near
     assert reconstruction_loss(x + 0.01 * near, x, cfg, 2 / 31) > reconstruction_loss(x + 0.01 * far, x, cfg, 2 / 31) * (
         near.sum() / far.sum()).item()
-    assert reconstruction_loss(x + e, x, cfg, 2 / 31) == 0
+    assert reconstruction_loss(x + e, x, replace(cfg, sign_weight=0.0), 2 / 31) == 0
+    # the sign term: BCE of sigmoid(−x̂ / scale) against the occupancy; log 2 for a zero field, ~0 for a
+    # well-signed one, large where the sign is wrong; it adds sign_weight × that to the L1
+    from t2s_train.recipes.vqvae import sign_loss
+
+    h = 2 / 31
+    assert sign_loss(torch.zeros_like(x), x, h).item() == pytest.approx(np.log(2), rel=1e-5)
+    deep = x.abs() > 0.15
+    assert sign_loss(x, x, h) < 0.2 * np.log(2)
+    wrong = deep & (x < 0)
+    flipped = torch.where(wrong, -x, x)  # the deep interior mis-signed: each such voxel costs ≥ its |logit| 0.15 / h
+    assert sign_loss(flipped, x, h) - sign_loss(x, x, h) > 0.8 * wrong.float().mean().item() * 0.15 / h
+    assert cfg.sign_weight > 0
+    no_sign = replace(cfg, sign_weight=0.0)
+    assert reconstruction_loss(flipped, x, cfg, h) == pytest.approx(
+        (reconstruction_loss(flipped, x, no_sign, h) + cfg.sign_weight * sign_loss(flipped, x, cfg.sign_scale * h)).item())
+    with pytest.raises(ConfigError, match="sign_weight"):
+        replace(cfg, sign_weight=-1.0).validate()
     with pytest.raises(ConfigError, match="crop"):
         replace(cfg, crop=30).validate()
     with pytest.raises(ConfigError, match="schedule"):
@@ -254,5 +305,31 @@ def test_cli_train_eval_and_bad_input(store32, micro_run, tmp_path):
     assert r.exit_code == 2 and "does not exist" in r.output
     r = runner.invoke(train_app, ["vqvae", "--store", str(store32), "--out", str(out), "--config", "huge"])
     assert r.exit_code == 2 and "sdfusion" in r.output
+    r = runner.invoke(train_app, ["vqvae", "--help"])
+    for flag in ("--threads", "--lr", "--batch-size", "--surface-weight", "--surface-band", "--sign-weight", "--ch"):
+        assert flag in r.output, flag
+
+
+def test_cli_recipe_flags_reach_the_config(store64, tmp_path):
+    """`t2s-train vqvae` with --threads and the recipe flags: one real step, the flags in config.json."""
+    from t2s_train.cli import app as train_app
+
+    out = tmp_path / "flags"
+    threads = torch.get_num_threads()
+    try:
+        r = runner.invoke(train_app, ["vqvae", "--store", str(store64), "--out", str(out), "--device", "cpu",
+                                      "--steps", "1", "--threads", "1", "--lr", "1e-3", "--batch-size", "1",
+                                      "--surface-weight", "2", "--surface-band", "3", "--sign-weight", "0.2",
+                                      "--sign-scale", "2", "--warmup", "0", "--schedule", "constant", "--no-augment",
+                                      "--ch", "4", "--n-embed", "64"])
+        assert r.exit_code == 0, r.output
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+    cfg = json.loads((out / "config.json").read_text())
+    assert (cfg["lr"], cfg["batch_size"], cfg["surface_weight"], cfg["surface_band"], cfg["sign_weight"],
+            cfg["sign_scale"], cfg["warmup"], cfg["schedule"], cfg["augment"]) == (1e-3, 1, 2.0, 3.0, 0.2, 2.0, 0,
+                                                                                  "constant", False)
+    assert cfg["model"]["ch"] == 4 and cfg["model"]["n_embed"] == 64 and (out / "step-000000001.ckpt").is_file()
     r = runner.invoke(train_app, ["--help"])
     assert r.exit_code == 0 and "vqvae" in r.output and "diffusion" in r.output

@@ -14,7 +14,10 @@ from t2s_data.stages.sdf import run as run_sdf
 
 LOCAL = ExecConfig(workers=1, progress=False)
 MICRO = {"ch": 4, "n_embed": 64, "norm_groups": 4, "resolution": 32, "mid_attention": True}
-"""A micro model for the mechanics tests (32³ store, 8³ latent): seconds per run on 2 cores."""
+"""A micro model for the mechanics tests (32³ store, 8³ latent): seconds per run on 2 cores. It keeps
+GroupNorm (the tiny preset has none): trained 6 steps without it, its restarted codes are near-duplicates
+(flat regions give nearly equal latents) and test_encode's exact code match across Dask workers flips
+between them; test_vqvae.py checks the determinism of the unnormalised model separately."""
 
 
 @pytest.fixture(scope="session")

@@ -43,7 +43,7 @@ class VQVAEConfig:
     n_embed: int = 8192
     beta: float = 1.0  # commitment weight; SDFusion uses β = 1 (PROTOCOLS.md)
     mid_attention: bool = True
-    norm_groups: int = 32
+    norm_groups: int = 32  # GroupNorm groups (at most the channels); 0 = no normalisation layers
     input_scale: float = 1.0  # the network sees sdf × input_scale and predicts in the same units
     padding: str = "zeros"  # padding of the 3³ convs: "zeros" (taming/SDFusion) or "replicate"
 
@@ -68,6 +68,8 @@ class VQVAEConfig:
             raise ConfigError(f"n_embed must be ≥ 2, got {self.n_embed}")
         if self.padding not in PADDINGS:
             raise ConfigError(f"padding must be one of {', '.join(PADDINGS)}, got {self.padding!r}")
+        if self.norm_groups < 0:
+            raise ConfigError(f"norm_groups must be ≥ 0 (0 = no normalisation), got {self.norm_groups}")
         if self.ch < 1 or self.num_res_blocks < 0 or self.z_channels < 1:
             raise ConfigError(f"ch, num_res_blocks, z_channels out of range: {self.ch}, {self.num_res_blocks}, {self.z_channels}")
 
@@ -88,7 +90,10 @@ PRESETS: dict[str, VQVAEConfig] = {
     # Trains on the demo set on 2 CPU cores in minutes: same levels and blocks, 4 base channels,
     # 512 codes, and no mid self-attention (over 16³ = 4096 tokens it cost ~40% of a CPU step).
     # input_scale 5 = 1/truncation feeds the network values in [-1, 1] (the loss stays in canonical units).
-    "tiny": VQVAEConfig(ch=4, ch_mult=(1, 2, 4), num_res_blocks=1, n_embed=512, norm_groups=4, input_scale=5.0,
+    # No GroupNorm (norm_groups 0): with 4 channels a group is one channel, i.e. instance norm over the
+    # grid, and the decoded sign of large flat interiors then depended on the shape's inside fraction
+    # (held-out cylinder interior mis-signed, docs/benchmarks.md); it was also ~20% of a CPU step.
+    "tiny": VQVAEConfig(ch=4, ch_mult=(1, 2, 4), num_res_blocks=1, n_embed=512, norm_groups=0, input_scale=5.0,
                         mid_attention=False),
 }
 
@@ -101,7 +106,9 @@ def get_preset(name: str, **overrides) -> VQVAEConfig:
     return VQVAEConfig.from_dict(d)
 
 
-def _norm(channels: int, groups: int) -> nn.GroupNorm:
+def _norm(channels: int, groups: int) -> nn.Module:
+    if groups == 0:
+        return nn.Identity()
     return nn.GroupNorm(math.gcd(channels, groups), channels, eps=1e-6, affine=True)
 
 
@@ -286,6 +293,21 @@ class VQVAE(nn.Module):
         self.quantize = VectorQuantizer(config.n_embed, config.z_channels, config.beta)
         self.post_quant_conv = nn.Conv3d(config.z_channels, config.z_channels, 1)
         self.decoder = Decoder(config)
+        if config.norm_groups == 0:
+            self._init_unnormalised()
+
+    @torch.no_grad()
+    def _init_unnormalised(self) -> None:
+        """Without normalisation layers: variance-preserving convs (std 1/√fan_in, zero bias) and residual
+        branches that start at zero (their second conv), so the network starts as a linear path of
+        unit gain instead of one that shrinks the signal at every conv (PyTorch's default init)."""
+        for mod in self.modules():
+            if isinstance(mod, nn.Conv3d):
+                nn.init.kaiming_normal_(mod.weight, nonlinearity="linear")
+                nn.init.zeros_(mod.bias)
+        for mod in self.modules():
+            if isinstance(mod, ResnetBlock):
+                nn.init.zeros_(mod.conv2.weight)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """T-SDF (B, 1, R, R, R) → un-quantised latent (B, z_channels, r, r, r)."""

@@ -5,7 +5,8 @@ Steps of one iteration (SDFusion's recipe, PROTOCOLS.md):
 1. a batch of T-SDFs x (B, 1, R, R, R) from the train split (``StepBatchSampler``: the batch of a
    step depends only on (seed, step), so a resumed run sees the same batches);
 2. z_e = E(x), z_q = nearest codebook vectors, x̂ = D(z_e + sg[z_q − z_e]) (straight-through);
-3. L = ‖x̂ − x‖₁ + ‖sg[z_e] − z_q‖² + β ‖z_e − sg[z_q]‖² (β = 1, PROTOCOLS.md), one Adam step;
+3. L = ‖x̂ − x‖₁ + ‖sg[z_e] − z_q‖² + β ‖z_e − sg[z_q]‖² (β = 1, PROTOCOLS.md), one Adam step (the tiny
+   recipe weights the L1 near the surface and adds an occupancy BCE, ``reconstruction_loss``);
 4. code usage is counted; every ``dead_window`` steps the codes unused in that window are reported
    as dead (and, with ``restart_dead``, re-initialised from random encoder outputs of the batch).
 
@@ -38,12 +39,13 @@ METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "rec_loss", "codebook_loss", "c
 DEFAULTS: dict[str, dict[str, Any]] = {
     # PROTOCOLS.md: Adam lr 1e-4, betas (0.5, 0.9).
     "sdfusion": {"lr": 1e-4, "betas": (0.5, 0.9), "batch_size": 4, "steps": 100_000, "restart_dead": False},
-    # tiny: a 10× larger learning rate so 8-channel models converge in minutes on 2 CPU cores
+    # tiny: a 20× larger learning rate so the 4-channel model converges in minutes on 2 CPU cores
     # (measured on the demo set, docs/benchmarks.md); dead codes are restarted, since a 512-code
-    # book trained this briefly otherwise leaves most codes unused.
-    "tiny": {"lr": 2e-3, "betas": (0.5, 0.9), "batch_size": 2, "steps": 450, "restart_dead": True,
+    # book trained this briefly otherwise leaves most codes unused; an occupancy (sign) term, since
+    # the L1 of the truncated field is flat far from the surface.
+    "tiny": {"lr": 2e-3, "betas": (0.5, 0.9), "batch_size": 2, "steps": 250, "restart_dead": True,
              "dead_window": 10, "warmup": 20, "schedule": "cosine", "surface_weight": 4.0, "surface_band": 2.0,
-             "augment": True},
+             "augment": True, "sign_weight": 0.1, "sign_scale": 1.0},
 }
 
 
@@ -75,6 +77,10 @@ class TrainConfig:
     # reconstruction loss: L1 with voxels where |sdf| < surface_band voxels weighted (1 + surface_weight)
     surface_weight: float = 0.0
     surface_band: float = 2.0
+    # occupancy (sign) term: sign_weight × BCE(sigmoid(−x̂ / (sign_scale voxels)), [x ≤ 0]), mean over voxels
+    # (the L1 of a truncated field is flat far from the surface and says little about its sign there)
+    sign_weight: float = 0.0
+    sign_scale: float = 1.0
     # training batches: random axis permutations and flips of each T-SDF, and random crops of crop³
     # voxels (0 = the whole grid) centred near the surface (the model is convolutional)
     augment: bool = False
@@ -105,6 +111,8 @@ class TrainConfig:
             raise ConfigError(f"lr must be in (0, 1), got {self.lr}")
         if self.schedule not in SCHEDULES:
             raise ConfigError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        if self.sign_weight < 0 or self.sign_scale <= 0:
+            raise ConfigError(f"sign_weight ≥ 0 and sign_scale > 0 expected, got {self.sign_weight}, {self.sign_scale}")
         if self.warmup < 0 or not 0 < self.lr_final <= 1 or self.surface_weight < 0 or self.surface_band <= 0:
             raise ConfigError(f"warmup ≥ 0, lr_final in (0, 1], surface_weight ≥ 0, surface_band > 0 expected, got "
                               f"{self.warmup}, {self.lr_final}, {self.surface_weight}, {self.surface_band}")
@@ -245,11 +253,23 @@ def train_batch(x, cfg: TrainConfig, step: int, voxel: float, downsample: int):
 
 
 def reconstruction_loss(rec, x, cfg: TrainConfig, voxel: float):
-    """L1 in canonical units; voxels with |sdf| < surface_band voxels count (1 + surface_weight) times."""
+    """L1 in canonical units; voxels with |sdf| < surface_band voxels count (1 + surface_weight) times;
+    plus, with ``sign_weight``, the occupancy term of ``sign_loss``."""
     if cfg.surface_weight <= 0:
-        return (rec - x).abs().mean()
-    w = 1.0 + cfg.surface_weight * (x.abs() < cfg.surface_band * voxel).to(rec.dtype)
-    return (w * (rec - x).abs()).sum() / w.sum()
+        loss = (rec - x).abs().mean()
+    else:
+        w = 1.0 + cfg.surface_weight * (x.abs() < cfg.surface_band * voxel).to(rec.dtype)
+        loss = (w * (rec - x).abs()).sum() / w.sum()
+    if cfg.sign_weight > 0:
+        loss = loss + cfg.sign_weight * sign_loss(rec, x, cfg.sign_scale * voxel)
+    return loss
+
+
+def sign_loss(rec, x, scale: float):
+    """Mean binary cross-entropy of the occupancy sigmoid(−x̂ / scale) against [x ≤ 0] (scale in canonical units)."""
+    import torch.nn.functional as F
+
+    return F.binary_cross_entropy_with_logits(-rec / scale, (x <= 0).to(rec.dtype))
 
 
 def validate_model(model, dataset, device, batch_size: int = 4) -> dict[str, float]:
