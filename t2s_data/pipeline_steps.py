@@ -33,7 +33,11 @@ class TrainStep:
         return getattr(self.config, name)
 
 
-def _train_state_of(config_cls: str) -> Callable[[TrainStep], StepState]:
+def _steps(cfg: Any) -> int | None:
+    return cfg.steps
+
+
+def _train_state_of(config_cls: str, final_step: Callable[[Any], int | None] = _steps) -> Callable[[TrainStep], StepState]:
     def state(step: TrainStep) -> StepState:
         cfg = step.config
         cls = _resolve(config_cls)
@@ -51,8 +55,9 @@ def _train_state_of(config_cls: str) -> Callable[[TrainStep], StepState]:
                                                     f"{json.dumps(diff, default=str)} (stored, asked)")
         cks = _checkpoints(out)
         last = cks[-1][0] if cks else 0
-        detail = f"step {last}/{cfg.steps}"
-        if cks and last >= cfg.steps:
+        final = final_step(cfg)
+        detail = f"step {last}/{'?' if final is None else final}"
+        if cks and final is not None and last >= final:
             return StepState("done", detail=detail)
         return StepState("partial" if cks else "pending", detail=detail)
 
@@ -60,10 +65,12 @@ def _train_state_of(config_cls: str) -> Callable[[TrainStep], StepState]:
 
 
 def register_training(name: str, summary: str, config: str, run: str, *, positional: tuple[str, ...],
-                      needs: Callable[[Any], list[Resource]], preset: str = "tiny") -> None:
+                      needs: Callable[[Any], list[Resource]], preset: str = "tiny",
+                      final_step: Callable[[Any], int | None] = _steps) -> None:
     """A step kind for a ``t2s-train`` recipe: options are the config's flat fields (unset ones take
     the preset's defaults), ``config`` (the preset) and ``threads``; done when a checkpoint of the
-    final step exists in ``out``; a run folder holding another config is a conflict."""
+    final step (``final_step(cfg)``, default ``cfg.steps``; None: not known yet) exists in ``out``; a
+    run folder holding another config is a conflict."""
 
     def options() -> dict[str, Opt]:
         cls = _resolve(config)
@@ -99,7 +106,8 @@ def register_training(name: str, summary: str, config: str, run: str, *, positio
             torch.set_num_threads(before)
 
     register(StepKind(name, summary, options, build, run_step, lambda s: needs(s.config),
-                      lambda s: [Resource("run", Path(s.config.out))], _train_state_of(config), data=False))
+                      lambda s: [Resource("run", Path(s.config.out))], _train_state_of(config, final_step),
+                      data=False))
 
 
 def _store(cfg: Any, *stages: str) -> list[Resource]:
@@ -278,8 +286,9 @@ def _report_needs(cfg: Any) -> list[Resource]:
     if cfg.vqvae_eval is not None:
         out.append(Resource("file", Path(cfg.vqvae_eval)))
     out += [Resource("file", Path(p) / "cd_summary.json") for p in cfg.curve]
-    if cfg.policy is not None:
-        out.append(Resource("file", Path(cfg.policy)))
+    if cfg.policy is not None:  # a `t2s-eval policy` folder (its index.md) or the Markdown file itself
+        p = Path(cfg.policy)
+        out.append(Resource("file", p if p.suffix == ".md" else p / "index.md"))
     return out
 
 
@@ -313,6 +322,62 @@ def _charts_state(cfg: Any) -> StepState:
     return st
 
 
+# ---------------------------------------------------------------------------------------------------
+# Exploration policies
+
+
+def _policy_rounds(cfg: Any) -> int | None:
+    """Rounds of a policy run: written by the run into ``plan.json`` (they depend on the store's objects)."""
+    try:
+        return int(json.loads((Path(cfg.out) / "plan.json").read_text())["rounds"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+_RECON_OPTS = ("sample_steps", "guidance", "loss_draws", "points", "draws", "batch_size")
+
+
+def _policy_eval_options() -> dict[str, Opt]:
+    opts = options_from_dataclass(_resolve("t2s_train.policy.evaluate:PolicyEvalConfig"))
+    opts["diffusion"] = Opt("paths", required=True)
+    for k, o in options_from_dataclass(_resolve("t2s_train.policy.env:ReconSettings"), exclude=("seed",)).items():
+        opts[k] = Opt(o.type, o.default)
+    return opts
+
+
+def _policy_eval_build(opts: dict[str, Any]) -> Any:
+    from t2s_train.policy.evaluate import PolicyEvalConfig
+
+    kw = dict(opts)
+    recon = {k: kw.pop(k) for k in _RECON_OPTS if k in kw}
+    if "seed" in kw:
+        recon["seed"] = kw["seed"]
+    kw["diffusion"] = tuple(Path(p) for p in kw["diffusion"])
+    if "policies" in kw:
+        kw["policies"] = tuple(kw["policies"])
+    cfg = PolicyEvalConfig(recon=recon, **kw)
+    cfg.validate()
+    return cfg
+
+
+def _policy_eval_state(cfg: Any) -> StepState:
+    try:
+        stored = json.loads((Path(cfg.out) / "report.json").read_text())
+    except (OSError, ValueError):
+        return StepState("pending")
+    asked = json.loads(json.dumps(cfg.to_dict(), default=str))
+    have = stored.get("summary", {}).get("config", {})
+    diff = {k: (have.get(k), v) for k, v in asked.items() if k != "device" and have.get(k) != v}
+    if diff:
+        return StepState("pending", detail=f"{cfg.out} holds a report of other options {json.dumps(diff, default=str)}")
+    return StepState("done", detail=str(Path(cfg.out) / "index.md"))
+
+
+def _policy_eval_needs(cfg: Any) -> list[Resource]:
+    out = _store(cfg, "encode", "charts") + [r for d in cfg.diffusion for r in _run(d)]
+    return out + _run(cfg.policy_run) + _run(cfg.contrastive)
+
+
 def register_all() -> None:
     register_data_stage("charts", "t2s_data.stages.charts:ChartsConfig", "t2s_data.stages.charts:run",
                         stage=lambda cfg: cfg.stage, needs=("sdf",), default_workers=1,
@@ -332,6 +397,15 @@ def register_all() -> None:
                       "t2s_train.recipes.fusion:FusionTrainConfig", "t2s_train.recipes.fusion:run",
                       positional=("store", "out", "vqvae"),
                       needs=lambda cfg: _store(cfg, "encode") + _touch(cfg) + _run(cfg.vqvae))
+    register_training("train-policy", "DQN grasp policy, Eq. 5-6 (t2s-train policy)",
+                      "t2s_train.recipes.policy:PolicyTrainConfig", "t2s_train.recipes.policy:run",
+                      positional=("store", "diffusion", "out"), final_step=_policy_rounds,
+                      needs=lambda cfg: _store(cfg, "encode", "charts") + _run(cfg.diffusion) + _run(cfg.contrastive))
+    register(StepKind(
+        "eval-policy", "Random / Even / Oracle / RL policies: CD-ratio table, plots, gallery (t2s-eval policy)",
+        _policy_eval_options, _policy_eval_build,
+        lambda cfg, ex, pr: _resolve("t2s_train.policy.evaluate:run")(cfg, progress=pr), _policy_eval_needs,
+        lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _policy_eval_state, data=False))
     register(StepKind(
         "reconstruct", "sample latents from touches (and view), decode, into a reconstruction store (t2s-reconstruct)",
         lambda: options_from_dataclass(_resolve("t2s_train.reconstruct:ReconstructConfig"), exclude=("force",)),

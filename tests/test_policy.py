@@ -219,3 +219,53 @@ def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
     assert r.exit_code == 2 and "--policy-run" in r.output
     r = CliRunner().invoke(eval_app, args + ["--policies", "random,greedy"])
     assert r.exit_code == 2 and "greedy" in r.output and "oracle" in r.output
+
+
+def test_pipeline_policy_steps_run_and_skip(env, tmp_path):
+    """The pipeline's train-policy / eval-policy kinds: run, then skip (train done by plan.json's rounds)."""
+    import json
+
+    from t2s_data.pipeline import load, run as run_pipeline
+
+    import zarr
+
+    g = zarr.open_group(str(env["store"]), mode="r+")
+    g.attrs["stages"] = {**g.attrs.get("stages", {}), "encode": {"config": {}}, "charts": {"config": {}}}
+    f = tmp_path / "p.toml"
+    f.write_text(f"""
+[[step]]
+stage = "train-policy"
+store = "{env['store']}"
+diffusion = "{env['diff']}"
+contrastive = "{env['cl']}"
+out = "policy"
+epochs = 1
+budget = {BUDGET}
+envs = 2
+batch_size = 4
+updates_per_step = 2
+hidden = 16
+device = "cpu"
+threads = 1
+
+[[step]]
+stage = "eval-policy"
+store = "{env['store']}"
+diffusion = ["{env['diff']}"]
+policies = ["random", "even", "rl"]
+policy_run = "policy"
+budget = {BUDGET}
+split = "val"
+sample_steps = 2
+points = 300
+gallery = 0
+device = "cpu"
+out = "report"
+""")
+    res = run_pipeline(load(f))
+    assert [o.action for o in res.outcomes] == ["ran", "ran"]
+    rounds = json.loads((tmp_path / "policy" / "plan.json").read_text())["rounds"]
+    assert (tmp_path / "policy" / f"step-{rounds:09d}.ckpt").is_file()
+    table = json.loads((tmp_path / "report" / "report.json").read_text())["table"]
+    assert {r["policy"] for r in table} == {"random", "even", "rl"}
+    assert [o.action for o in run_pipeline(load(f)).outcomes] == ["skipped", "skipped"]

@@ -215,6 +215,7 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
     opt = torch.optim.Adam(q_net.parameters(), lr=cfg.lr)
     replay = ReplayBuffer(cfg.replay_size, recon.feature_dim, recon.n_actions)
     plan = round_plan(len(objs), cfg.envs, cfg.epochs, cfg.seed)
+    (out / "plan.json").write_text(json.dumps({"rounds": len(plan), "objects": len(objs)}) + "\n")  # for `status`
     step, updates, episodes = 0, 0, 0
     latest = latest_checkpoint(out)
     if latest is not None:
