@@ -97,5 +97,11 @@ def test_recipes_that_are_not_data_parallel_refuse_several_ranks(monkeypatch, tm
 
     for k, v in {"RANK": "0", "WORLD_SIZE": "2", "LOCAL_RANK": "0"}.items():
         monkeypatch.setenv(k, v)
+    from t2s_train.recipes import policy, vqvae
+
     with pytest.raises(ConfigError, match="not data-parallel.*WORLD_SIZE=2"):
         run(ContrastiveTrainConfig.for_preset("tiny", tmp_path / "s.zarr", tmp_path / "o", tmp_path / "vq"))
+    with pytest.raises(ConfigError, match="vqvae is not data-parallel"):
+        vqvae.run(vqvae.TrainConfig.for_preset("tiny", tmp_path / "s.zarr", tmp_path / "o"))
+    with pytest.raises(ConfigError, match="policy is not data-parallel"):
+        policy.run(policy.PolicyTrainConfig.for_preset("tiny", tmp_path / "s.zarr", tmp_path / "d", tmp_path / "o"))

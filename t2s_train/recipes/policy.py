@@ -180,6 +180,9 @@ def _load_cache(recon, d: dict[str, Any]) -> None:
 
 def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) -> PolicyTrainResult:
     """Train (or resume) the DQN grasp policy of ``cfg``; returns the last round's metrics."""
+    from ..distributed import require_single_process
+
+    require_single_process("t2s-train policy", "its episodes are sequential reconstructions, not batches")
     from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
     from ..policy.agents import QNetwork, ReplayBuffer, copy_target, dqn_loss, epsilon_at, epsilon_greedy
     from ..policy.env import GraspEnv, ReconSettings, Reconstructor

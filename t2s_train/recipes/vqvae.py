@@ -342,6 +342,9 @@ def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> Train
 
     ``progress(total)``, if given, returns a context manager yielding ``advance(n)`` (as for stages).
     """
+    from ..distributed import require_single_process
+
+    require_single_process("t2s-train vqvae", "its dead-code restarts draw from each rank's batch")
     import torch
 
     from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
