@@ -20,7 +20,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -50,8 +50,14 @@ class ReconstructConfig:
     limit: int | None = None
     device: str = "auto"
     force: bool = False
+    refine_steps: int = 0  # touch-consistency refinement of the sampled latent (``refine_latent``); 0 = off
+    refine_lr: float = 0.05
+    refine_prior: float = 1.0
 
     def validate(self) -> None:
+        if self.refine_steps < 0 or self.refine_lr <= 0 or self.refine_prior < 0:
+            raise ConfigError(f"--refine-steps ≥ 0, --refine-lr > 0 and --refine-prior ≥ 0 expected, got "
+                              f"{self.refine_steps}, {self.refine_lr}, {self.refine_prior}")
         if self.touches < 0:
             raise ConfigError(f"--touches must be ≥ 0, got {self.touches}")
         if self.actions not in ACTION_CHOICES:
@@ -80,6 +86,100 @@ def chosen_actions(n: int, total: int, how: str = "first") -> list[int]:
     if how == "first":
         return list(range(n))
     return sorted({int(round(i * total / n)) % total for i in range(n)}) if n else []
+
+
+def sample_sdf(sdf: torch.Tensor, points: torch.Tensor, grid_origin, voxel_size: float) -> torch.Tensor:
+    """Trilinear T-SDF values (B, P) at canonical points (B, P, 3) of grids sdf (B, R, R, R) (index order xyz).
+
+    Node (i, j, k) sits at origin + (i, j, k) · voxel_size; points outside the grid take the border value.
+    Differentiable in ``sdf`` (``F.grid_sample``, align_corners=True).
+    """
+    import torch.nn.functional as F
+
+    R = sdf.shape[-1]
+    o = torch.as_tensor(np.asarray(grid_origin, np.float32), device=points.device, dtype=points.dtype)
+    u = (points - o) / (float(voxel_size) * (R - 1)) * 2 - 1  # [-1, 1] per axis (x, y, z)
+    grid = u.flip(-1)[:, :, None, None, :]  # grid_sample's last dim is (W, H, D) = (z, y, x)
+    return F.grid_sample(sdf[:, None], grid.to(sdf.dtype), mode="bilinear", padding_mode="border",
+                         align_corners=True)[:, 0, :, 0, 0]
+
+
+def decode_with(decoder, z: torch.Tensor, occupancy: torch.Tensor | None = None, quantize: bool = True
+                ) -> torch.Tensor:
+    """T-SDF (B, R, R, R) of latents z through a VQ-VAE (``decode``) or a FusionDecoder (with ``occupancy``)."""
+    from .models.fusion import FusionDecoder
+
+    if isinstance(decoder, FusionDecoder):
+        if occupancy is None:
+            R = decoder.vq_config.resolution
+            occupancy = torch.zeros((z.shape[0], 1, R, R, R), dtype=z.dtype, device=z.device)
+        return decoder(z, occupancy, quantize=quantize)[:, 0]
+    return decoder.decode(z, quantize=quantize)[:, 0]
+
+
+def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(-1.0, -1.0, -1.0),
+                  voxel_size: float | None = None, steps: int = 20, lr: float = 0.05, prior: float = 1.0,
+                  occupancy: torch.Tensor | None = None, max_points: int = 4096, seed: int = 0) -> torch.Tensor:
+    """Touch-consistency refinement of sampled latents (our extension beyond the paper; docs/models.md).
+
+    z (B, C, r, r, r) in the VQ-VAE's latent units; points: per row the observed touch points (P_b, 3),
+    canonical frame (rows with none are returned unchanged). ``steps`` Adam steps (lr ``lr``) on z minimise
+
+        L(z) = mean_p |SDF_z(p)| / τ  +  prior · mean((z − z_s)²) / var(z_s)
+
+    with SDF_z the decoded T-SDF (trilinear at p), τ = one voxel, z_s the sampled latent: the touched
+    points are on the surface (DeepSDF / TouchSDF-style latent optimisation, here with the sample as
+    the prior instead of a zero-mean code). The codebook snap is a straight-through estimator
+    (z + (q(z) − z) detached), so the refined latent still decodes through the quantiser. ``decoder``
+    is a VQ-VAE or a FusionDecoder (then ``occupancy`` (B, 1, R, R, R) is its touch voxels). Each row
+    uses at most ``max_points`` points (a seeded random subset). Returns the refined z (detached).
+    """
+    from .models.fusion import FusionDecoder
+
+    if steps <= 0 or not any(len(p) for p in points):
+        return z.detach()
+    p0 = next(decoder.parameters())
+    dev, dt = p0.device, p0.dtype
+    quant = decoder.quantize
+    R = decoder.vq_config.resolution if isinstance(decoder, FusionDecoder) else decoder.config.resolution
+    h = 2.0 / (R - 1) if voxel_size is None else float(voxel_size)
+    rng = np.random.default_rng(seed)
+    rows = [b for b, p in enumerate(points) if len(p)]  # only rows with touches are optimised
+    n = max(1, min(max_points, max(len(points[b]) for b in rows)))
+    pts = np.zeros((len(rows), n, 3), np.float32)
+    w = np.zeros((len(rows), n), np.float32)
+    for k, b in enumerate(rows):
+        p = np.asarray(points[b], np.float32).reshape(-1, 3)
+        if len(p) > n:
+            p = p[rng.choice(len(p), n, replace=False)]
+        pts[k, : len(p)], w[k, : len(p)] = p, 1.0 / len(p)
+    pts_t, w_t = torch.from_numpy(pts).to(dev, dt), torch.from_numpy(w).to(dev, dt)
+    sel = torch.as_tensor(rows, device=z.device)
+    z0 = z.detach()[sel].to(dev, dt)
+    var = z0.flatten(1).var(1).clamp(min=1e-8)
+    zr = z0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([zr], lr=lr)
+    occ = None if occupancy is None else occupancy[sel.to(occupancy.device)].to(dev, dt)
+    req = [q.requires_grad for q in decoder.parameters()]
+    for q in decoder.parameters():
+        q.requires_grad_(False)
+    try:
+        with torch.enable_grad():
+            for _ in range(int(steps)):
+                zq = zr + (quant.lookup(quant.codes(zr)) - zr).detach()
+                sdf = decode_with(decoder, zq, occ, quantize=False)
+                surf = (sample_sdf(sdf, pts_t, grid_origin, h).abs() * w_t).sum(1) / h
+                prox = ((zr - z0) ** 2).flatten(1).mean(1) / var
+                loss = (surf + prior * prox).sum()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+    finally:
+        for q, r_ in zip(decoder.parameters(), req):
+            q.requires_grad_(r_)
+    out = z.detach().clone()
+    out[sel] = zr.detach().to(out.device, out.dtype)
+    return out
 
 
 def _touch_fingers(model_config: dict[str, Any]) -> int | None:
@@ -138,6 +238,8 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
             raise CheckpointError(f"--fusion {cfg.fusion} and --diffusion {cfg.diffusion} were trained on latents of "
                                   "different VQ-VAE checkpoints")
         require_touch_points(g, cfg.store)
+    if cfg.refine_steps > 0:
+        require_touch_points(g, cfg.store)
     if "touch" in sources:
         if "charts" not in g:
             raise StoreError(f"mode {mode} needs `charts` but store {cfg.store} has none; run "
@@ -171,7 +273,8 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     M = len(idx)
     root = zarr.open_group(str(out), mode="w")
     root.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "gt_store": str(cfg.store),
-                       "method": f"touch2shape-{mode}" + ("+fusion" if fusion is not None else ""),
+                       "method": f"touch2shape-{mode}" + ("+fusion" if fusion is not None else "")
+                       + (f"+refine{cfg.refine_steps}" if cfg.refine_steps > 0 else ""),
                        "settings": {**cfg.to_dict(), "mode": mode, "actions_used": acts,
                                     "vqvae": str(vq_path)}})
     ids_arr = root.create_array("ids", shape=(M,), dtype=str, chunks=(M,), dimension_names=["object"], fill_value="")
@@ -197,15 +300,20 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                 cond["view"] = np.stack([np.asarray(g["view/rgb"][int(idx[r])]) for r in rows])
             z = sample(model, sched, cond, steps=cfg.steps, guidance=cfg.guidance,
                        seed=cfg.seed * 1_000_003 + int(idx[rows[0]]))
-            with torch.no_grad():
-                if fusion is not None:
-                    from .models.fusion import voxelize_points
+            need_pts = fusion is not None or (cfg.refine_steps > 0 and acts)
+            pts = [touch_points(g, int(idx[r]), acts) for r in rows] if need_pts else None
+            occ = None
+            if fusion is not None:
+                from .models.fusion import voxelize_points
 
-                    occ = torch.from_numpy(np.stack([voxelize_points(touch_points(g, int(idx[r]), acts), R, origin,
-                                                                     voxel) for r in rows]))[:, None]
-                    sdf = fusion(z.to(device), occ.to(device))[:, 0].float().cpu().numpy()
-                else:
-                    sdf = vqvae.decode(z.to(device))[:, 0].float().cpu().numpy()
+                occ = torch.from_numpy(np.stack([voxelize_points(p, R, origin, voxel) for p in pts]))[:, None]
+                occ = occ.to(device)
+            dec = fusion if fusion is not None else vqvae
+            if cfg.refine_steps > 0 and acts:
+                z = refine_latent(dec, z.to(device), pts, origin, voxel, steps=cfg.refine_steps, lr=cfg.refine_lr,
+                                  prior=cfg.refine_prior, occupancy=occ, seed=cfg.seed + int(idx[rows[0]]))
+            with torch.no_grad():
+                sdf = decode_with(dec, z.to(device), occ).float().cpu().numpy()
             for k, r in enumerate(rows):
                 s = sdf[k]
                 sdf_arr[r] = s
@@ -220,7 +328,8 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                     previews.append(_preview(s, np.asarray(g["sdf"][int(idx[r])]), origin, voxel,
                                              out.with_name(f"{out.stem}-{ids_all[idx[r]].replace('/', '_')}.png"),
                                              f"{ids_all[idx[r]]}: {mode}, {len(acts)} grasps"
-                                             + (" + fusion" if fusion is not None else "")))
+                                             + (" + fusion" if fusion is not None else "")
+                                             + (" + refined" if cfg.refine_steps > 0 and acts else "")))
                 advance(1)
     root.create_array("status/reconstruct", shape=(M,), dtype="uint8", chunks=(M,), dimension_names=["object"],
                       attributes={"codes": {"1": "ok", "2": "failed"}})[:] = status
@@ -263,6 +372,10 @@ def reconstruct(
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
     force: bool = typer.Option(False, "--force", help="overwrite --out"),
+    refine_steps: int = typer.Option(0, "--refine-steps", help="Adam steps of touch-consistency refinement of the "
+                                     "sampled latent (our extension; 0 = off, the paper's pipeline)"),
+    refine_lr: float = typer.Option(0.05, "--refine-lr", help="refinement Adam learning rate (latent units)"),
+    refine_prior: float = typer.Option(1.0, "--refine-prior", help="weight of the stay-near-the-sample term"),
 ) -> None:
     """Reconstruct shapes from touches (and the view): DDIM latent sampling, VQ-VAE or fusion decoding."""
     from t2s_data.ui import console, progress_bar
@@ -272,7 +385,8 @@ def reconstruct(
     cfg = ReconstructConfig(store.expanduser().absolute(), diffusion.expanduser().absolute(),
                             out.expanduser().absolute(), fusion.expanduser().absolute() if fusion else None,
                             vqvae.expanduser().absolute() if vqvae else None, touches, actions, split, steps,
-                            guidance, seed, batch_size, previews, limit, device, force)
+                            guidance, seed, batch_size, previews, limit, device, force, refine_steps, refine_lr,
+                            refine_prior)
     import functools
 
     res = run(cfg, progress=functools.partial(progress_bar, "reconstruct"))

@@ -60,8 +60,13 @@ class ReconSettings:
     draws: int = 1  # CD averaged over this many seeded draws
     seed: int = 0  # of x_T, the loss draws and the CD samples
     batch_size: int = 8  # rows per UNet / decoder call
+    refine_steps: int = 0  # touch-consistency refinement before decoding (t2s_train.reconstruct.refine_latent)
+    refine_lr: float = 0.05
+    refine_prior: float = 1.0
 
     def validate(self) -> None:
+        if self.refine_steps < 0:
+            raise ConfigError(f"--refine-steps must be ≥ 0, got {self.refine_steps}")
         for k in ("sample_steps", "loss_draws", "points", "draws", "batch_size"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"--{k.replace('_', '-')} must be ≥ 1, got {getattr(self, k)}")
@@ -324,8 +329,18 @@ class Reconstructor:
         vq = self._require_decoder()
         z = torch.stack(self.latents(rows)) if rows else torch.zeros((0,) + self.latent_shape)
         out = []
-        for b in range(0, len(z), self.settings.batch_size):
-            out.append(vq.decode(z[b:b + self.settings.batch_size].to(self.device))[:, 0].float().cpu().numpy())
+        s = self.settings
+        for b in range(0, len(z), s.batch_size):
+            zb = z[b:b + s.batch_size].to(self.device)
+            if s.refine_steps > 0:  # pass-through to t2s_train.reconstruct.refine_latent (docs/models.md)
+                from ..recipes.fusion import grid_of, touch_points
+                from ..reconstruct import refine_latent
+
+                origin, voxel, _ = grid_of(self.g)
+                pts = [touch_points(self.g, int(i), list(a)) for i, a in (key_of(*r) for r in rows[b:b + s.batch_size])]
+                zb = refine_latent(vq, zb, pts, origin, voxel, steps=s.refine_steps, lr=s.refine_lr,
+                                   prior=s.refine_prior)
+            out.append(vq.decode(zb)[:, 0].float().cpu().numpy())
             self.counts["decodes"] += len(out[-1])
         return np.concatenate(out) if out else np.zeros((0,) * 4, np.float32)
 

@@ -1,0 +1,177 @@
+"""Touches improve the reconstruction (issue 6's bar): CD falls with the number of grasps on held-out shapes.
+
+Built in the test, on one thread: synthetic T-SDFs (spheres and boxes, 32³), a VQ-VAE trained on the
+train shapes (real optimiser steps), and for the held-out shapes the touch points of the ActiveVT
+grasp protocol simulated by t2s_data (pybullet hand + depth sensor, ``simulate_object``) on their
+meshes. The reconstruction starts from a latent that knows nothing about the object (the mean of
+the train latents, standing in for a 0-grasp diffusion sample) and is refined with the touch
+points of the first n grasps (``t2s_train.reconstruct.refine_latent``). CD (canonical frame, L2
+Chamfer, pred↔GT surface samples) must fall from 0 to 1 to 5 grasps by clear margins. The decoder of
+a 120-step VQ-VAE limits how well any latent can fit a shape, so the gains are modest (−16 % / −24 %).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+R = 16
+H = 2.0 / (R - 1)
+TRUNC = 0.5  # ≈ 4 voxels at 16³ (64³ T-SDFs use 0.2 ≈ 6 voxels)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _grid():
+    ax = -1 + H * np.arange(R)
+    return np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1)
+
+
+def _shapes(rng, n):
+    """n (kind, centre, size) with kinds alternating sphere / box; sizes so that shapes stay inside [-0.8, 0.8]."""
+    out = []
+    for i in range(n):
+        c = rng.uniform(-0.15, 0.15, 3)
+        if i % 2 == 0:
+            out.append(("sphere", c, np.full(3, rng.uniform(0.4, 0.7))))
+        else:
+            out.append(("box", c, rng.uniform(0.3, 0.6, 3)))  # half extents
+    return out
+
+
+def _tsdf(kind, c, s, X):
+    if kind == "sphere":
+        d = np.linalg.norm(X - c, axis=-1) - s[0]
+    else:
+        q = np.abs(X - c) - s
+        d = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+    return np.clip(d, -TRUNC, TRUNC).astype(np.float32)
+
+
+def _mesh(kind, c, s):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=s[0]) if kind == "sphere" else \
+        trimesh.creation.box(extents=2 * s)
+    m.apply_translation(c)
+    return m
+
+
+def _touch_points(mesh, n_actions):
+    """Simulated grasp touches (t2s_data.stages.touch.simulate_object) → per action the canonical contact points."""
+    from t2s_data.stages.touch import TOUCH, TouchConfig, simulate_object
+
+    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    lo, hi = V.min(0), V.max(0)
+    mid, s = (lo + hi) / 2, (1 / 3.1) / float((hi - lo).max())  # ActiveVT's sim frame (PROTOCOLS.md)
+    t = simulate_object((V - mid) * s, F, TouchConfig(store="unused", patch_points=64), "obj")
+    return [(t.points[a][t.status[a] == TOUCH].reshape(-1, 3) / s + mid) for a in range(n_actions)]
+
+
+def _train_vqvae(sdf, steps=120):
+    """A tiny VQ-VAE (latent 3 × 8³) trained on the T-SDFs: L1, 5× weight within 0.3 of the surface.
+
+    For speed the autoencoder is trained without the codebook (a few hundred steps were needed with
+    it), then the codebook is set to a random subset of the encoded train latents (k-means-style
+    initialisation): the refined latents still decode through the quantiser.
+    """
+    from t2s_train.models.vqvae import VQVAE, get_preset
+
+    torch.manual_seed(0)
+    vq = VQVAE(get_preset("tiny", resolution=R, ch_mult=(1, 2), n_embed=128))
+    opt = torch.optim.Adam(vq.parameters(), lr=3e-3, betas=(0.5, 0.9))
+    x = torch.from_numpy(sdf)[:, None]
+    g = torch.Generator().manual_seed(0)
+    for _ in range(steps):
+        b = x[torch.randint(0, len(x), (4,), generator=g)]
+        loss = ((vq.decode(vq.encode(b), quantize=False) - b).abs() * (1 + 4 * (b.abs() < 0.3))).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    vq.eval()
+    with torch.no_grad():
+        flat = vq.encode(x).movedim(1, -1).reshape(-1, vq.config.z_channels)
+        vq.quantize.embedding.weight.copy_(flat[torch.randperm(len(flat), generator=g)[: vq.config.n_embed]])
+    return vq
+
+
+def _cd(sdf, gt_pts, rng):
+    from t2s_data.preview import marching_cubes_mesh
+    from t2s_train.metrics import sample_surface
+    from t2s_train.shape_metrics import chamfer_l2
+
+    v, f = marching_cubes_mesh(sdf, (-1.0, -1.0, -1.0), H)
+    return chamfer_l2(sample_surface(v, f, 4000, rng), gt_pts)
+
+
+def test_touch_refinement_lowers_cd_with_more_grasps_on_held_out_shapes():
+    from t2s_train.metrics import sample_surface
+    from t2s_train.reconstruct import decode_with, refine_latent
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    X = _grid()
+    train, held = _shapes(rng, 12), _shapes(rng, 3)
+    vq = _train_vqvae(np.stack([_tsdf(*s, X) for s in train]))
+    t1 = time.perf_counter()
+    with torch.no_grad():
+        lat = vq.encode(torch.from_numpy(np.stack([_tsdf(*s, X) for s in train]))[:, None])
+    # the train latent nearest to the mean: a plausible shape that knows nothing of the held-out object
+    z_prior = lat[int(((lat - lat.mean(0)) ** 2).flatten(1).sum(1).argmin())][None]
+    grasps = (0, 1, 5)
+    rows, gts = [], []
+    for kind, c, s in held:
+        mesh = _mesh(kind, c, s)
+        gts.append(np.asarray(sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), 4000, rng)))
+        per_action = _touch_points(mesh, max(grasps))
+        rows += [np.concatenate(per_action[:n]) if n else np.zeros((0, 3), np.float32) for n in grasps]
+    t2 = time.perf_counter()
+    z = refine_latent(vq, z_prior.expand(len(rows), -1, -1, -1, -1), rows, steps=40, lr=0.05, prior=0.1)
+    with torch.no_grad():
+        sdf = decode_with(vq, z).numpy()
+    cds = {n: [_cd(sdf[k * len(grasps) + j], gts[k], np.random.default_rng(1)) for k in range(len(held))]
+           for j, n in enumerate(grasps)}
+    print(f"vq {t1 - t0:.1f} s, touches {t2 - t1:.1f} s, refine {time.perf_counter() - t2:.1f} s")
+    mean = {n: float(np.mean(v)) for n, v in cds.items()}
+    print("CD (canonical L2) by grasps:", {n: round(v, 5) for n, v in mean.items()},
+          f"{time.perf_counter() - t0:.1f} s")
+    # measured (3 held-out shapes): 0.0450 → 0.0380 → 0.0343 (84 % and 76 % of the 0-grasp CD)
+    assert mean[1] < 0.95 * mean[0], mean
+    assert mean[5] < 0.85 * mean[0], mean
+    assert mean[5] < mean[1], mean
+    assert all(a > b for a, b in zip(cds[0], cds[5])), cds  # most held-out shapes improve, not just the mean
+
+
+def test_refine_latent_mechanics():
+    """No points → unchanged; points → the decoded |SDF| at them falls; the decoder's weights are untouched."""
+    from t2s_train.models.vqvae import VQVAE, get_preset
+    from t2s_train.reconstruct import decode_with, refine_latent, sample_sdf
+
+    torch.manual_seed(0)
+    vq = VQVAE(get_preset("tiny", resolution=16, n_embed=32)).eval()
+    z = vq.encode(torch.from_numpy(_tsdf("sphere", np.zeros(3), np.full(3, 0.5), np.stack(np.meshgrid(
+        *(np.linspace(-1, 1, 16),) * 3, indexing="ij"), -1)))[None, None])
+    z = z.detach()
+    assert torch.equal(refine_latent(vq, z, [np.zeros((0, 3))]), z)
+    # trilinear sampling reproduces grid values at the nodes and interpolates linearly between them
+    g = torch.arange(16.0)[:, None, None].expand(16, 16, 16)[None]  # value = i (x index)
+    p = torch.tensor([[[-1.0, 0.3, 0.1], [-1 + 2 / 15 * 2.5, 0.0, 0.0]]])
+    assert torch.allclose(sample_sdf(g, p, (-1.0, -1.0, -1.0), 2 / 15), torch.tensor([[0.0, 2.5]]), atol=1e-5)
+    pts = np.random.default_rng(0).normal(size=(200, 3)) * 0.1 + np.array([0.6, 0.0, 0.0])
+    before = [p.detach().clone() for p in vq.parameters()]
+    with torch.no_grad():
+        f0 = sample_sdf(decode_with(vq, z), torch.from_numpy(pts).float()[None], (-1.0,) * 3, 2 / 15).abs().mean()
+    z2 = refine_latent(vq, z, [pts], steps=30, lr=0.05, prior=0.0)
+    with torch.no_grad():
+        f1 = sample_sdf(decode_with(vq, z2), torch.from_numpy(pts).float()[None], (-1.0,) * 3, 2 / 15).abs().mean()
+    assert f1 < 0.7 * f0, (float(f0), float(f1))
+    assert all(torch.equal(a, b) and b.requires_grad for a, b in zip(before, vq.parameters()))
