@@ -125,9 +125,10 @@ def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(
     z (B, C, r, r, r) in the VQ-VAE's latent units; points: per row the observed touch points (P_b, 3),
     canonical frame (rows with none are returned unchanged). ``steps`` Adam steps (lr ``lr``) on z minimise
 
-        L(z) = mean_p |SDF_z(p)| / τ  +  prior · mean((z − z_s)²) / var(z_s)
+        z = z_s + σ_s u,   L(u) = mean_p |SDF_z(p)| / τ  +  prior · mean(u²)
 
-    with SDF_z the decoded T-SDF (trilinear at p), τ = one voxel, z_s the sampled latent: the touched
+    over u (starting at 0), with SDF_z the decoded T-SDF (trilinear at p), τ = one voxel, z_s the sampled
+    latent and σ_s its standard deviation (so ``lr`` is a step in units of σ_s): the touched
     points are on the surface (DeepSDF / TouchSDF-style latent optimisation, here with the sample as
     the prior instead of a zero-mean code). The codebook snap is a straight-through estimator
     (z + (q(z) − z) detached), so the refined latent still decodes through the quantiser. ``decoder``
@@ -156,9 +157,9 @@ def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(
     pts_t, w_t = torch.from_numpy(pts).to(dev, dt), torch.from_numpy(w).to(dev, dt)
     sel = torch.as_tensor(rows, device=z.device)
     z0 = z.detach()[sel].to(dev, dt)
-    var = z0.flatten(1).var(1).clamp(min=1e-8)
-    zr = z0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([zr], lr=lr)
+    sigma = z0.flatten(1).std(1).clamp(min=1e-6)[:, None, None, None, None]
+    u = torch.zeros_like(z0, requires_grad=True)  # z = z_s + σ u: lr and the prior are in units of the sample's std
+    opt = torch.optim.Adam([u], lr=lr)
     occ = None if occupancy is None else occupancy[sel.to(occupancy.device)].to(dev, dt)
     req = [q.requires_grad for q in decoder.parameters()]
     for q in decoder.parameters():
@@ -166,10 +167,11 @@ def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(
     try:
         with torch.enable_grad():
             for _ in range(int(steps)):
+                zr = z0 + sigma * u
                 zq = zr + (quant.lookup(quant.codes(zr)) - zr).detach()
                 sdf = decode_with(decoder, zq, occ, quantize=False)
                 surf = (sample_sdf(sdf, pts_t, grid_origin, h).abs() * w_t).sum(1) / h
-                prox = ((zr - z0) ** 2).flatten(1).mean(1) / var
+                prox = (u ** 2).flatten(1).mean(1)
                 loss = (surf + prior * prox).sum()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -178,7 +180,7 @@ def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(
         for q, r_ in zip(decoder.parameters(), req):
             q.requires_grad_(r_)
     out = z.detach().clone()
-    out[sel] = zr.detach().to(out.device, out.dtype)
+    out[sel] = (z0 + sigma * u).detach().to(out.device, out.dtype)
     return out
 
 

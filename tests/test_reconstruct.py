@@ -358,6 +358,31 @@ def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, tmp_path
     assert r.exit_code == 2 and "--force" in r.output
 
 
+def test_reconstruct_refine_steps_fit_the_touch_points(env, diff_run, tmp_path):
+    """--refine-steps: the decoded T-SDF is nearer zero at the grasps' touch points; 0 grasps are left alone."""
+    import zarr
+
+    from t2s_train.recipes.fusion import touch_points
+    from t2s_train.reconstruct import ReconstructConfig, run, sample_sdf
+
+    def recon(name, touches, steps):
+        run(ReconstructConfig(env["store"], diff_run, tmp_path / name, touches=touches, split="all", steps=3,
+                              previews=0, device="cpu", refine_steps=steps, refine_lr=0.1, refine_prior=0.0))
+        return zarr.open_group(str(tmp_path / name), mode="r")
+
+    g = zarr.open_group(str(env["store"]), mode="r")
+    plain, refined = recon("plain.zarr", 2, 0), recon("refined.zarr", 2, 15)
+    assert refined.attrs["method"] == "touch2shape-T+refine15" and refined.attrs["settings"]["refine_steps"] == 15
+
+    def at_touches(out):
+        return np.mean([float(sample_sdf(torch.from_numpy(np.asarray(out["sdf"][i]))[None],
+                                         torch.from_numpy(touch_points(g, i, [0, 1])).float()[None],
+                                         (-1.0, -1.0, -1.0), 2 / (R - 1)).abs().mean()) for i in range(N_OBJ)])
+
+    assert at_touches(refined) < 0.8 * at_touches(plain), (at_touches(refined), at_touches(plain))
+    np.testing.assert_array_equal(recon("r0.zarr", 0, 15)["sdf"][:], recon("p0.zarr", 0, 0)["sdf"][:])
+
+
 def test_reconstruct_refuses_missing_stages_and_mismatches(env, diff_run, tmp_path):
     from t2s_train.errors import CheckpointError, ConfigError, StoreError
     from t2s_train.reconstruct import ReconstructConfig, run

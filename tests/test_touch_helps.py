@@ -25,10 +25,16 @@ TRUNC = 0.5  # ≈ 4 voxels at 16³ (64³ T-SDFs use 0.2 ≈ 6 voxels)
 
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
-    n = torch.get_num_threads()
+    """One torch thread, and one numba thread for the touch renderer: its parallel workers left running made
+    the torch steps after the simulation 20× slower on 2 shared cores."""
+    import numba
+
+    n, nb = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(1)
+    numba.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+    numba.set_num_threads(nb)
 
 
 def _grid():
