@@ -12,13 +12,8 @@ $(VENV)/.t2s-installed: pyproject.toml scripts/setup.sh
 setup: $(VENV)/.t2s-installed
 
 demo: setup
-	$(BIN)/t2s-data sdf --dataset demo --limit 50 --store $(DEMO_DIR)/demo.zarr
-	$(BIN)/t2s-data render-touch --store $(DEMO_DIR)/demo.zarr --mode grasp
-	$(BIN)/t2s-data render-view --store $(DEMO_DIR)/demo.zarr
-	$(BIN)/t2s-data info $(DEMO_DIR)/demo.zarr
-	$(BIN)/t2s-data show $(DEMO_DIR)/demo.zarr --id pybullet/duck --out $(DEMO_DIR)/duck.png
-	$(BIN)/t2s-data show $(DEMO_DIR)/demo.zarr --id procedural/torus --out $(DEMO_DIR)/torus.png
-	$(BIN)/t2s-data show $(DEMO_DIR)/demo.zarr --id pybullet/duck --touch --out $(DEMO_DIR)/duck-touch.png
+	$(BIN)/t2s-data pipeline run pipelines/demo.toml --set workdir=$(abspath $(DEMO_DIR))
+	@echo "report: $(abspath $(DEMO_DIR))/report/index.md"
 
 test: setup
 	$(BIN)/python -m pytest -q tests
