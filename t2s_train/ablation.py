@@ -104,7 +104,8 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
         log(f"reconstruct {name} → {rec}")
         res = run_reconstruct(ReconstructConfig(cfg.store, diffusions[key], rec, fu_run if spec["fusion"] else None,
                                                 touches=touches, split=cfg.split, steps=cfg.sample_steps,
-                                                seed=cfg.seed, previews=0, device=cfg.device, force=True))
+                                                seed=cfg.seed, previews=0, device=cfg.device, force=True,
+                                                refine_steps=0))  # the paper's rows: no test-time refinement
         m = run_metric(MetricConfig("cd", rec, Path(cfg.store), **{"jobs": 1, **cfg.metric}))
         rows.append({**row, "status": "ok", "objects": res.objects, "empty": res.failed,
                      "cd_mean": m.summary["all"]["mean"], "cd_median": m.summary["all"]["median"],
