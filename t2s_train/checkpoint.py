@@ -99,3 +99,22 @@ def resolve_device(device: str) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {device}: CUDA is not available on this machine; use --device cpu or auto")
     return dev
+
+
+def metrics_io(path: Path, columns: list[str], rows=None, upto: int | None = None):
+    """A run's metrics.csv: without ``rows``, its rows up to step ``upto`` (a resumed run keeps those);
+    with ``rows``, write them (atomically, through a .tmp file) under ``columns``."""
+    import csv
+
+    if rows is None:
+        if not path.is_file():
+            return []
+        with open(path, newline="") as f:
+            return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in columns})
+    tmp.replace(path)

@@ -21,7 +21,6 @@ optimiser, step, ``latent_shape``, ``fingers``, the latents' VQ-VAE SHA-256) and
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import time
@@ -170,18 +169,9 @@ def build_model(cfg: ContrastiveTrainConfig, latent_shape, latent_scale: float =
 
 
 def _metrics_io(path: Path, rows=None, upto: int | None = None):
-    if rows is None:
-        if not path.is_file():
-            return []
-        with open(path, newline="") as f:
-            return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
-    tmp.replace(path)
+    from ..checkpoint import metrics_io
+
+    return metrics_io(path, METRIC_COLUMNS, rows, upto)
 
 
 @torch.no_grad()

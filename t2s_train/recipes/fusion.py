@@ -18,7 +18,6 @@ first max_grasps grasps. The run folder holds ``config.json``, ``step-*.ckpt`` (
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from contextlib import nullcontext
@@ -227,18 +226,9 @@ def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device) -> tuple[
 
 
 def _metrics_io(path: Path, rows=None, upto: int | None = None):
-    if rows is None:
-        if not path.is_file():
-            return []
-        with open(path, newline="") as f:
-            return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
-    tmp.replace(path)
+    from ..checkpoint import metrics_io
+
+    return metrics_io(path, METRIC_COLUMNS, rows, upto)
 
 
 def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) -> FusionResult:
