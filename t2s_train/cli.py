@@ -86,6 +86,13 @@ def diffusion(
     ckpt_every: int = typer.Option(200, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     touch_encoder: Optional[Path] = typer.Option(None, "--touch-encoder",
                                                  help="t2s-train contrastive run: initialise the touch tokens from it"),
+    max_grasps: Optional[int] = typer.Option(None, "--max-grasps",
+                                             help="touch condition: at most this many grasps per object (default: the "
+                                                  "config's; reconstruction and the policy can use no more)"),
+    conditioning: Optional[str] = typer.Option(None, "--conditioning",
+                                               help="touch condition: crossattn (tokens, the paper) or hybrid (LDM's: "
+                                                    "also a spatial touch grid concatenated to z_t); default: the config's"),
+    threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
     """Train the conditional latent diffusion (resumes from the latest checkpoint in --out)."""
     from rich.table import Table
@@ -97,8 +104,12 @@ def diffusion(
     cfg = DiffusionTrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(),
                                           vqvae.expanduser().absolute(), mode=mode, steps=steps,
                                           batch_size=batch_size, lr=lr, seed=seed, device=device,
-                                          ckpt_every=ckpt_every,
+                                          ckpt_every=ckpt_every, max_grasps=max_grasps, conditioning=conditioning,
                                           touch_encoder=touch_encoder.expanduser().absolute() if touch_encoder else None)
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
     res = run(cfg, progress=functools.partial(progress_bar, f"diffusion ({config}, {mode})"))
     t = Table(title=f"diffusion ({config}, mode {mode}): {res.out}")
     for col in ("step", "resumed from", "loss", "parameters", "time"):
@@ -203,6 +214,10 @@ def fusion(
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="objects per step (default: the config's)"),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: the config's)"),
     lambda_lr: Optional[float] = typer.Option(None, "--lambda-lr", help="Adam lr of the λ's (default: the config's)"),
+    latent_mix: Optional[float] = typer.Option(None, "--latent-mix",
+                                               help="max weight α of another train object's latent mixed into each "
+                                                    "input latent, α ~ U(0, this); 0 = clean latents (default: the "
+                                                    "config's)"),
     seed: int = typer.Option(0, "--seed", help="seed of batch order and grasp subsets"),
     ckpt_every: int = typer.Option(100, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
@@ -219,7 +234,8 @@ def fusion(
         torch.set_num_threads(threads)
     cfg = FusionTrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(),
                                        vqvae.expanduser().absolute(), steps=steps, batch_size=batch_size, lr=lr,
-                                       lambda_lr=lambda_lr, seed=seed, device=device, ckpt_every=ckpt_every)
+                                       lambda_lr=lambda_lr, latent_mix=latent_mix, seed=seed, device=device,
+                                       ckpt_every=ckpt_every)
     res = run(cfg, progress=functools.partial(progress_bar, f"fusion ({config})"))
     t = Table(title=f"fusion ({config}): {res.out}")
     for col in ("step", "resumed from", "loss", "mean λ", "val L1", "val L1 VQ-VAE", "time"):

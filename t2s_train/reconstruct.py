@@ -225,7 +225,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                               "that encoded its latents with --vqvae")
     vqvae, _, vq_path = load_vqvae(vq_path, device)
     ucfg = model.unet.config
-    lat_shape = tuple(dpay.get("latent_shape") or (ucfg.in_channels,) + (ucfg.latent_size,) * 3)
+    lat_shape = tuple(dpay.get("latent_shape") or (ucfg.out_channels,) + (ucfg.latent_size,) * 3)
     check_latent_compat(vqvae.config, lat_shape, cfg.store)
     origin, voxel, R = grid_of(g)
     if vqvae.config.resolution != R:

@@ -165,7 +165,7 @@ class Reconstructor:
                 ok &= g[f"status/{st}"][:] == OK
         self.ok = ok
         ucfg = self.model.unet.config
-        self.latent_shape = (ucfg.in_channels,) + (ucfg.latent_size,) * 3
+        self.latent_shape = (ucfg.out_channels,) + (ucfg.latent_size,) * 3
         if tuple(g["latent"].shape[1:]) != self.latent_shape:
             raise CheckpointError(f"the diffusion samples latents {self.latent_shape}, store {self.store} holds "
                                   f"{tuple(g['latent'].shape[1:])}")

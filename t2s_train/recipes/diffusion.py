@@ -8,9 +8,12 @@ Steps of one iteration (PROTOCOLS.md "3D VQ-VAE and latent diffusion"):
 2. condition tokens c (B, L, d) from the mode's sources in ``CONDITIONS`` (T: touch charts → one
    token per chart, a random 1…max_grasps grasps per object; V: view tokens; TV: both, one
    modality zeroed with p = 0.5 per object, PROTOCOLS.md); for classifier-free guidance the whole
-   sequence is replaced by the learned null sequence with p = ``p_uncond``;
+   sequence is replaced by the learned null sequence with p = ``p_uncond``; with ``conditioning``
+   "hybrid" (LDM's concat + cross-attention) the same charts also give a spatial touch grid
+   (models/touch_grid.py) concatenated to z_t, zeroed wherever the touch condition is dropped;
 3. t ~ U{0, …, 999}, ε ~ N(0, I), z_t = √ᾱ_t z_0 + √(1 − ᾱ_t) ε (``DDIMScheduler.q_sample``);
-4. L = ‖ε − ε_θ(z_t, t, c)‖² (eps-prediction, L2; paper Eq. 2), one Adam step.
+4. L = ‖ε − ε_θ(z_t, t, c)‖² (eps-prediction, L2; paper Eq. 2), one Adam step
+   (hybrid: ε_θ([z_t, grid(c)], t, c)).
 
 All draws of steps 2–3 come from a generator seeded by (seed, step), so a resumed run repeats an
 uninterrupted one exactly. The run folder holds ``config.json`` (``DiffusionTrainConfig``),
@@ -40,6 +43,10 @@ log = logging.getLogger(__name__)
 
 MODES: dict[str, tuple[str, ...]] = {"T": ("touch",), "V": ("view",), "TV": ("touch", "view")}
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "seconds"]
+
+CONDITIONING = ("crossattn", "hybrid")
+"""How the touch condition enters the UNet: ``crossattn`` = tokens by cross-attention (the paper);
+``hybrid`` = LDM's hybrid: also a spatial touch grid (models/touch_grid.py) concatenated to z_t."""
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     # PROTOCOLS.md, Touch2Shape training: diffusion 1M iterations, lr 1e-5, batch 12
@@ -85,6 +92,10 @@ class ConditionSource:
     def n_tokens(self, cfg: "DiffusionTrainConfig", info: dict[str, Any]) -> int:
         raise NotImplementedError
 
+    def select(self, raw: torch.Tensor, generator: torch.Generator | None, cfg: dict[str, Any]) -> torch.Tensor:
+        """The model input of a raw batch (touch: per-object charts → a random grasp subset); default as is."""
+        return raw
+
     def tokens(self, module: nn.Module, raw: torch.Tensor, train: bool, generator: torch.Generator | None,
                cfg: dict[str, Any]) -> torch.Tensor:
         raise NotImplementedError
@@ -104,12 +115,15 @@ class TouchCondition(ConditionSource):
     def n_tokens(self, cfg, info):
         return cfg.max_grasps * int(info["fingers"])
 
-    def tokens(self, module, raw, train, generator, cfg):
+    def select(self, raw, generator, cfg):
         from ..models.touch_tokens import select_grasps
 
         if raw.ndim == 5:  # per-object charts (B, A, F, 25, 4): training draws the given grasps
             raw = select_grasps(raw, cfg["max_grasps"], generator, min_grasps=cfg["min_grasps"])
-        return module(raw)[0]
+        return raw
+
+    def tokens(self, module, raw, train, generator, cfg):
+        return module(self.select(raw, generator, cfg))[0]
 
 
 class ViewCondition(ConditionSource):
@@ -166,6 +180,7 @@ class DiffusionTrainConfig:
     min_grasps: int = 1
     deterministic: bool = True
     touch_encoder: Path | None = None  # `t2s-train contrastive` run whose touch encoder initialises the touch tokens
+    conditioning: str = "crossattn"  # CONDITIONING: "hybrid" adds the spatial touch grid to the UNet input
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, mode: str = "T",
@@ -194,6 +209,10 @@ class DiffusionTrainConfig:
                               f"{self.p_modality}")
         if not 0 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 0 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
+        if self.conditioning not in CONDITIONING:
+            raise ConfigError(f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")
+        if self.conditioning == "hybrid" and "touch" not in MODES.get(self.mode, ()):
+            raise ConfigError(f"--conditioning hybrid needs a touch condition (--mode T or TV), got --mode {self.mode}")
         if self.touch_encoder is not None and "touch" not in MODES.get(self.mode, ()):
             raise ConfigError(f"--touch-encoder needs a touch condition (--mode T or TV), got --mode {self.mode}")
 
@@ -230,53 +249,142 @@ class DiffusionTrainConfig:
 # ---------------------------------------------------------------------------------------------------
 # The model: condition encoders + UNet (+ the latent scale, a buffer)
 # ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Condition:
+    """What ``LatentDiffusion.context`` returns: tokens (B, L, d) for cross-attention and, for hybrid
+    conditioning, the spatial touch grid (B, S, r, r, r) concatenated to z_t (else None)."""
+
+    tokens: torch.Tensor
+    spatial: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return int(self.tokens.shape[0])
+
+    def repeat_interleave(self, repeats: int, dim: int = 0) -> "Condition":
+        if dim != 0:
+            raise ValueError("Condition.repeat_interleave repeats rows (dim 0) only")
+        return Condition(self.tokens.repeat_interleave(repeats, dim=0),
+                         None if self.spatial is None else self.spatial.repeat_interleave(repeats, dim=0))
+
+    def __getitem__(self, index) -> "Condition":
+        return Condition(self.tokens[index], None if self.spatial is None else self.spatial[index])
+
+    def to(self, *args, **kwargs) -> "Condition":
+        return Condition(self.tokens.to(*args, **kwargs),
+                         None if self.spatial is None else self.spatial.to(*args, **kwargs))
+
+
 class LatentDiffusion(nn.Module):
-    """Condition encoders of a mode and the UNet ε_θ; ``model_config()`` rebuilds it (``from_config``)."""
+    """Condition encoders of a mode and the UNet ε_θ; ``model_config()`` rebuilds it (``from_config``).
+
+    ``conditioning`` "hybrid" (LDM's ``conditioning_key: hybrid``): the UNet's input is z_t
+    concatenated with the spatial touch grid of the same charts (``spatial`` = {"channels",
+    "resolution"}: models/touch_grid.py; the UNet's in_channels = latent + spatial channels), and
+    cross-attention to the tokens stays. The null condition (context None, or ``drop``) has a zero grid.
+    """
 
     def __init__(self, mode: str, unet: dict[str, Any], encoders: dict[str, dict[str, Any]],
-                 token_cfg: dict[str, Any], latent_scale: float = 1.0):
+                 token_cfg: dict[str, Any], latent_scale: float = 1.0, conditioning: str = "crossattn",
+                 spatial: dict[str, Any] | None = None):
         super().__init__()
+        from ..models.touch_grid import SPATIAL_CHANNELS
         from ..models.touch_tokens import TouchTokenConfig, TouchTokenizer
         from ..models.unet3d import UNet3D, UNet3DConfig
         from ..models.view_tokens import ViewTokenConfig, ViewTokenizer
 
         if mode not in MODES:
             raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        if conditioning not in CONDITIONING:
+            raise ConfigError(f"conditioning must be one of {', '.join(CONDITIONING)}, got {conditioning!r}")
         self.mode, self._unet_cfg, self._enc_cfg, self.token_cfg = mode, dict(unet), dict(encoders), dict(token_cfg)
+        self.conditioning = conditioning
+        self.spatial_cfg: dict[str, Any] | None = None
+        if conditioning == "hybrid":
+            if "touch" not in MODES[mode]:
+                raise ConfigError(f"hybrid conditioning needs a touch condition, mode {mode} has none")
+            self.spatial_cfg = {"channels": SPATIAL_CHANNELS, "resolution": 64, **(spatial or {})}
+            if self.spatial_cfg["channels"] != SPATIAL_CHANNELS:
+                raise ConfigError(f"this code makes {SPATIAL_CHANNELS} spatial touch channels, the model config "
+                                  f"asks for {self.spatial_cfg['channels']}")
         self.unet = UNet3D(UNet3DConfig.from_dict(unet))
+        if self.unet.config.in_channels != self.unet.config.out_channels + self.spatial_channels:
+            raise ConfigError(f"UNet in_channels {self.unet.config.in_channels} ≠ latent channels "
+                              f"{self.unet.config.out_channels} + spatial channels {self.spatial_channels}")
         build = {"touch": lambda d: TouchTokenizer(TouchTokenConfig.from_dict(d)),
                  "view": lambda d: ViewTokenizer(ViewTokenConfig.from_dict(d))}
         self.encoders = nn.ModuleDict({n: build[n](encoders[n]) for n in MODES[mode]})
         self.register_buffer("latent_scale", torch.tensor(float(latent_scale)))
 
+    @property
+    def spatial_channels(self) -> int:
+        return 0 if self.spatial_cfg is None else int(self.spatial_cfg["channels"])
+
+    @property
+    def latent_channels(self) -> int:
+        return self.unet.config.out_channels
+
     def model_config(self) -> dict[str, Any]:
-        return {"mode": self.mode, "unet": self._unet_cfg, "encoders": self._enc_cfg, "token_cfg": self.token_cfg}
+        d = {"mode": self.mode, "unet": self._unet_cfg, "encoders": self._enc_cfg, "token_cfg": self.token_cfg}
+        if self.conditioning != "crossattn":  # absent = cross-attention only (checkpoints before hybrid)
+            d.update(conditioning=self.conditioning, spatial=dict(self.spatial_cfg or {}))
+        return d
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "LatentDiffusion":
-        return cls(d["mode"], d["unet"], d["encoders"], d["token_cfg"])
+        return cls(d["mode"], d["unet"], d["encoders"], d["token_cfg"], conditioning=d.get("conditioning", "crossattn"),
+                   spatial=d.get("spatial"))
 
     def context(self, cond: dict[str, torch.Tensor], train: bool = False, generator: torch.Generator | None = None,
-                p_modality: float = 0.0) -> torch.Tensor:
-        """Condition tokens (B, L, context_dim) of raw conditions {source name: batch}.
+                p_modality: float = 0.0) -> Condition:
+        """The condition (``Condition``: tokens (B, L, context_dim), spatial grid if hybrid) of raw
+        conditions {source name: batch}.
 
         TV training: per row, with probability p_modality one of the two modalities (each with
-        probability ½) has its tokens zeroed (PROTOCOLS.md: a modality dropped with p = 0.5).
+        probability ½) has its tokens zeroed (PROTOCOLS.md: a modality dropped with p = 0.5); a
+        dropped touch modality zeroes the spatial touch grid too.
         """
         names = MODES[self.mode]
         missing = [n for n in names if n not in cond]
         if missing:
             raise ConfigError(f"mode {self.mode} needs conditions {list(names)}, missing {missing}")
-        parts = [CONDITIONS[n].tokens(self.encoders[n], cond[n], train, generator, self.token_cfg) for n in names]
+        raw = {n: CONDITIONS[n].select(cond[n], generator, self.token_cfg) for n in names}
+        parts = [CONDITIONS[n].tokens(self.encoders[n], raw[n], train, generator, self.token_cfg) for n in names]
+        spatial = self.spatial(raw["touch"]) if self.spatial_cfg is not None else None
         if train and len(parts) > 1 and p_modality > 0:
             B = parts[0].shape[0]
             drop = torch.rand(B, generator=generator) < p_modality
             which = torch.randint(0, len(parts), (B,), generator=generator)
-            parts = [p * (~(drop & (which == i))).to(p.device, p.dtype)[:, None, None] for i, p in enumerate(parts)]
-        return torch.cat(parts, dim=1)
+            keep = [(~(drop & (which == i))) for i in range(len(parts))]
+            parts = [p * k.to(p.device, p.dtype)[:, None, None] for p, k in zip(parts, keep)]
+            if spatial is not None:
+                spatial = spatial * keep[names.index("touch")].to(spatial.device, spatial.dtype)[:, None, None, None, None]
+        return Condition(torch.cat(parts, dim=1), spatial)
 
-    def forward(self, x_t, t, context=None, drop=None):
-        return self.unet(x_t, t, context, drop)
+    def spatial(self, charts: torch.Tensor) -> torch.Tensor:
+        """The spatial touch grid (B, S, r, r, r) of token-ready charts (B, K, 25, 4), on the model's device."""
+        from ..models.touch_grid import touch_grid
+
+        if self.spatial_cfg is None:
+            raise ConfigError("this diffusion model has no spatial touch condition (conditioning crossattn)")
+        p = next(self.parameters())
+        return touch_grid(charts.to(p.device), self.unet.config.latent_size,
+                          int(self.spatial_cfg["resolution"])).to(p.dtype)
+
+    def forward(self, x_t, t, context: "Condition | torch.Tensor | None" = None, drop=None):
+        """ε_θ(x_t, t, c). ``context`` None = the null condition (null tokens, zero grid); ``drop`` (B,)
+        bool: rows that get the null condition. A bare token tensor is accepted by cross-attention models."""
+        tokens, spatial = (context.tokens, context.spatial) if isinstance(context, Condition) else (context, None)
+        if self.spatial_cfg is not None:
+            B, r = x_t.shape[0], x_t.shape[-1]
+            if spatial is None:
+                if tokens is not None:
+                    raise ValueError("a hybrid model needs a Condition with the spatial grid (model.context(...)), "
+                                     "got bare tokens")
+                spatial = x_t.new_zeros((B, self.spatial_channels, r, r, r))
+            elif drop is not None:
+                spatial = spatial * (~drop.to(spatial.device))[:, None, None, None, None].to(spatial.dtype)
+            x_t = torch.cat([x_t, spatial.to(x_t.dtype)], dim=1)
+        return self.unet(x_t, t, tokens, drop)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -307,7 +415,8 @@ class LatentDataset(torch.utils.data.Dataset):
         self.latent_shape = tuple(g["latent"].shape[1:])
         self.latent_attrs = dict(g["latent"].attrs)
         self.info = {"fingers": int(g["charts"].shape[2]) if "charts" in g else 0,
-                     "actions": int(g["charts"].shape[1]) if "charts" in g else 0}
+                     "actions": int(g["charts"].shape[1]) if "charts" in g else 0,
+                     "resolution": int(g["sdf"].shape[1]) if "sdf" in g else 0}
         self._g = None
 
     def __len__(self) -> int:
@@ -384,12 +493,20 @@ def build_model(cfg: DiffusionTrainConfig, info: dict[str, Any], latent_shape: S
     names = MODES[cfg.mode]
     base = UNet3DConfig.from_dict(cfg.unet)
     L = sum(CONDITIONS[n].n_tokens(cfg, info) for n in names)
-    unet = {**base.to_dict(), "in_channels": int(latent_shape[0]), "out_channels": int(latent_shape[0]),
+    from ..models.touch_grid import SPATIAL_CHANNELS
+
+    hybrid = getattr(cfg, "conditioning", "crossattn") == "hybrid"
+    C = int(latent_shape[0])
+    unet = {**base.to_dict(), "in_channels": C + (SPATIAL_CHANNELS if hybrid else 0), "out_channels": C,
             "latent_size": int(latent_shape[1]), "null_tokens": L}
     UNet3DConfig.from_dict(unet).validate()
     enc = {"touch": {**cfg.touch, "dim": base.context_dim}, "view": {**cfg.view, "dim": base.context_dim}}
+    spatial = None
+    if hybrid:  # the T-SDF resolution the latent grid covers (the store's `sdf`; 4 × latent by default)
+        spatial = {"channels": SPATIAL_CHANNELS, "resolution": int(info.get("resolution") or 4 * int(latent_shape[1]))}
     return LatentDiffusion(cfg.mode, unet, {n: enc[n] for n in names},
-                           {"max_grasps": cfg.max_grasps, "min_grasps": cfg.min_grasps}, latent_scale)
+                           {"max_grasps": cfg.max_grasps, "min_grasps": cfg.min_grasps}, latent_scale,
+                           conditioning="hybrid" if hybrid else "crossattn", spatial=spatial)
 
 
 def diffusion_loss(model: LatentDiffusion, scheduler, batch: dict[str, Any], generator: torch.Generator,
@@ -599,10 +716,10 @@ def sample(model: LatentDiffusion, scheduler, cond: dict[str, Any] | None, n: in
     if cond is not None:
         cond = {k: torch.as_tensor(np.asarray(v)) if not torch.is_tensor(v) else v for k, v in cond.items()}
         ctx = model.context(cond, train=False, generator=gen)
-        n = ctx.shape[0]
+        n = len(ctx)
     if n is None:
         raise ConfigError("sample: give cond or n")
-    shape = (n, model.unet.config.in_channels) + (model.unet.config.latent_size,) * 3
+    shape = (n, model.latent_channels) + (model.unet.config.latent_size,) * 3
 
     def eps_fn(x, t):
         if ctx is None:
