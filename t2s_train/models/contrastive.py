@@ -15,13 +15,21 @@ of g; g itself is trained by the symmetric term (latent queries against a queue 
 keys, ``symmetric=True``): with keys only, g would never receive a gradient and its momentum copy
 would stay at its initialisation. Queue entries of the same object as a query are masked out of
 its negatives (``queue_ids``): on a small set the queue holds the same object again.
+
+``modality`` picks the query encoder f_q (``QUERY_ENCODERS``): "touch" (default; the charts above)
+or "view" — the diffusion's ``ViewTokenizer`` on the initial RGB view (B, H, W, 3) uint8, its
+tokens mean-pooled to the (B, d) feature (the ablation's "V + CL"). The MoCo machinery and the
+latent key encoder are the same. The query modules are named after the modality (``touch``,
+``touch_proj``, ``touch_k``, ``touch_proj_k``, ``queue_touch``; ``view``, … for views), so touch
+checkpoints from before the view variant load unchanged, and a model config without ``modality``
+is a touch model.
 """
 
 from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
@@ -29,6 +37,7 @@ from torch import nn
 
 from ..errors import ConfigError
 from .touch_tokens import TouchTokenConfig, TouchTokenizer
+from .view_tokens import ViewTokenConfig, ViewTokenizer
 
 
 @dataclass(frozen=True)
@@ -84,16 +93,39 @@ class LatentEncoder(nn.Module):
 
 
 @dataclass(frozen=True)
+class QueryEncoder:
+    """A query modality: its token config / module (the diffusion's condition encoder) and the (B, d) pooling."""
+
+    config: type
+    module: type
+    pool: Callable[[nn.Module, torch.Tensor], torch.Tensor]
+    inputs: str  # what the query encoder reads (error messages, docs)
+
+
+QUERY_ENCODERS: dict[str, QueryEncoder] = {
+    # mean of the present charts' tokens (zeros if none)
+    "touch": QueryEncoder(TouchTokenConfig, TouchTokenizer, lambda m, x: m.pooled(x), "charts (B, K, 25, 4)"),
+    # mean of the token_grid² view tokens (average-pooled features + the mean position embedding)
+    "view": QueryEncoder(ViewTokenConfig, ViewTokenizer, lambda m, x: m(x).mean(1), "rgb (B, H, W, 3) uint8"),
+}
+"""Query encoders of the contrastive model by modality (``MoCoConfig.modality``)."""
+
+
+@dataclass(frozen=True)
 class MoCoConfig:
-    touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig
+    touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig (modality "touch")
     latent: dict[str, Any] = field(default_factory=dict)  # LatentEncoderConfig
     proj_dim: int = 32  # dimension of q and k (after the projection heads)
     queue_size: int = 64  # K negatives
     temperature: float = 0.1  # τ
     momentum: float = 0.99  # m
-    symmetric: bool = True  # also latent queries against momentum touch keys (trains g)
+    symmetric: bool = True  # also latent queries against momentum query-encoder keys (trains g)
+    modality: str = "touch"  # QUERY_ENCODERS: "touch" (charts) or "view" (the initial RGB view)
+    view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig (modality "view")
 
     def validate(self) -> None:
+        if self.modality not in QUERY_ENCODERS:
+            raise ConfigError(f"MoCo: modality must be one of {', '.join(QUERY_ENCODERS)}, got {self.modality!r}")
         if self.proj_dim < 1 or self.queue_size < 1:
             raise ConfigError(f"MoCo: proj_dim and queue_size ≥ 1 expected, got {self.proj_dim}, {self.queue_size}")
         if not self.temperature > 0:
@@ -115,44 +147,77 @@ def _proj(din: int, dout: int) -> nn.Module:
     return nn.Sequential(nn.Linear(din, din), nn.BatchNorm1d(din), nn.SiLU(), nn.Linear(din, dout))
 
 
+
 class TouchShapeMoCo(nn.Module):
-    """Touch queries, latent keys, momentum encoders and the queues; ``loss(charts, latent, ids)`` is Eq. 3."""
+    """Queries of the modality's encoder, latent keys, momentum encoders and the queues; ``loss(x, latent, ids)`` is Eq. 3.
+
+    ``x`` is what the query encoder reads: touch charts (B, K, 25, 4) or views (B, H, W, 3) uint8.
+    """
 
     def __init__(self, config: MoCoConfig):
         super().__init__()
         config.validate()
         self.config = config
-        self.touch = TouchTokenizer(TouchTokenConfig.from_dict(config.touch))
+        self.modality = q = config.modality
+        spec = QUERY_ENCODERS[q]
+        self.add_module(q, spec.module(spec.config.from_dict(getattr(config, q))))
         self.latent = LatentEncoder(LatentEncoderConfig.from_dict(config.latent))
-        td, ld = self.touch.config.dim, self.latent.config.dim
-        self.touch_proj, self.latent_proj = _proj(td, config.proj_dim), _proj(ld, config.proj_dim)
+        qd, ld = self.query_encoder.config.dim, self.latent.config.dim
+        self.add_module(f"{q}_proj", _proj(qd, config.proj_dim))
+        self.latent_proj = _proj(ld, config.proj_dim)
         # momentum copies (no gradient)
         self.latent_k, self.latent_proj_k = copy.deepcopy(self.latent), copy.deepcopy(self.latent_proj)
-        self.touch_k, self.touch_proj_k = copy.deepcopy(self.touch), copy.deepcopy(self.touch_proj)
+        self.add_module(f"{q}_k", copy.deepcopy(self.query_encoder))
+        self.add_module(f"{q}_proj_k", copy.deepcopy(self.query_proj))
         for m in self.momentum_modules():
             for p in m.parameters():
                 p.requires_grad_(False)
         K = config.queue_size
         self.register_buffer("queue_latent", F.normalize(torch.randn(config.proj_dim, K), dim=0))
-        self.register_buffer("queue_touch", F.normalize(torch.randn(config.proj_dim, K), dim=0))
+        self.register_buffer(f"queue_{q}", F.normalize(torch.randn(config.proj_dim, K), dim=0))
         self.register_buffer("queue_ids", torch.full((K,), -1, dtype=torch.long))  # object of each entry (-1: random)
         self.register_buffer("queue_ptr", torch.zeros((), dtype=torch.long))
         # store latents × latent_scale (1 / std of the train latents, as the diffusion's) enter the latent encoder
         self.register_buffer("latent_scale", torch.tensor(1.0))
 
+    # the query modules, by the modality's names (touch, touch_proj, touch_k, touch_proj_k, queue_touch; view, …)
+    @property
+    def query_encoder(self) -> nn.Module:
+        return getattr(self, self.modality)
+
+    @property
+    def query_proj(self) -> nn.Module:
+        return getattr(self, f"{self.modality}_proj")
+
+    @property
+    def query_encoder_k(self) -> nn.Module:
+        return getattr(self, f"{self.modality}_k")
+
+    @property
+    def query_proj_k(self) -> nn.Module:
+        return getattr(self, f"{self.modality}_proj_k")
+
+    @property
+    def queue_query(self) -> torch.Tensor:
+        return getattr(self, f"queue_{self.modality}")
+
     def model_config(self) -> dict[str, Any]:
-        return {"touch": self.touch.config.to_dict(), "latent": self.latent.config.to_dict(),
-                **{k: v for k, v in self.config.to_dict().items() if k not in ("touch", "latent")}}
+        q = self.modality
+        d = {q: self.query_encoder.config.to_dict(), "latent": self.latent.config.to_dict(),
+             **{k: v for k, v in self.config.to_dict().items() if k not in ("touch", "view", "latent", "modality")}}
+        if q != "touch":  # absent = touch (the checkpoints before the view variant)
+            d["modality"] = q
+        return d
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "TouchShapeMoCo":
         return cls(MoCoConfig.from_dict(d))
 
     def online_modules(self) -> list[nn.Module]:
-        return [self.latent, self.latent_proj, self.touch, self.touch_proj]
+        return [self.latent, self.latent_proj, self.query_encoder, self.query_proj]
 
     def momentum_modules(self) -> list[nn.Module]:
-        return [self.latent_k, self.latent_proj_k, self.touch_k, self.touch_proj_k]
+        return [self.latent_k, self.latent_proj_k, self.query_encoder_k, self.query_proj_k]
 
     @torch.no_grad()
     def momentum_update(self) -> None:
@@ -163,20 +228,40 @@ class TouchShapeMoCo(nn.Module):
                 pk.mul_(m).add_(p.detach(), alpha=1 - m)
 
     @torch.no_grad()
-    def enqueue(self, k_latent: torch.Tensor, k_touch: torch.Tensor, ids: torch.Tensor) -> None:
+    def enqueue(self, k_latent: torch.Tensor, k_query: torch.Tensor, ids: torch.Tensor) -> None:
         """Replace the oldest B entries of both queues (FIFO, a ring buffer of size K)."""
         K, B = self.config.queue_size, k_latent.shape[0]
         idx = (self.queue_ptr + torch.arange(B, device=self.queue_ptr.device)) % K
         self.queue_latent[:, idx] = k_latent.t().to(self.queue_latent.dtype)
-        self.queue_touch[:, idx] = k_touch.t().to(self.queue_touch.dtype)
+        self.queue_query[:, idx] = k_query.t().to(self.queue_query.dtype)
         self.queue_ids[idx] = ids.to(self.queue_ids.device)
         self.queue_ptr.fill_(int((self.queue_ptr + B) % K))
 
+    def pooled(self, x: torch.Tensor, momentum: bool = False) -> torch.Tensor:
+        """The (B, d) feature of the (momentum) query encoder: pooled touch tokens or mean view tokens."""
+        return QUERY_ENCODERS[self.modality].pool(self.query_encoder_k if momentum else self.query_encoder, x)
+
+    def query(self, x: torch.Tensor) -> torch.Tensor:
+        """Unit queries q (B, proj_dim) of the online query encoder."""
+        return F.normalize(self.query_proj(self.pooled(x)), dim=-1)
+
+    @torch.no_grad()
+    def query_key(self, x: torch.Tensor) -> torch.Tensor:
+        """Unit keys (B, proj_dim) of the momentum query encoder (the symmetric term's positives)."""
+        return F.normalize(self.query_proj_k(self.pooled(x, momentum=True)), dim=-1)
+
     def query_touch(self, charts: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.touch_proj(self.touch.pooled(charts)), dim=-1)
+        if self.modality != "touch":
+            raise ValueError(f"query_touch: this contrastive model's queries are {self.modality}, not touch")
+        return self.query(charts)
 
     def query_latent(self, latent: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.latent_proj(self.latent(latent)), dim=-1)
+
+    @torch.no_grad()
+    def latent_key(self, latent: torch.Tensor) -> torch.Tensor:
+        """Unit keys k+ (B, proj_dim) of the momentum latent encoder; ``latent`` already × latent_scale."""
+        return F.normalize(self.latent_proj_k(self.latent_k(latent)), dim=-1)
 
     def _info_nce(self, q, k_pos, queue, ids):
         """Eq. 3 over the batch: logits [q·k+, q·k_i] / τ, positive at index 0; same-object negatives masked."""
@@ -188,9 +273,10 @@ class TouchShapeMoCo(nn.Module):
         target = torch.zeros(q.shape[0], dtype=torch.long, device=q.device)
         return F.cross_entropy(logits, target), logits
 
-    def loss(self, charts: torch.Tensor, latent: torch.Tensor, ids: torch.Tensor | None = None,
+    def loss(self, x: torch.Tensor, latent: torch.Tensor, ids: torch.Tensor | None = None,
              update: bool = True) -> dict[str, torch.Tensor]:
-        """charts (B, K, 25, 4), latent (B, C, r, r, r) in store units, ids (B,) object indices → {"loss", "acc", …}.
+        """x = the query input (charts (B, K, 25, 4) or views (B, H, W, 3)), latent (B, C, r, r, r) in store units,
+        ids (B,) object indices → {"loss", "loss_<modality>", "loss_latent", "acc"}.
 
         With ``update`` the momentum encoders step and the keys are enqueued after the loss
         (MoCo's order: the current keys are not negatives of their own batch).
@@ -198,21 +284,19 @@ class TouchShapeMoCo(nn.Module):
         latent = latent.to(self.latent_scale.device) * self.latent_scale
         if update:
             self.momentum_update()
-        q_t = self.query_touch(charts)
-        with torch.no_grad():
-            k_l = F.normalize(self.latent_proj_k(self.latent_k(latent)), dim=-1)
-            k_t = F.normalize(self.touch_proj_k(self.touch_k.pooled(charts)), dim=-1)
-        loss_t, logits = self._info_nce(q_t, k_l, self.queue_latent, ids)
+        q = self.query(x)
+        k_l, k_q = self.latent_key(latent), self.query_key(x)
+        loss_q, logits = self._info_nce(q, k_l, self.queue_latent, ids)
         # acc: the positive strictly above every negative (ties count as misses)
-        out = {"loss_touch": loss_t, "acc": (logits[:, 0] > logits[:, 1:].amax(1)).float().mean()}
+        out = {f"loss_{self.modality}": loss_q, "acc": (logits[:, 0] > logits[:, 1:].amax(1)).float().mean()}
         if self.config.symmetric:
-            loss_l, _ = self._info_nce(self.query_latent(latent), k_t, self.queue_touch, ids)
+            loss_l, _ = self._info_nce(self.query_latent(latent), k_q, self.queue_query, ids)
             out["loss_latent"] = loss_l
-            out["loss"] = 0.5 * (loss_t + loss_l)
+            out["loss"] = 0.5 * (loss_q + loss_l)
         else:
-            out["loss"] = loss_t
+            out["loss"] = loss_q
         if update:
-            self.enqueue(k_l, k_t, ids if ids is not None else torch.full((q_t.shape[0],), -1, dtype=torch.long))
+            self.enqueue(k_l, k_q, ids if ids is not None else torch.full((q.shape[0],), -1, dtype=torch.long))
         return out
 
     @torch.no_grad()

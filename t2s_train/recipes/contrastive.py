@@ -1,4 +1,4 @@
-"""Training recipe of the contrastive touch encoder (issue 6, paper Eq. 3): config, loop, checkpoints, resume.
+"""Training recipe of the contrastive touch (or view) encoder (issue 6, paper Eq. 3): config, loop, checkpoints, resume.
 
 Steps of one iteration (``t2s_train.models.contrastive``):
 
@@ -12,10 +12,16 @@ Steps of one iteration (``t2s_train.models.contrastive``):
 Validation every ``val_every`` steps: retrieval top-1 of each val object's touch query (first
 ``max_grasps`` grasps) among the momentum latent keys of all val objects (chance = 1 / #val).
 
+``modality="view"`` (the ablation's "V + CL") trains the same MoCo with the diffusion's view
+tokenizer as the query encoder on each object's `view/rgb` (the whole image, no grasp draw; the
+validation queries are the val objects' views). ``init_view_encoder`` loads it into a diffusion
+model's view tokens, as ``init_touch_encoder`` does for the touch tokens.
+
 The run folder holds ``config.json`` (``ContrastiveTrainConfig``), ``step-*.ckpt``
 (``model_name: "contrastive"``, the model config, weights incl. queues and ``latent_scale``,
 optimiser, step, ``latent_shape``, ``fingers``, the latents' VQ-VAE SHA-256) and ``metrics.csv``.
-``init_touch_encoder`` loads the touch encoder into a diffusion model (``--touch-encoder``);
+``init_touch_encoder`` loads the touch encoder into a diffusion model (``--touch-encoder``),
+``init_view_encoder`` a view run's encoder (``--view-encoder``);
 ``encode_latent`` is the latent encoder's entry point for the policy.
 """
 
@@ -36,8 +42,10 @@ from ..errors import CheckpointError, ConfigError, StoreError
 log = logging.getLogger(__name__)
 
 MODEL_NAME = "contrastive"
-METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "loss_touch", "loss_latent", "acc", "val_top1", "val_chance",
-                  "seconds"]
+METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "loss_touch", "loss_view", "loss_latent", "acc", "val_top1",
+                  "val_chance", "seconds"]
+MODALITIES = ("touch", "view")  # the query encoder: touch charts or the initial RGB view (models.contrastive)
+SOURCES = {"touch": "charts", "view": "view/rgb"}  # the store array each modality's queries read
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     # GPU scale (our choice; the paper gives no CL hyper-parameters): MoCo's K = 4096, τ = 0.07, m = 0.999
@@ -47,12 +55,21 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "tiny": {"lr": 1e-3, "batch_size": 8, "steps": 200, "max_grasps": 5, "val_every": 50,
              "moco": {"proj_dim": 32, "queue_size": 32, "temperature": 0.1, "momentum": 0.9}},
 }
-# The touch encoder must match the diffusion's touch tokens of the same preset (TOKEN_PRESETS there, dim =
-# the UNet's context_dim) so that --touch-encoder can load it.
+# The touch (view) encoder must match the diffusion's touch (view) tokens of the same preset (TOKEN_PRESETS
+# there, dim = the UNet's context_dim) so that --touch-encoder (--view-encoder) can load it.
 ENCODER_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "paper": {"touch": {"width": 64, "dim": 768}, "latent": {"width": 64, "levels": 2, "dim": 256}},
-    "tiny": {"touch": {"width": 16, "dim": 64}, "latent": {"width": 16, "levels": 2, "dim": 64}},
+    "paper": {"touch": {"width": 64, "dim": 768}, "latent": {"width": 64, "levels": 2, "dim": 256},
+              "view": {"dim": 768}},
+    "tiny": {"touch": {"width": 16, "dim": 64}, "latent": {"width": 16, "levels": 2, "dim": 64},
+             "view": {"dim": 64}},
 }
+
+
+def view_preset(preset: str) -> dict[str, Any]:
+    """The view encoder of ``preset``: the diffusion's view tokens of that preset (TOKEN_PRESETS), dim = its context."""
+    from .diffusion import TOKEN_PRESETS
+
+    return {**TOKEN_PRESETS[preset]["view"], **ENCODER_PRESETS[preset]["view"]}
 
 
 @dataclass(frozen=True)
@@ -63,7 +80,7 @@ class ContrastiveTrainConfig:
     out: Path
     vqvae: Path
     preset: str = "tiny"
-    touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig
+    touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig (modality touch; {} for view)
     latent: dict[str, Any] = field(default_factory=dict)  # LatentEncoderConfig (in_channels/latent_size from the store)
     moco: dict[str, Any] = field(default_factory=dict)  # MoCoConfig scalars: proj_dim, queue_size, temperature, …
     steps: int = 200
@@ -76,20 +93,31 @@ class ContrastiveTrainConfig:
     log_every: int = 10
     max_grasps: int = 5
     min_grasps: int = 1
+    modality: str = "touch"  # MODALITIES; a config.json without it is a touch run
+    view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig (modality view; {} for touch)
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, **overrides) -> "ContrastiveTrainConfig":
+        """The preset's config with ``overrides``; only the chosen modality's query encoder config is filled
+        (the other one stays {}, so a touch config equals the ones written before the view variant)."""
         if preset not in DEFAULTS:
             raise ConfigError(f"unknown --config {preset!r}; available: {', '.join(sorted(DEFAULTS))}")
         d = dict(DEFAULTS[preset])
+        modality = overrides.pop("modality", None) or "touch"
+        if modality not in MODALITIES:
+            raise ConfigError(f"--modality must be one of {', '.join(MODALITIES)}, got {modality!r}")
         moco = {**d.pop("moco"), **(overrides.pop("moco", None) or {})}
-        touch = {**ENCODER_PRESETS[preset]["touch"], **(overrides.pop("touch", None) or {})}
+        touch, view = overrides.pop("touch", None) or {}, overrides.pop("view", None) or {}
+        touch = {**ENCODER_PRESETS[preset]["touch"], **touch} if modality == "touch" else {}
+        view = {**view_preset(preset), **view} if modality == "view" else {}
         latent = {**ENCODER_PRESETS[preset]["latent"], **(overrides.pop("latent", None) or {})}
         kw = {**d, **{k: v for k, v in overrides.items() if v is not None}}
         return cls(store=Path(store), out=Path(out), vqvae=Path(vqvae), preset=preset, touch=touch, latent=latent,
-                   moco=moco, **kw)
+                   moco=moco, modality=modality, view=view, **kw)
 
     def validate(self) -> None:
+        if self.modality not in MODALITIES:
+            raise ConfigError(f"--modality must be one of {', '.join(MODALITIES)}, got {self.modality!r}")
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "max_grasps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(self, name)}")
@@ -136,12 +164,22 @@ class ContrastiveResult:
 
 
 class ChartLatentDataset(torch.utils.data.Dataset):
-    """Item i = {"latent": (C, r, r, r), "touch": (A, F, 25, 4) charts, "index": int} of one split."""
+    """Item i = {"latent": (C, r, r, r), <modality>: raw query input, "index": int} of one split.
 
-    def __init__(self, store: Path, split: str):
+    The query input is "touch" (A, F, 25, 4) charts or "view" (H, W, 3) uint8 (`view/rgb`); an object
+    is used when its latent and that input are ok (status/encode, status/charts or status/view).
+    """
+
+    def __init__(self, store: Path, split: str, modality: str = "touch"):
         from .diffusion import LatentDataset
 
-        self._ds = LatentDataset(store, split, ("touch",))
+        if modality not in MODALITIES:
+            raise ConfigError(f"modality must be one of {', '.join(MODALITIES)}, got {modality!r}")
+        self.modality = modality
+        try:
+            self._ds = LatentDataset(store, split, (modality,))
+        except StoreError as exc:  # names the missing array's stage (t2s-data encode / charts / render-view)
+            raise StoreError(f"t2s-train contrastive --modality {modality}: {exc}") from None
         self.indices, self.latent_shape, self.latent_attrs, self.info = (
             self._ds.indices, self._ds.latent_shape, self._ds.latent_attrs, self._ds.info)
 
@@ -159,11 +197,24 @@ def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + step + 104_729)
 
 
+def query_inputs(modality: str, raw: torch.Tensor, max_grasps: int, generator: torch.Generator | None = None,
+                 counts: torch.Tensor | None = None, min_grasps: int = 1) -> torch.Tensor:
+    """The query encoder's input of a raw batch: touch = a random grasp subset of the per-object charts
+    (``select_grasps``: (B, A, F, 25, 4) → (B, max_grasps · F, 25, 4)); view = the views (B, H, W, 3) as stored."""
+    if modality == "touch":
+        from ..models.touch_tokens import select_grasps
+
+        return select_grasps(raw, max_grasps, generator, counts=counts, min_grasps=min_grasps)
+    return raw
+
+
 def build_model(cfg: ContrastiveTrainConfig, latent_shape, latent_scale: float = 1.0):
     from ..models.contrastive import MoCoConfig, TouchShapeMoCo
 
     latent = {**cfg.latent, "in_channels": int(latent_shape[0]), "latent_size": int(latent_shape[1])}
-    m = TouchShapeMoCo(MoCoConfig.from_dict({**cfg.moco, "touch": dict(cfg.touch), "latent": latent}))
+    modality = getattr(cfg, "modality", "touch")
+    m = TouchShapeMoCo(MoCoConfig.from_dict({**cfg.moco, "touch": dict(cfg.touch), "latent": latent,
+                                             "modality": modality, "view": dict(getattr(cfg, "view", {}))}))
     m.latent_scale.fill_(float(latent_scale))
     return m
 
@@ -182,8 +233,6 @@ def precise_bn(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 64) 
     short run, so before a checkpoint (and validation) they are replaced by the exact statistics of
     the current weights over the train set. Training itself never reads them.
     """
-    from ..models.touch_tokens import select_grasps
-
     bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     if not bns or len(ds) < 2:
         return
@@ -200,62 +249,63 @@ def precise_bn(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 64) 
     gen = torch.Generator().manual_seed(54_321)
     for part in parts:
         items = [ds[i] for i in part]
-        charts = select_grasps(torch.stack([it["touch"] for it in items]), max_grasps, gen)
+        x = query_inputs(model.modality, torch.stack([it[model.modality] for it in items]), max_grasps, gen)
         z = torch.stack([it["latent"] for it in items]).to(model.latent_scale.device) * model.latent_scale
-        model.query_touch(charts), model.query_latent(z)
-        model.latent_proj_k(model.latent_k(z)), model.touch_proj_k(model.touch_k.pooled(charts))
+        model.query(x), model.query_latent(z)
+        model.latent_key(z), model.query_key(x)
     for m, mom in zip(bns, saved):
         m.momentum = mom
     model.train(was)
 
 
 @torch.no_grad()
-def retrieval_top1(model, ds: ChartLatentDataset, max_grasps: int) -> tuple[float, float]:
-    """(top-1 of touch query → momentum latent key among the set's objects, chance level); first max_grasps grasps."""
-    import torch.nn.functional as F
+def retrieval_top1(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 64) -> tuple[float, float]:
+    """(top-1 of query → momentum latent key among the set's objects, chance level).
 
-    from ..models.touch_tokens import select_grasps
-
+    The query is the model's modality: touch = the first max_grasps grasps' charts (a fixed draw),
+    view = the object's view. Encoded in chunks of ``chunk`` objects (eval mode: BatchNorm's running stats).
+    """
     if len(ds) < 2:
         return float("nan"), float("nan")
-    items = [ds[i] for i in range(len(ds))]
-    charts = torch.stack([it["touch"] for it in items])
-    lat = torch.stack([it["latent"] for it in items])
+    gen = torch.Generator().manual_seed(12_345)
+    was = model.training
     model.eval()
-    sel = select_grasps(charts, max_grasps, torch.Generator().manual_seed(12_345),
-                        counts=torch.full((len(items),), max_grasps))
-    q = model.query_touch(sel)
-    z = lat.to(model.latent_scale.device) * model.latent_scale
-    k = F.normalize(model.latent_proj_k(model.latent_k(z)), dim=-1)
-    top = (q @ k.t()).argmax(1).cpu()
-    model.train()
-    return float((top == torch.arange(len(items))).float().mean()), 1.0 / len(items)
+    qs, ks = [], []
+    for s in range(0, len(ds), chunk):
+        items = [ds[i] for i in range(s, min(s + chunk, len(ds)))]
+        raw = torch.stack([it[model.modality] for it in items])
+        qs.append(model.query(query_inputs(model.modality, raw, max_grasps, gen,
+                                           counts=torch.full((len(items),), max_grasps))))
+        z = torch.stack([it["latent"] for it in items]).to(model.latent_scale.device) * model.latent_scale
+        ks.append(model.latent_key(z))
+    top = (torch.cat(qs) @ torch.cat(ks).t()).argmax(1).cpu()
+    model.train(was)
+    return float((top == torch.arange(len(ds))).float().mean()), 1.0 / len(ds)
 
 
 def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = None) -> ContrastiveResult:
-    """Train (or resume) the contrastive touch encoder of ``cfg`` (one process: docs/distributed.md)."""
+    """Train (or resume) the contrastive touch / view encoder of ``cfg`` (one process: docs/distributed.md)."""
     from ..distributed import require_single_process
 
     require_single_process("t2s-train contrastive", "MoCo's queue and momentum encoder would need keys gathered "
                                                     "from every rank")
     from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
     from ..data import StepBatchSampler
-    from ..models.touch_tokens import select_grasps
     from .diffusion import _vqvae_for_latents
 
     cfg.validate()
     t0 = time.perf_counter()
     device = resolve_device(cfg.device)
-    ds = ChartLatentDataset(cfg.store, "train")
+    ds = ChartLatentDataset(cfg.store, "train", cfg.modality)
+    what = f"an ok latent and {SOURCES[cfg.modality]}"
     if len(ds) == 0:
-        raise StoreError(f"store {cfg.store} has no object in the train split with an ok latent and charts; "
-                         "see `t2s-data info`")
+        raise StoreError(f"store {cfg.store} has no object in the train split with {what}; see `t2s-data info`")
     if len(ds) < 2:
-        raise StoreError(f"store {cfg.store} has {len(ds)} train object with an ok latent and charts; contrastive "
+        raise StoreError(f"store {cfg.store} has {len(ds)} train object with {what}; contrastive "
                          "training needs at least 2 (negatives, BatchNorm)")
-    val = ChartLatentDataset(cfg.store, "val")
+    val = ChartLatentDataset(cfg.store, "val", cfg.modality)
     vq_ckpt = _vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
-    if cfg.max_grasps > ds.info["actions"]:
+    if cfg.modality == "touch" and cfg.max_grasps > ds.info["actions"]:
         raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
     out = Path(cfg.out)
     try:
@@ -299,7 +349,8 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
                             "train_config": cfg.to_dict(), "vqvae_checkpoint": str(vq_ckpt),
                             "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
                             "latent_shape": list(ds.latent_shape), "fingers": ds.info["fingers"],
-                            "actions": ds.info["actions"], "max_grasps": cfg.max_grasps})
+                            "actions": ds.info["actions"], "max_grasps": cfg.max_grasps,
+                            "modality": cfg.modality})
         _metrics_io(out / "metrics.csv", rows)
         return p
 
@@ -307,8 +358,8 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
     with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
         for batch in loader:
             gen = step_generator(cfg.seed, step)
-            charts = select_grasps(batch["touch"], cfg.max_grasps, gen, min_grasps=cfg.min_grasps)
-            res = model.loss(charts.to(device), batch["latent"].to(device), batch["index"].to(device))
+            x = query_inputs(cfg.modality, batch[cfg.modality], cfg.max_grasps, gen, min_grasps=cfg.min_grasps)
+            res = model.loss(x.to(device), batch["latent"].to(device), batch["index"].to(device))
             opt.zero_grad(set_to_none=True)
             res["loss"].backward()
             opt.step()
@@ -333,7 +384,7 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
 
 
 # ---------------------------------------------------------------------------------------------------
-# Loading, the policy's latent encoder, the diffusion's touch encoder
+# Loading, the policy's latent encoder, the diffusion's touch / view encoders
 # ---------------------------------------------------------------------------------------------------
 def load_contrastive(path: Path, device: str | torch.device = "cpu"):
     """(TouchShapeMoCo in eval mode, checkpoint payload) of a contrastive checkpoint or run folder."""
@@ -348,7 +399,7 @@ def load_contrastive(path: Path, device: str | torch.device = "cpu"):
     payload = load_checkpoint(p)
     if payload.get("model_name") != MODEL_NAME:
         raise CheckpointError(f"{p} holds a {payload.get('model_name', 'vqvae')!r} model, not a contrastive "
-                              "touch encoder (`t2s-train contrastive`)")
+                              "touch / view encoder (`t2s-train contrastive`)")
     model = TouchShapeMoCo.from_config(payload["model_config"])
     model.load_state_dict(payload["model"])
     payload["path"] = str(p)
@@ -365,30 +416,60 @@ def encode_latent(model, latent) -> torch.Tensor:
     return model.encode_latent(latent)
 
 
-def init_touch_encoder(diffusion_model, path: Path, latent_shape, fingers: int, latent_sha256: str | None = None):
-    """Load the CL touch encoder of ``path`` into ``diffusion_model.encoders["touch"]``; returns the checkpoint path.
+def _query_encoder_for(diffusion_model, path: Path, modality: str, latent_shape, latent_sha256: str | None):
+    """The contrastive run's query encoder to load into ``diffusion_model.encoders[modality]``, with its payload.
 
-    Refused (ConfigError / CheckpointError) when the diffusion has no touch condition, the token
-    configs differ (width, n_freqs, dim = the UNet's context_dim), or the CL was trained on latents
-    of another size / another VQ-VAE or on charts with another finger count.
+    The checks init_touch_encoder and init_view_encoder share: the diffusion has that condition, the
+    run's queries are of that modality, its latents have the store's shape and VQ-VAE, the token
+    configs are equal.
     """
-    if "touch" not in diffusion_model.encoders:
-        raise ConfigError(f"--touch-encoder needs a touch condition (mode T or TV), the mode is {diffusion_model.mode}")
+    flag = f"--{modality}-encoder"
+    if modality not in diffusion_model.encoders:
+        need = "a touch condition (mode T or TV)" if modality == "touch" else "a view condition (mode V or TV)"
+        raise ConfigError(f"{flag} needs {need}, the mode is {diffusion_model.mode}")
     cl, payload = load_contrastive(path)
+    if cl.modality != modality:
+        raise CheckpointError(f"{flag} {path} is a contrastive {cl.modality} encoder, not a {modality} one; train "
+                              f"one with `t2s-train contrastive --modality {modality}`")
     if list(payload.get("latent_shape", [])) != list(latent_shape):
-        raise CheckpointError(f"--touch-encoder {path} was trained on latents "
+        raise CheckpointError(f"{flag} {path} was trained on latents "
                               f"{tuple(payload.get('latent_shape', []))}, "
                               f"the store's are {tuple(latent_shape)}; train the contrastive encoder on this store")
     if latent_sha256 and payload.get("latent_sha256") and payload["latent_sha256"] != latent_sha256:
-        raise CheckpointError(f"--touch-encoder {path} was trained on latents of another VQ-VAE checkpoint "
+        raise CheckpointError(f"{flag} {path} was trained on latents of another VQ-VAE checkpoint "
                               f"(sha256 {payload['latent_sha256'][:12]}…, the store's {latent_sha256[:12]}…)")
+    want, have = diffusion_model.encoders[modality].config.to_dict(), cl.query_encoder.config.to_dict()
+    if want != have:
+        diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
+        raise ConfigError(f"{flag} {path}: its {modality} encoder differs from the diffusion's {diff} "
+                          "(CL, diffusion); train both with the same --config")
+    return cl, payload
+
+
+def init_touch_encoder(diffusion_model, path: Path, latent_shape, fingers: int, latent_sha256: str | None = None):
+    """Load the CL touch encoder of ``path`` into ``diffusion_model.encoders["touch"]``; returns the checkpoint path.
+
+    Refused (ConfigError / CheckpointError) when the diffusion has no touch condition, the run is a
+    view encoder, the token configs differ (width, n_freqs, dim = the UNet's context_dim), or the CL
+    was trained on latents of another size / another VQ-VAE or on charts with another finger count.
+    """
+    cl, payload = _query_encoder_for(diffusion_model, path, "touch", latent_shape, latent_sha256)
     if int(payload.get("fingers", fingers)) != int(fingers):
         raise CheckpointError(f"--touch-encoder {path} was trained on charts of {payload.get('fingers')} fingers per "
                               f"grasp, the store has {fingers}")
-    want, have = diffusion_model.encoders["touch"].config.to_dict(), cl.touch.config.to_dict()
-    if want != have:
-        diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
-        raise ConfigError(f"--touch-encoder {path}: its touch encoder differs from the diffusion's {diff} "
-                          "(CL, diffusion); train both with the same --config")
     diffusion_model.encoders["touch"].load_state_dict(cl.touch.state_dict())
+    return Path(payload["path"])
+
+
+def init_view_encoder(diffusion_model, path: Path, latent_shape, latent_sha256: str | None = None):
+    """Load the CL view encoder of ``path`` (``--modality view``) into ``diffusion_model.encoders["view"]``.
+
+    Returns the checkpoint path. Refused (ConfigError / CheckpointError) when the diffusion has no
+    view condition (mode T), the run is a touch encoder, the view token configs differ (width,
+    stages, image_size, token_grid, dim = the UNet's context_dim), or the CL was trained on latents
+    of another size / another VQ-VAE checkpoint (``latent_sha256``: the store's
+    ``latent.attrs["checkpoint_sha256"]``).
+    """
+    cl, payload = _query_encoder_for(diffusion_model, path, "view", latent_shape, latent_sha256)
+    diffusion_model.encoders["view"].load_state_dict(cl.view.state_dict())
     return Path(payload["path"])
