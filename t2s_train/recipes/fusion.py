@@ -27,6 +27,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..errors import CheckpointError, ConfigError, StoreError
 
@@ -61,6 +62,9 @@ class FusionTrainConfig:
     log_every: int = 5
     max_grasps: int = 5
     min_grasps: int = 1
+    latent_mix: float = 0.0  # max weight α of another train object's latent mixed into the input (0: clean latents)
+    touch_weight: float = 0.0  # L1 weight 1 + this for voxels within touch_band voxels of a touch point
+    touch_band: int = 2
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, **overrides) -> "FusionTrainConfig":
@@ -79,6 +83,10 @@ class FusionTrainConfig:
             raise ConfigError(f"--lr must be in (0, 1), got {self.lr}")
         if not 0 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 0 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
+        if not 0 <= self.latent_mix <= 1:
+            raise ConfigError(f"--latent-mix must be in [0, 1], got {self.latent_mix}")
+        if self.touch_weight < 0 or self.touch_band < 0:
+            raise ConfigError(f"touch_weight and touch_band must be ≥ 0, got {self.touch_weight}, {self.touch_band}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -201,6 +209,30 @@ def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + step + 15_485_863)
 
 
+def mix_latents(ds: FusionDataset, batch: dict[str, Any], mix: float, generator: torch.Generator) -> torch.Tensor:
+    """Input latents (1 − α) z_b + α z_o: z_o another train object's latent, α ~ U(0, mix) per row.
+
+    At reconstruction time the decoder gets a *sampled* latent, not the object's own: a shape that
+    is wrong away from the touches (docs/models.md "Touch-shape fusion"). Trained on clean latents
+    the decoder already outputs the target and has no reason to use the touch branch; with mixed
+    inputs the touches are the only evidence of where the true surface is.
+    """
+    z = batch["latent"]
+    B, n = z.shape[0], len(ds)
+    alpha = torch.rand(B, generator=generator) * mix
+    if n < 2:
+        return z
+    own = batch["index"].tolist()
+    other = []
+    for b in range(B):
+        j = int(torch.randint(0, n - 1, (1,), generator=generator))  # any position but the object's own
+        j += int(j >= int(np.searchsorted(ds.indices, int(own[b]))))
+        other.append(torch.from_numpy(np.asarray(ds.group()["latent"][int(ds.indices[j])], np.float32)))
+    zo = torch.stack(other).to(z.dtype)
+    a = alpha.to(z.dtype)[:, None, None, None, None]
+    return (1 - a) * z + a * zo
+
+
 def check_latent_compat(vq_config, latent_shape, store: Path) -> None:
     if tuple(vq_config.latent_shape) != tuple(latent_shape):
         raise CheckpointError(f"the VQ-VAE's latent is {tuple(vq_config.latent_shape)}, store {store} holds latents "
@@ -320,8 +352,13 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
             counts = torch.randint(cfg.min_grasps, cfg.max_grasps + 1, (B,), generator=gen)
             acts = [torch.randperm(ds.actions, generator=gen)[: int(c)].tolist() for c in counts]
             occ = occupancy_batch(batch["points"], batch["status"], acts, ds.resolution, ds.origin, ds.voxel)
-            pred = net(batch["latent"].to(device), occ.to(device))[:, 0]
-            loss = (pred - batch["sdf"].to(device)).abs().mean()
+            z = mix_latents(ds, batch, cfg.latent_mix, gen) if cfg.latent_mix > 0 else batch["latent"]
+            pred = net(z.to(device), occ.to(device))[:, 0]
+            err = (pred - batch["sdf"].to(device)).abs()
+            if cfg.touch_weight > 0:  # voxels near the touches: where the touch branch has something to say
+                near = F.max_pool3d(occ.to(device), 2 * cfg.touch_band + 1, stride=1, padding=cfg.touch_band)[:, 0]
+                err = err * (1 + cfg.touch_weight * near)
+            loss = err.mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
