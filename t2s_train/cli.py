@@ -162,10 +162,13 @@ def touch_cnn(
 @app.command()
 @guarded
 def contrastive(
-    store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents (t2s-data encode) and charts"),
+    store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents (t2s-data encode) and charts "
+                                                          "(--modality view: view/rgb, t2s-data render-view)"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run (or .ckpt) that encoded the latents"),
     out: Path = typer.Option(..., "--out", "-o", help="run folder: config.json, step-*.ckpt, metrics.csv"),
     config: str = typer.Option("tiny", "--config", "-c", help="model config: tiny or paper"),
+    modality: str = typer.Option("touch", "--modality", help="query encoder: touch (charts) or view (the initial "
+                                                             "RGB view; for diffusion --view-encoder)"),
     device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
     steps: Optional[int] = typer.Option(None, "--steps", help="total optimiser steps (default: the config's)"),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="objects per step (default: the config's)"),
@@ -176,7 +179,7 @@ def contrastive(
     ckpt_every: int = typer.Option(100, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
-    """Train the MoCo contrastive touch encoder (Eq. 3; resumes from the latest checkpoint in --out)."""
+    """Train the MoCo contrastive touch (or view) encoder (Eq. 3; resumes from the latest checkpoint in --out)."""
     import torch
     from rich.table import Table
 
@@ -189,9 +192,10 @@ def contrastive(
     moco = {k: v for k, v in {"queue_size": queue, "temperature": temperature}.items() if v is not None}
     cfg = ContrastiveTrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(),
                                             vqvae.expanduser().absolute(), steps=steps, batch_size=batch_size,
-                                            lr=lr, seed=seed, device=device, ckpt_every=ckpt_every, moco=moco)
-    res = run(cfg, progress=functools.partial(progress_bar, f"contrastive ({config})"))
-    t = Table(title=f"contrastive ({config}): {res.out}")
+                                            lr=lr, seed=seed, device=device, ckpt_every=ckpt_every, moco=moco,
+                                            modality=modality)
+    res = run(cfg, progress=functools.partial(progress_bar, f"contrastive {modality} ({config})"))
+    t = Table(title=f"contrastive {modality} ({config}): {res.out}")
     for col in ("step", "resumed from", "loss", "train acc", "val top-1", "chance", "time"):
         t.add_column(col, justify="right")
     m = res.metrics
