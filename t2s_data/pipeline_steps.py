@@ -128,7 +128,7 @@ def _diffusion_needs(cfg: Any) -> list[Resource]:
 
     sources = MODES.get(cfg.mode, ())
     stages = ["encode"] + (["charts"] if "touch" in sources else []) + (["view"] if "view" in sources else [])
-    return _store(cfg, *stages) + _run(cfg.vqvae) + _run(cfg.touch_encoder)
+    return _store(cfg, *stages) + _run(cfg.vqvae) + _run(cfg.touch_encoder) + _run(getattr(cfg, "view_encoder", None))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -386,10 +386,11 @@ def register_all() -> None:
     register_training("train-touch-cnn", "train TouchCNN, tactile image -> chart (t2s-train touch-cnn)",
                       "t2s_train.recipes.touchcnn:TouchTrainConfig", "t2s_train.recipes.touchcnn:run",
                       positional=("store", "out"), needs=lambda cfg: _touch(cfg, cfg.mode))
-    register_training("train-contrastive", "contrastive touch / latent encoders, Eq. 3 (t2s-train contrastive)",
+    register_training("train-contrastive", "contrastive touch (or view) / latent encoders, Eq. 3 (t2s-train contrastive)",
                       "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
                       positional=("store", "out", "vqvae"),
-                      needs=lambda cfg: _store(cfg, "encode", "charts") + _run(cfg.vqvae))
+                      needs=lambda cfg: _store(cfg, "encode", "view" if cfg.modality == "view" else "charts")
+                      + _run(cfg.vqvae))
     register_training("train-diffusion", "touch/view-conditioned latent diffusion, Eq. 2 (t2s-train diffusion)",
                       "t2s_train.recipes.diffusion:DiffusionTrainConfig", "t2s_train.recipes.diffusion:run",
                       positional=("store", "out", "vqvae"), needs=_diffusion_needs)

@@ -7,10 +7,12 @@ Rows (``ROWS``; PROTOCOLS.md "Ablation (ABC, CD)": T 4.430 → +CL 3.298 → +fu
     T + CL         diffusion --mode T  --touch-encoder <cl>        VQ-VAE decoder
     T + CL + F     the T + CL diffusion                            fusion decoder
     V              diffusion --mode V                              VQ-VAE decoder
-    V + CL         not built: our contrastive encoder is touch-only (no view–latent CL), reported as such
+    V + CL         diffusion --mode V  --view-encoder <cl-view>    VQ-VAE decoder
     TV             diffusion --mode TV --touch-encoder <cl>        fusion decoder (the full model)
 
-One contrastive run and one fusion run are shared by the rows that use them. Every run lives in
+<cl> is a contrastive touch run (``out/cl``), <cl-view> a contrastive view run (``out/cl-view``,
+``--modality view``; its view tokenizer has the V diffusion's view-token config). One contrastive
+run per modality and one fusion run are shared by the rows that use them. Every run lives in
 ``out/<name>/`` and resumes (a rerun with the same options only re-samples and re-scores); the
 reconstructions are ``out/recon-<row>.zarr``; the table goes to ``out/ablation.csv`` and
 ``out/ablation.json``.
@@ -31,7 +33,7 @@ ROWS: dict[str, dict[str, Any]] = {
     "T + CL": {"mode": "T", "cl": True, "fusion": False},
     "T + CL + F": {"mode": "T", "cl": True, "fusion": True},
     "V": {"mode": "V", "cl": False, "fusion": False},
-    "V + CL": {"mode": "V", "cl": None, "fusion": False},  # None: not built
+    "V + CL": {"mode": "V", "cl": True, "fusion": False, "cl_modality": "view"},
     "TV": {"mode": "TV", "cl": True, "fusion": True},
 }
 
@@ -53,6 +55,21 @@ class AblationConfig:
     diffusion: dict[str, Any] = field(default_factory=dict)  # DiffusionTrainConfig overrides (tests: micro UNet)
     contrastive: dict[str, Any] = field(default_factory=dict)
     fusion: dict[str, Any] = field(default_factory=dict)
+    rows: tuple[str, ...] = ()  # the ROWS to build and score; () = all
+
+
+def _cl_modality(spec: dict[str, Any]) -> str:
+    """The contrastive run a CL row's diffusion starts from: "touch" (--touch-encoder) or "view" (--view-encoder)."""
+    return spec.get("cl_modality", "touch")
+
+
+def _has_view_encoder() -> bool:
+    """Whether DiffusionTrainConfig has the ``view_encoder`` field (calls init_view_encoder before step 0)."""
+    from dataclasses import fields
+
+    from .recipes.diffusion import DiffusionTrainConfig
+
+    return "view_encoder" in {f.name for f in fields(DiffusionTrainConfig)}
 
 
 def _slug(row: str) -> str:
@@ -70,34 +87,53 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation-config.json").write_text(json.dumps({k: (str(v) if isinstance(v, Path) else v)
                                                           for k, v in asdict(cfg).items()}, indent=2) + "\n")
-    cl_run = fu_run = None
-    if any(r["cl"] for r in ROWS.values()):
-        cl_run = out / "cl"
-        log(f"contrastive → {cl_run}")
-        run_cl(ContrastiveTrainConfig.for_preset("tiny", cfg.store, cl_run, cfg.vqvae, steps=cfg.cl_steps,
-                                                 device=cfg.device, seed=cfg.seed, **dict(cfg.contrastive)))
-    if any(r["fusion"] for r in ROWS.values()):
+    unknown = [r for r in cfg.rows if r not in ROWS]
+    if unknown:
+        from .errors import ConfigError
+
+        raise ConfigError(f"unknown ablation rows {unknown}; available: {', '.join(ROWS)}")
+    selected = {k: v for k, v in ROWS.items() if not cfg.rows or k in cfg.rows}
+    # V + CL needs the diffusion recipe's view_encoder option (init_view_encoder before step 0)
+    view_cl = _has_view_encoder()
+    cl_runs: dict[str, Path] = {}
+    fu_run = None
+    for modality in ("touch", "view"):
+        if not any(r["cl"] and _cl_modality(r) == modality for r in selected.values()) or (
+                modality == "view" and not view_cl):
+            continue
+        cl_runs[modality] = out / ("cl" if modality == "touch" else "cl-view")
+        kw = dict(cfg.contrastive)
+        if modality == "view":  # the V diffusion's view tokens: its config, dim = its UNet's context
+            d = DiffusionTrainConfig.for_preset("tiny", cfg.store, out, cfg.vqvae, mode="V", **dict(cfg.diffusion))
+            kw["view"] = {**d.view, "dim": d.unet["context_dim"], **(kw.get("view") or {})}
+        log(f"contrastive {modality} → {cl_runs[modality]}")
+        run_cl(ContrastiveTrainConfig.for_preset("tiny", cfg.store, cl_runs[modality], cfg.vqvae, steps=cfg.cl_steps,
+                                                 device=cfg.device, seed=cfg.seed, modality=modality, **kw))
+    if any(r["fusion"] for r in selected.values()):
         fu_run = out / "fusion"
         log(f"fusion → {fu_run}")
         run_fusion(FusionTrainConfig.for_preset("tiny", cfg.store, fu_run, cfg.vqvae, steps=cfg.fusion_steps,
                                                 device=cfg.device, seed=cfg.seed, **dict(cfg.fusion)))
     diffusions: dict[tuple[str, bool], Path] = {}
     rows: list[dict[str, Any]] = []
-    for name, spec in ROWS.items():
+    for name, spec in selected.items():
         row = {"row": name, "mode": spec["mode"], "cl": spec["cl"], "fusion": spec["fusion"],
                "touches": cfg.touches, "paper_cd": PAPER_CD.get(name)}
-        if spec["cl"] is None:
-            rows.append({**row, "status": "not built: the contrastive encoder is touch-only (no view–latent CL)"})
+        if spec["cl"] and _cl_modality(spec) == "view" and not view_cl:
+            rows.append({**row, "status": "not built: the diffusion recipe has no view_encoder option yet "
+                                          "(recipes.contrastive.init_view_encoder is not wired)"})
             continue
         t0 = time.perf_counter()
         key = (spec["mode"], bool(spec["cl"]))
         if key not in diffusions:
             d = out / f"diff-{spec['mode'].lower()}{'-cl' if spec['cl'] else ''}"
             log(f"diffusion {spec['mode']}{' + CL' if spec['cl'] else ''} → {d}")
+            enc = {}
+            if spec["cl"]:  # touch_encoder= or view_encoder= the contrastive run of the row's modality
+                enc[f"{_cl_modality(spec)}_encoder"] = cl_runs[_cl_modality(spec)]
             run_diffusion(DiffusionTrainConfig.for_preset("tiny", cfg.store, d, cfg.vqvae, mode=spec["mode"],
                                                           steps=cfg.diffusion_steps, device=cfg.device, seed=cfg.seed,
-                                                          touch_encoder=cl_run if spec["cl"] else None,
-                                                          **dict(cfg.diffusion)))
+                                                          **enc, **dict(cfg.diffusion)))
             diffusions[key] = d
         rec = out / f"recon-{_slug(name)}.zarr"
         touches = cfg.touches if "T" in spec["mode"] or spec["fusion"] else 0

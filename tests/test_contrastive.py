@@ -245,3 +245,30 @@ def test_view_encoder_initialises_diffusion_and_mismatches_are_refused(env, view
         init_view_encoder(d, view_run, LATENT_SHAPE, "0" * 64)
     with pytest.raises(CheckpointError, match="t2s-train contrastive"):
         init_view_encoder(d, tmp_path / "missing", LATENT_SHAPE)
+
+
+# ------------------------------------------------------------------------------------------ ablation
+def test_ablation_v_cl_row(env, tmp_path):
+    """V + CL = a contrastive view run (out/cl-view) + diffusion --mode V from it; until the diffusion recipe has
+    the view_encoder field the row says it is not built (and trains nothing)."""
+    from t2s_train.ablation import AblationConfig, _has_view_encoder, run
+    from test_reconstruct import MICRO_VIEW as DIFF_VIEW
+
+    cfg = AblationConfig(env["store"], env["vq"], tmp_path / "abl", touches=1, split="test", diffusion_steps=1,
+                         cl_steps=2, sample_steps=2, device="cpu", rows=("V + CL",),
+                         diffusion={"unet": MICRO_UNET, "view": DIFF_VIEW, "batch_size": 2, "max_grasps": 3},
+                         contrastive={"touch": MICRO_TOUCH, "latent": MICRO_LATENT, "moco": MICRO_MOCO,
+                                      "batch_size": 4, "max_grasps": 3},
+                         metric={"frame": "canonical", "units": "l2", "points": 200, "draws": 1})
+    (row,) = run(cfg, log=lambda s: None)
+    assert row["row"] == "V + CL" and row["mode"] == "V" and row["cl"] is True
+    if not _has_view_encoder():
+        assert row["status"].startswith("not built") and "view_encoder" in row["status"]
+        assert not (tmp_path / "abl" / "cl-view").exists()
+        return
+    from t2s_train.recipes.contrastive import load_contrastive
+    from t2s_train.recipes.diffusion import DiffusionTrainConfig
+
+    assert row["status"] == "ok" and row["objects"] == 1, row
+    assert load_contrastive(tmp_path / "abl" / "cl-view")[0].modality == "view"
+    assert Path(DiffusionTrainConfig.load(tmp_path / "abl" / "diff-v-cl").view_encoder) == tmp_path / "abl" / "cl-view"
