@@ -386,7 +386,7 @@ def register_all() -> None:
     register_training("train-touch-cnn", "train TouchCNN, tactile image -> chart (t2s-train touch-cnn)",
                       "t2s_train.recipes.touchcnn:TouchTrainConfig", "t2s_train.recipes.touchcnn:run",
                       positional=("store", "out"), needs=lambda cfg: _touch(cfg, cfg.mode))
-    register_training("train-contrastive", "contrastive touch (or view) / latent encoders, Eq. 3 (t2s-train contrastive)",
+    register_training("train-contrastive", "contrastive touch or view / latent encoders, Eq. 3 (t2s-train contrastive)",
                       "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
                       positional=("store", "out", "vqvae"),
                       needs=lambda cfg: _store(cfg, "encode", "view" if cfg.modality == "view" else "charts")

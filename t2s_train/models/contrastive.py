@@ -149,7 +149,7 @@ def _proj(din: int, dout: int) -> nn.Module:
 
 
 class TouchShapeMoCo(nn.Module):
-    """Queries of the modality's encoder, latent keys, momentum encoders and the queues; ``loss(x, latent, ids)`` is Eq. 3.
+    """Queries of the modality's encoder, latent keys, momentum encoders, queues; ``loss(x, latent, ids)`` is Eq. 3.
 
     ``x`` is what the query encoder reads: touch charts (B, K, 25, 4) or views (B, H, W, 3) uint8.
     """
