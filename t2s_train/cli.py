@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from ._cli_util import guarded
+from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, guarded, simulate_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Train Touch2Shape models on a t2s store.")
 
@@ -270,6 +270,10 @@ def policy(
     gamma: Optional[float] = typer.Option(None, "--gamma", help="discount γ of Eq. 6 [0.9]"),
     sample_steps: Optional[int] = typer.Option(None, "--sample-steps", help="DDIM steps of each state's latent"),
     split: str = typer.Option("train", "--split", help="objects trained on (train, val, test, all; comma list)"),
+    simulate_missing: bool = typer.Option(False, "--simulate-missing", help=SIMULATE_HELP),
+    touch_cnn: Optional[Path] = typer.Option(None, "--touch-cnn", help=TOUCH_CNN_HELP),
+    ground_truth_charts: bool = typer.Option(False, "--ground-truth-charts",
+                                             help="on-the-fly charts fitted to the simulated contact points"),
     seed: int = typer.Option(0, "--seed", help="seed of the Q network, ε-greedy, replay draws and x_T"),
     device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
@@ -289,7 +293,8 @@ def policy(
                                        out.expanduser().absolute(),
                                        contrastive=contrastive.expanduser().absolute() if contrastive else None,
                                        budget=budget, epochs=epochs, envs=envs, batch_size=batch_size, lr=lr,
-                                       gamma=gamma, split=split, seed=seed, device=device, recon=recon)
+                                       gamma=gamma, split=split, seed=seed, device=device, recon=recon,
+                                       simulate=simulate_config(simulate_missing, touch_cnn, ground_truth_charts))
     res = run(cfg, progress=functools.partial(progress_bar, f"policy ({config}) rounds"))
     t = Table(title=f"policy ({config}): {res.out}")
     for col in ("round", "resumed from", "episodes", "ε", "DQN loss", "mean reward", "time"):

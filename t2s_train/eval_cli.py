@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from ._cli_util import guarded
+from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, guarded, simulate_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
@@ -187,6 +187,10 @@ def policy(
     draws: int = typer.Option(1, "--draws", help="Chamfer averaged over this many seeded draws"),
     seed: int = typer.Option(0, "--seed", help="seed of x_T, CD samples and the Random / Even draws"),
     gallery: int = typer.Option(2, "--gallery", help="objects shown in gallery.png (0: none)"),
+    simulate_missing: bool = typer.Option(False, "--simulate-missing", help=SIMULATE_HELP),
+    touch_cnn: Optional[Path] = typer.Option(None, "--touch-cnn", help=TOUCH_CNN_HELP),
+    ground_truth_charts: bool = typer.Option(False, "--ground-truth-charts",
+                                             help="on-the-fly charts fitted to the simulated contact points"),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
@@ -209,7 +213,7 @@ def policy(
                            contrastive.expanduser().absolute() if contrastive else None,
                            vqvae.expanduser().absolute() if vqvae else None, split, limit,
                            {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed}, seed,
-                           gallery, device)
+                           gallery, device, simulate_config(simulate_missing, touch_cnn, ground_truth_charts))
     res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))
     modes = res.summary["modes"]
     t = Table(title=f"CD after {budget} grasps / CD with none × 100 %: {res.summary['objects']} objects ({split})")

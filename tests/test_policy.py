@@ -123,7 +123,7 @@ def test_env_state_mask_reward_and_shared_noise(env, tmp_path):
     with pytest.raises(ConfigError, match="at most 3"):
         GraspEnv(r, 4)
     nocharts = _make_store(tmp_path / "nc.zarr", env["vq"], charts=False)
-    with pytest.raises(StoreError, match="on the fly is not built"):
+    with pytest.raises(StoreError, match="--simulate-missing"):
         _recon({**env, "store": nocharts})
 
 

@@ -23,8 +23,10 @@ Notation (one object, budget b grasps, A actions of the store's grasp sphere):
 
 Everything an object and a grasp set determine is cached in ``Reconstructor`` (latent, loss,
 feature, CD), keyed by (object index, sorted actions). Rows of different objects and sets are
-batched together. Grasps come from the store only: objects without ok `charts` are refused
-(simulating grasps on the fly is not built).
+batched together. Grasps come from the store (`charts`, `touch/grasp/…`); with ``simulate`` (a
+``SimulateConfig``, `--simulate-missing`) an object the store has none for gets its 50 grasps
+simulated in pybullet on first use, by the render-touch and charts stages run in memory
+(t2s_train/policy/simulate.py), otherwise it is refused.
 """
 
 from __future__ import annotations
@@ -33,12 +35,15 @@ import logging
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, StoreError
+
+if TYPE_CHECKING:
+    from .simulate import SimulateConfig
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +124,7 @@ class Reconstructor:
 
     def __init__(self, store: Path, diffusion: Path, settings: ReconSettings | None = None,
                  contrastive: Path | None = None, vqvae: Path | None = None, need_decoder: bool = True,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", simulate: "SimulateConfig | None" = None):
         from t2s_data.store import OK, open_store
 
         from ..checkpoint import load_vqvae
@@ -139,14 +144,21 @@ class Reconstructor:
         if "touch" not in self.sources:
             raise ConfigError(f"--diffusion {diffusion} is a mode-{self.mode} model without touch: a grasp policy "
                               "needs a touch-conditioned diffusion (mode T or TV)")
-        if "charts" not in g:
+        self.simulate = simulate
+        if simulate is not None:
+            simulate.validate()
+        if "charts" not in g and simulate is None:
             raise StoreError(f"store {self.store} has no `charts`; run `t2s-data render-touch --store {self.store} "
-                             f"--mode grasp` and `t2s-data charts --store {self.store} --checkpoint RUN` first "
-                             "(simulating grasps on the fly is not built)")
+                             f"--mode grasp` and `t2s-data charts --store {self.store} --checkpoint RUN` first, or "
+                             "simulate the grasps on the fly (--simulate-missing)")
         if "latent" not in g:
             raise StoreError(f"store {self.store} has no `latent`; run `t2s-data encode --store {self.store} "
                              "--checkpoint RUN` (the VQ-VAE the diffusion was trained on) first")
-        want_f, have_f = _touch_fingers(mcfg), int(g["charts"].shape[2])
+        from t2s_data.hand import FINGERS
+        from t2s_data.sphere import N_ACTIONS
+
+        want_f = _touch_fingers(mcfg)
+        have_f = int(g["charts"].shape[2]) if "charts" in g else len(FINGERS)
         if want_f != have_f:
             raise CheckpointError(f"the diffusion's touch tokens expect {want_f} charts per grasp, store "
                                   f"{self.store} has {have_f}")
@@ -156,14 +168,18 @@ class Reconstructor:
         if want_sha and have_sha and want_sha != have_sha:
             raise CheckpointError(f"the store's latents come from another VQ-VAE checkpoint than the diffusion's "
                                   f"(sha256 {have_sha[:12]}… vs {want_sha[:12]}…); use the store it was trained on")
-        self.n_actions = int(g["charts"].shape[1])
+        self.n_actions = int(g["charts"].shape[1]) if "charts" in g else N_ACTIONS
         self.ids = [str(x) for x in g["ids"][:]]
         self.splits = np.asarray([str(x) for x in g["split"][:]])
         ok = np.ones(len(self.ids), bool)
-        for st in ("sdf", "encode", "charts") + (("view",) if "view" in self.sources else ()):
+        for st in ("sdf", "encode") + (("view",) if "view" in self.sources else ()):
             if f"status/{st}" in g:
                 ok &= g[f"status/{st}"][:] == OK
-        self.ok = ok
+        # objects whose grasps are read from the store; the others are simulated on first use (``simulate``)
+        self.stored_grasps = ok.copy() if "charts" in g else np.zeros(len(self.ids), bool)
+        if "status/charts" in g:
+            self.stored_grasps &= g["status/charts"][:] == OK
+        self.ok = ok if simulate is not None else self.stored_grasps
         ucfg = self.model.unet.config
         self.latent_shape = (ucfg.out_channels,) + (ucfg.latent_size,) * 3
         if tuple(g["latent"].shape[1:]) != self.latent_shape:
@@ -185,6 +201,7 @@ class Reconstructor:
         self._feat: dict[Key, torch.Tensor] = {}
         self._cd: dict[Key, float] = {}
         self._charts: dict[int, np.ndarray] = {}
+        self._simulated: dict[int, Any] = {}
         self.counts = {"samples": 0, "loss_rows": 0, "decodes": 0}
         has_sim = all(k in g for k in ("norm_center", "norm_scale", "sim_center", "sim_scale"))
         self.frame, self.units = ("sim", "activevt") if has_sim else ("canonical", "l2")
@@ -208,8 +225,8 @@ class Reconstructor:
     def check_object(self, index: int) -> None:
         if not self.ok[index]:
             raise StoreError(f"object {self.ids[index]} of {self.store} has no ok T-SDF, latent and charts (grasps "
-                             "are read from the store; simulating grasps on the fly is not built: run `t2s-data "
-                             "render-touch` and `t2s-data charts` for it)")
+                             "are read from the store: run `t2s-data render-touch` and `t2s-data charts` for it, or "
+                             "simulate them on the fly with --simulate-missing)")
 
     def unit(self) -> str:
         from ..shape_metrics import UNITS
@@ -220,10 +237,30 @@ class Reconstructor:
         return int(np.random.SeedSequence([self.settings.seed, zlib.crc32(self.ids[index].encode()), what])
                    .generate_state(1)[0])
 
+    def _grasps(self, index: int):
+        """The on-the-fly simulated grasps of an object the store has none for (cached)."""
+        from .simulate import simulate_grasps
+
+        if index not in self._simulated:
+            self._simulated[index] = simulate_grasps(self.g, index, self.simulate)
+            self.counts["simulated"] = self.counts.get("simulated", 0) + 1
+        return self._simulated[index]
+
     def _object_charts(self, index: int) -> np.ndarray:
         if index not in self._charts:
-            self._charts[index] = np.asarray(self.g["charts"][index], np.float32)
+            self._charts[index] = (np.asarray(self.g["charts"][index], np.float32) if self.stored_grasps[index]
+                                   else self._grasps(index).charts)
         return self._charts[index]
+
+    def touch_points(self, index: int, actions: Sequence[int]) -> np.ndarray:
+        """Contact points (P, 3) canonical of the valid touches of ``actions`` (stored or simulated)."""
+        from ..recipes.fusion import touch_points
+
+        if self.stored_grasps[index]:
+            return touch_points(self.g, index, actions)
+        s = self._grasps(index)
+        a = np.asarray(list(actions), np.int64)
+        return s.points[a][s.status[a] == 2].reshape(-1, 3) if len(a) else np.zeros((0, 3), np.float32)
 
     def condition(self, rows: Sequence[Key]) -> dict[str, Any]:
         from ..recipes.diffusion import touch_condition
@@ -333,11 +370,11 @@ class Reconstructor:
         for b in range(0, len(z), s.batch_size):
             zb = z[b:b + s.batch_size].to(self.device)
             if s.refine_steps > 0:  # pass-through to t2s_train.reconstruct.refine_latent (docs/models.md)
-                from ..recipes.fusion import grid_of, touch_points
+                from ..recipes.fusion import grid_of
                 from ..reconstruct import refine_latent
 
                 origin, voxel, _ = grid_of(self.g)
-                pts = [touch_points(self.g, int(i), list(a)) for i, a in (key_of(*r) for r in rows[b:b + s.batch_size])]
+                pts = [self.touch_points(int(i), list(a)) for i, a in (key_of(*r) for r in rows[b:b + s.batch_size])]
                 zb = refine_latent(vq, zb, pts, origin, voxel, steps=s.refine_steps, lr=s.refine_lr,
                                    prior=s.refine_prior)
             out.append(vq.decode(zb)[:, 0].float().cpu().numpy())

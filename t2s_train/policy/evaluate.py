@@ -50,6 +50,7 @@ class PolicyEvalConfig:
     seed: int = 0  # of the Random / Even draws
     gallery: int = 2  # objects in gallery.png
     device: str = "auto"
+    simulate: dict[str, Any] | None = None  # simulate.SimulateConfig: grasps of objects the store lacks (None: refused)
 
     def validate(self) -> None:
         from .agents import POLICIES
@@ -72,11 +73,17 @@ class PolicyEvalConfig:
         if self.gallery < 0:
             raise ConfigError(f"--gallery must be ≥ 0, got {self.gallery}")
         ReconSettings.from_dict(self.recon).validate()
+        from .simulate import SimulateConfig
+
+        if self.simulate is not None:
+            SimulateConfig.from_dict(self.simulate).validate()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["diffusion"] = [str(p) for p in self.diffusion]
         d["policies"] = list(self.policies)
+        if self.simulate is not None and self.simulate.get("touch_cnn") is not None:
+            d["simulate"] = {**self.simulate, "touch_cnn": str(self.simulate["touch_cnn"])}
         for k in ("store", "out", "policy_run", "contrastive", "vqvae"):
             d[k] = None if d[k] is None else str(d[k])
         return d
@@ -97,6 +104,7 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
     from ..checkpoint import resolve_device
     from .agents import load_q_network, make_policies, rollout
     from .env import ReconSettings, Reconstructor
+    from .simulate import SimulateConfig
 
     cfg.validate()
     t0 = time.perf_counter()
@@ -115,7 +123,8 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
         raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
     recons = []
     for d in cfg.diffusion:
-        r = Reconstructor(cfg.store, d, settings, contrastive=contrastive, vqvae=cfg.vqvae, device=device)
+        r = Reconstructor(cfg.store, d, settings, contrastive=contrastive, vqvae=cfg.vqvae, device=device,
+                          simulate=SimulateConfig.from_dict(cfg.simulate))
         if r.max_grasps < cfg.budget:
             raise ConfigError(f"--budget {cfg.budget}: --diffusion {d} was trained with at most {r.max_grasps} grasps")
         if q_net is not None:

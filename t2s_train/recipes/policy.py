@@ -71,6 +71,7 @@ class PolicyTrainConfig:
     hidden: int = 128
     action_dim: int = 16
     recon: dict[str, Any] = field(default_factory=dict)  # env.ReconSettings
+    simulate: dict[str, Any] | None = None  # policy.simulate.SimulateConfig: grasps of objects the store lacks
     split: str = "train"
     seed: int = 0
     device: str = "auto"
@@ -100,9 +101,15 @@ class PolicyTrainConfig:
             raise ConfigError(f"need 0 ≤ eps_end ≤ eps_start ≤ 1 and eps_decay ≥ 0 episodes, got {self.eps_start}, "
                               f"{self.eps_end}, {self.eps_decay}")
         ReconSettings.from_dict(self.recon).validate()
+        from ..policy.simulate import SimulateConfig
+
+        if self.simulate is not None:
+            SimulateConfig.from_dict(self.simulate).validate()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
+        if self.simulate is not None and self.simulate.get("touch_cnn") is not None:
+            d["simulate"] = {**self.simulate, "touch_cnn": str(self.simulate["touch_cnn"])}
         for k in ("store", "diffusion", "out", "contrastive"):
             d[k] = None if d[k] is None else str(d[k])
         return d
@@ -176,13 +183,14 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
     from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
     from ..policy.agents import QNetwork, ReplayBuffer, copy_target, dqn_loss, epsilon_at, epsilon_greedy
     from ..policy.env import GraspEnv, ReconSettings, Reconstructor
+    from ..policy.simulate import SimulateConfig
 
     cfg.validate()
     t0 = time.perf_counter()
     device = resolve_device(cfg.device)
     settings = ReconSettings.from_dict({**cfg.recon, "seed": cfg.recon.get("seed", cfg.seed)})
     recon = Reconstructor(cfg.store, cfg.diffusion, settings, contrastive=cfg.contrastive, need_decoder=False,
-                          device=device)
+                          device=device, simulate=SimulateConfig.from_dict(cfg.simulate))
     env = GraspEnv(recon, cfg.budget)
     objs = recon.objects(cfg.split)
     if not len(objs):
