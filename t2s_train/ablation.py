@@ -63,15 +63,6 @@ def _cl_modality(spec: dict[str, Any]) -> str:
     return spec.get("cl_modality", "touch")
 
 
-def _has_view_encoder() -> bool:
-    """Whether DiffusionTrainConfig has the ``view_encoder`` field (calls init_view_encoder before step 0)."""
-    from dataclasses import fields
-
-    from .recipes.diffusion import DiffusionTrainConfig
-
-    return "view_encoder" in {f.name for f in fields(DiffusionTrainConfig)}
-
-
 def _slug(row: str) -> str:
     return row.replace(" + ", "-").replace(" ", "").lower()
 
@@ -93,13 +84,10 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
 
         raise ConfigError(f"unknown ablation rows {unknown}; available: {', '.join(ROWS)}")
     selected = {k: v for k, v in ROWS.items() if not cfg.rows or k in cfg.rows}
-    # V + CL needs the diffusion recipe's view_encoder option (init_view_encoder before step 0)
-    view_cl = _has_view_encoder()
     cl_runs: dict[str, Path] = {}
     fu_run = None
     for modality in ("touch", "view"):
-        if not any(r["cl"] and _cl_modality(r) == modality for r in selected.values()) or (
-                modality == "view" and not view_cl):
+        if not any(r["cl"] and _cl_modality(r) == modality for r in selected.values()):
             continue
         cl_runs[modality] = out / ("cl" if modality == "touch" else "cl-view")
         kw = dict(cfg.contrastive)
@@ -119,10 +107,6 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
     for name, spec in selected.items():
         row = {"row": name, "mode": spec["mode"], "cl": spec["cl"], "fusion": spec["fusion"],
                "touches": cfg.touches, "paper_cd": PAPER_CD.get(name)}
-        if spec["cl"] and _cl_modality(spec) == "view" and not view_cl:
-            rows.append({**row, "status": "not built: the diffusion recipe has no view_encoder option yet "
-                                          "(recipes.contrastive.init_view_encoder is not wired)"})
-            continue
         t0 = time.perf_counter()
         key = (spec["mode"], bool(spec["cl"]))
         if key not in diffusions:

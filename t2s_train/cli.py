@@ -86,6 +86,9 @@ def diffusion(
     ckpt_every: int = typer.Option(200, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     touch_encoder: Optional[Path] = typer.Option(None, "--touch-encoder",
                                                  help="t2s-train contrastive run: initialise the touch tokens from it"),
+    view_encoder: Optional[Path] = typer.Option(None, "--view-encoder",
+                                                help="t2s-train contrastive --modality view run: initialise the view "
+                                                     "tokens from it (mode V or TV)"),
     max_grasps: Optional[int] = typer.Option(None, "--max-grasps",
                                              help="touch condition: at most this many grasps per object (default: the "
                                                   "config's; reconstruction and the policy can use no more)"),
@@ -105,7 +108,8 @@ def diffusion(
                                           vqvae.expanduser().absolute(), mode=mode, steps=steps,
                                           batch_size=batch_size, lr=lr, seed=seed, device=device,
                                           ckpt_every=ckpt_every, max_grasps=max_grasps, conditioning=conditioning,
-                                          touch_encoder=touch_encoder.expanduser().absolute() if touch_encoder else None)
+                                          touch_encoder=touch_encoder.expanduser().absolute() if touch_encoder else None,
+                                          view_encoder=view_encoder.expanduser().absolute() if view_encoder else None)
     if threads > 0:
         import torch
 

@@ -249,9 +249,8 @@ def test_view_encoder_initialises_diffusion_and_mismatches_are_refused(env, view
 
 # ------------------------------------------------------------------------------------------ ablation
 def test_ablation_v_cl_row(env, tmp_path):
-    """V + CL = a contrastive view run (out/cl-view) + diffusion --mode V from it; until the diffusion recipe has
-    the view_encoder field the row says it is not built (and trains nothing)."""
-    from t2s_train.ablation import AblationConfig, _has_view_encoder, run
+    """V + CL = a contrastive view run (out/cl-view) + diffusion --mode V whose view tokens start from it."""
+    from t2s_train.ablation import AblationConfig, run
     from test_reconstruct import MICRO_VIEW as DIFF_VIEW
 
     cfg = AblationConfig(env["store"], env["vq"], tmp_path / "abl", touches=1, split="test", diffusion_steps=1,
@@ -262,10 +261,6 @@ def test_ablation_v_cl_row(env, tmp_path):
                          metric={"frame": "canonical", "units": "l2", "points": 200, "draws": 1})
     (row,) = run(cfg, log=lambda s: None)
     assert row["row"] == "V + CL" and row["mode"] == "V" and row["cl"] is True
-    if not _has_view_encoder():
-        assert row["status"].startswith("not built") and "view_encoder" in row["status"]
-        assert not (tmp_path / "abl" / "cl-view").exists()
-        return
     from t2s_train.recipes.contrastive import load_contrastive
     from t2s_train.recipes.diffusion import DiffusionTrainConfig
 

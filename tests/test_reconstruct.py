@@ -434,9 +434,11 @@ def test_ablation_trains_every_row_and_writes_the_table(env, tmp_path):
     rows = run(cfg, log=lambda s: None)
     assert [r["row"] for r in rows] == list(ROWS)
     ok = [r for r in rows if r["status"] == "ok"]
-    assert len(ok) == 5 and all(r["objects"] == 1 for r in ok)
+    assert len(ok) == 6 and all(r["objects"] == 1 for r in ok)
     assert all(np.isfinite(r["cd_mean"]) for r in ok if r["empty"] == 0)
-    assert rows[4]["status"].startswith("not built")
+    from t2s_train.recipes.diffusion import DiffusionTrainConfig
+
+    assert DiffusionTrainConfig.load(tmp_path / "abl" / "diff-v-cl").view_encoder == tmp_path / "abl" / "cl-view"
     from t2s_train.checkpoint import load_checkpoint
 
     assert load_checkpoint(tmp_path / "abl" / "diff-tv-cl")["touch_encoder"] == str(tmp_path / "abl" / "cl")

@@ -181,6 +181,7 @@ class DiffusionTrainConfig:
     deterministic: bool = True
     touch_encoder: Path | None = None  # `t2s-train contrastive` run whose touch encoder initialises the touch tokens
     conditioning: str = "crossattn"  # CONDITIONING: "hybrid" adds the spatial touch grid to the UNet input
+    view_encoder: Path | None = None  # `t2s-train contrastive --modality view` run: initialises the view tokens
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, mode: str = "T",
@@ -215,11 +216,14 @@ class DiffusionTrainConfig:
             raise ConfigError(f"--conditioning hybrid needs a touch condition (--mode T or TV), got --mode {self.mode}")
         if self.touch_encoder is not None and "touch" not in MODES.get(self.mode, ()):
             raise ConfigError(f"--touch-encoder needs a touch condition (--mode T or TV), got --mode {self.mode}")
+        if self.view_encoder is not None and "view" not in MODES.get(self.mode, ()):
+            raise ConfigError(f"--view-encoder needs a view condition (--mode V or TV), got --mode {self.mode}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["store"], d["out"], d["vqvae"], d["betas"] = str(self.store), str(self.out), str(self.vqvae), list(self.betas)
         d["touch_encoder"] = None if self.touch_encoder is None else str(self.touch_encoder)
+        d["view_encoder"] = None if self.view_encoder is None else str(self.view_encoder)
         return d
 
     @classmethod
@@ -229,8 +233,9 @@ class DiffusionTrainConfig:
             kw[k] = Path(kw[k])
         if "betas" in kw:
             kw["betas"] = tuple(kw["betas"])
-        if kw.get("touch_encoder") is not None:
-            kw["touch_encoder"] = Path(kw["touch_encoder"])
+        for k in ("touch_encoder", "view_encoder"):
+            if kw.get(k) is not None:
+                kw[k] = Path(kw[k])
         return cls(**kw)
 
     @classmethod
@@ -617,11 +622,14 @@ def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, 
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
         log.info("resuming from %s (step %d)", latest, step)
-    elif cfg.touch_encoder is not None:  # a new run: touch tokens start from the contrastive encoder (Eq. 3)
-        from .contrastive import init_touch_encoder
+    else:  # a new run: touch / view tokens start from the contrastive encoders (Eq. 3)
+        from .contrastive import init_touch_encoder, init_view_encoder
 
-        init_touch_encoder(model, cfg.touch_encoder, ds.latent_shape, ds.info["fingers"],
-                           ds.latent_attrs.get("checkpoint_sha256"))
+        if cfg.touch_encoder is not None:
+            init_touch_encoder(model, cfg.touch_encoder, ds.latent_shape, ds.info["fingers"],
+                               ds.latent_attrs.get("checkpoint_sha256"))
+        if cfg.view_encoder is not None:
+            init_view_encoder(model, cfg.view_encoder, ds.latent_shape, ds.latent_attrs.get("checkpoint_sha256"))
     resumed_from = step
     rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
     sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
@@ -636,7 +644,8 @@ def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, 
                             "schedule": scheduler.config.to_dict(), "train_config": cfg.to_dict(),
                             "vqvae_checkpoint": str(vq_ckpt),
                             "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
-                            "latent_shape": list(ds.latent_shape), "touch_encoder": cfg.to_dict()["touch_encoder"]})
+                            "latent_shape": list(ds.latent_shape), "touch_encoder": cfg.to_dict()["touch_encoder"],
+                            "view_encoder": cfg.to_dict()["view_encoder"]})
         _write_metrics(out / "metrics.csv", rows)
         return p
 
