@@ -272,6 +272,11 @@ def policy(
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="replay batch (default: the config's)"),
     lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate (default: the config's)"),
     gamma: Optional[float] = typer.Option(None, "--gamma", help="discount γ of Eq. 6 [0.9]"),
+    reward: str = typer.Option("ldiff", "--reward",
+                               help="ldiff: Eq. 5 (the diffusion loss does not increase; the paper); cd: the relative "
+                                    "Chamfer drop of the reconstruction (ActiveVT's kind; uses the train objects' GT)"),
+    fusion: Optional[Path] = typer.Option(None, "--fusion",
+                                          help="--reward cd: decode the reconstructions with this t2s-train fusion run"),
     sample_steps: Optional[int] = typer.Option(None, "--sample-steps", help="DDIM steps of each state's latent"),
     split: str = typer.Option("train", "--split", help="objects trained on (train, val, test, all; comma list)"),
     simulate_missing: bool = typer.Option(False, "--simulate-missing", help=SIMULATE_HELP),
@@ -297,7 +302,8 @@ def policy(
                                        out.expanduser().absolute(),
                                        contrastive=contrastive.expanduser().absolute() if contrastive else None,
                                        budget=budget, epochs=epochs, envs=envs, batch_size=batch_size, lr=lr,
-                                       gamma=gamma, split=split, seed=seed, device=device, recon=recon,
+                                       gamma=gamma, split=split, seed=seed, device=device, recon=recon, reward=reward,
+                                       fusion=fusion.expanduser().absolute() if fusion else None,
                                        simulate=simulate_config(simulate_missing, touch_cnn, ground_truth_charts))
     res = run(cfg, progress=functools.partial(progress_bar, f"policy ({config}) rounds"))
     t = Table(title=f"policy ({config}): {res.out}")

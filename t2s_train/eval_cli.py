@@ -180,6 +180,9 @@ def policy(
     contrastive: Optional[Path] = typer.Option(None, "--contrastive",
                                                help="state encoder for rl if the policy run names none"),
     vqvae: Optional[Path] = typer.Option(None, "--vqvae", help="VQ-VAE run (default: the one the diffusion names)"),
+    fusion: Optional[Path] = typer.Option(None, "--fusion",
+                                          help="t2s-train fusion run: decode every reconstruction with its grasps' "
+                                               "touches (Eq. 4; default: the VQ-VAE decoder)"),
     split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
     sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
@@ -213,7 +216,8 @@ def policy(
                            contrastive.expanduser().absolute() if contrastive else None,
                            vqvae.expanduser().absolute() if vqvae else None, split, limit,
                            {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed}, seed,
-                           gallery, device, simulate_config(simulate_missing, touch_cnn, ground_truth_charts))
+                           gallery, device, simulate_config(simulate_missing, touch_cnn, ground_truth_charts),
+                           fusion.expanduser().absolute() if fusion else None)
     res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))
     modes = res.summary["modes"]
     t = Table(title=f"CD after {budget} grasps / CD with none × 100 %: {res.summary['objects']} objects ({split})")

@@ -117,6 +117,21 @@ def decode_with(decoder, z: torch.Tensor, occupancy: torch.Tensor | None = None,
     return decoder.decode(z, quantize=quantize)[:, 0]
 
 
+def load_matching_fusion(fusion: Path, vqvae, vq_path, diffusion: Path, diffusion_payload: dict[str, Any],
+                         device):
+    """A `t2s-train fusion` decoder that can decode the diffusion's samples (same VQ-VAE, same latents), eval mode."""
+    from .recipes.fusion import load_fusion
+
+    model, fpay = load_fusion(fusion, device)
+    if model.vq_config != vqvae.config:
+        raise CheckpointError(f"--fusion {fusion} was fine-tuned from another VQ-VAE (config differs from {vq_path}'s)")
+    want = diffusion_payload.get("latent_sha256")
+    if fpay.get("latent_sha256") and want and fpay["latent_sha256"] != want:
+        raise CheckpointError(f"--fusion {fusion} and --diffusion {diffusion} were trained on latents of different "
+                              "VQ-VAE checkpoints")
+    return model
+
+
 def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(-1.0, -1.0, -1.0),
                   voxel_size: float | None = None, steps: int = 20, lr: float = 0.05, prior: float = 1.0,
                   occupancy: torch.Tensor | None = None, max_points: int = 4096, seed: int = 0) -> torch.Tensor:
@@ -204,7 +219,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     from .checkpoint import load_vqvae, resolve_device
     from .data import SPLITS
     from .recipes.diffusion import MODES, load_diffusion, sample, touch_condition
-    from .recipes.fusion import check_latent_compat, grid_of, load_fusion, require_touch_points, touch_points
+    from .recipes.fusion import check_latent_compat, grid_of, require_touch_points, touch_points
 
     cfg.validate()
     t0 = time.perf_counter()
@@ -232,13 +247,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
         raise CheckpointError(f"the VQ-VAE decodes {vqvae.config.resolution}³, store {cfg.store} holds {R}³ T-SDFs")
     fusion = None
     if cfg.fusion is not None:
-        fusion, fpay = load_fusion(cfg.fusion, device)
-        if fusion.vq_config != vqvae.config:
-            raise CheckpointError(f"--fusion {cfg.fusion} was fine-tuned from another VQ-VAE (config differs from "
-                                  f"{vq_path}'s)")
-        if fpay.get("latent_sha256") and dpay.get("latent_sha256") and fpay["latent_sha256"] != dpay["latent_sha256"]:
-            raise CheckpointError(f"--fusion {cfg.fusion} and --diffusion {cfg.diffusion} were trained on latents of "
-                                  "different VQ-VAE checkpoints")
+        fusion = load_matching_fusion(cfg.fusion, vqvae, vq_path, cfg.diffusion, dpay, device)
         require_touch_points(g, cfg.store)
     if cfg.refine_steps > 0:
         require_touch_points(g, cfg.store)

@@ -180,6 +180,40 @@ def test_training_is_deterministic_and_resume_equals_uninterrupted(env, tmp_path
         run(_train_cfg(env, tmp_path / "a", 2, lr=0.5))
 
 
+def test_cd_reward_and_fusion_decoder(env, tmp_path):
+    """Reward "cd" = (CD(n−1) − CD(n)) / CD(0) of the decoded reconstructions; --fusion decodes with the touches."""
+    from t2s_train.errors import ConfigError
+    from t2s_train.models.fusion import voxelize_points
+    from t2s_train.policy.env import GraspEnv, Reconstructor, cd_reward
+    from t2s_train.recipes.fusion import FusionTrainConfig, grid_of, run as run_fusion, touch_points
+    from t2s_train.recipes.policy import run
+    from t2s_train.reconstruct import decode_with
+
+    fu = tmp_path / "fu"
+    run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=2, batch_size=2,
+                                            max_grasps=BUDGET, val_every=2, device="cpu"))
+    r = _recon(env, fusion=fu)
+    e = GraspEnv(r, BUDGET, reward="cd")
+    e.reset([0, 1])
+    _, rew, _ = e.step([2, 4])
+    c0, c1 = r.cds([(0, ())])[0], r.cds([(0, (2,))])[0]
+    assert rew[0] == pytest.approx(cd_reward(c0, c1, c0)) == pytest.approx((c0 - c1) / c0)
+    # the fusion decoder gets the touch points of exactly the grasps of the row
+    origin, voxel, R = grid_of(r.g)
+    z = r.latents([(1, (4,))])[0][None]
+    occ = torch.from_numpy(voxelize_points(touch_points(r.g, 1, [4]), R, origin, voxel))[None, None]
+    with torch.no_grad():
+        want = decode_with(r.fusion, z, occ).numpy()
+    assert np.array_equal(r.sdfs([(1, (4,))]), want)
+    assert not np.array_equal(r.sdfs([(1, (4,))]), r.sdfs([(1, (0,))]))  # other touches, other shape
+    with pytest.raises(ConfigError, match="decoder"):
+        GraspEnv(Reconstructor(env["store"], env["diff"], need_decoder=False, device="cpu"), BUDGET, reward="cd")
+    with pytest.raises(ConfigError, match="--reward cd"):
+        run(_train_cfg(env, tmp_path / "p0", 1, fusion=fu))
+    res = run(_train_cfg(env, tmp_path / "p1", 1, reward="cd", fusion=fu))
+    assert res.step == 2 and np.isfinite(res.metrics["reward"])
+
+
 # ------------------------------------------------------------------------------------------ CLIs
 def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
     import csv

@@ -124,7 +124,8 @@ class Reconstructor:
 
     def __init__(self, store: Path, diffusion: Path, settings: ReconSettings | None = None,
                  contrastive: Path | None = None, vqvae: Path | None = None, need_decoder: bool = True,
-                 device: str | torch.device = "cpu", simulate: "SimulateConfig | None" = None):
+                 device: str | torch.device = "cpu", simulate: "SimulateConfig | None" = None,
+                 fusion: Path | None = None):
         from t2s_data.store import OK, open_store
 
         from ..checkpoint import load_vqvae
@@ -195,6 +196,17 @@ class Reconstructor:
                 raise CheckpointError(f"the diffusion's VQ-VAE checkpoint {vq_path or '?'} does not exist; give the "
                                       "run that encoded its latents with --vqvae")
             self.vqvae = load_vqvae(vq_path, self.device)[0]
+        self.fusion = None
+        if fusion is not None:  # decode with the touch-shape fusion decoder (Eq. 4) and the grasps' touch points
+            from ..recipes.fusion import require_touch_points
+            from ..reconstruct import load_matching_fusion
+
+            if self.vqvae is None:
+                raise ConfigError("a fusion decoder needs the Reconstructor's VQ-VAE (need_decoder=True)")
+            self.fusion = load_matching_fusion(Path(fusion), self.vqvae, vq_path, self.diffusion_path, self.payload,
+                                               self.device)
+            if simulate is None:
+                require_touch_points(g, self.store)
         self._gt: dict[int, tuple[list[np.ndarray], Any]] = {}
         self._lat: dict[Key, torch.Tensor] = {}
         self._loss: dict[Key, float] = {}
@@ -363,21 +375,29 @@ class Reconstructor:
     @torch.no_grad()
     def sdfs(self, rows: Sequence[Key]) -> np.ndarray:
         """Decoded T-SDFs (n, R, R, R) float32 (not cached: 1 MB each at 64³)."""
+        from ..recipes.fusion import grid_of
+        from ..reconstruct import decode_with, refine_latent
+
         vq = self._require_decoder()
+        dec = self.fusion if self.fusion is not None else vq
         z = torch.stack(self.latents(rows)) if rows else torch.zeros((0,) + self.latent_shape)
         out = []
         s = self.settings
+        origin, voxel, R = grid_of(self.g)
         for b in range(0, len(z), s.batch_size):
             zb = z[b:b + s.batch_size].to(self.device)
-            if s.refine_steps > 0:  # pass-through to t2s_train.reconstruct.refine_latent (docs/models.md)
-                from ..recipes.fusion import grid_of
-                from ..reconstruct import refine_latent
+            part = [key_of(*r) for r in rows[b:b + s.batch_size]]
+            pts = [self.touch_points(int(i), list(a)) for i, a in part] if s.refine_steps > 0 or self.fusion else None
+            occ = None
+            if self.fusion is not None:
+                from ..models.fusion import voxelize_points
 
-                origin, voxel, _ = grid_of(self.g)
-                pts = [self.touch_points(int(i), list(a)) for i, a in (key_of(*r) for r in rows[b:b + s.batch_size])]
-                zb = refine_latent(vq, zb, pts, origin, voxel, steps=s.refine_steps, lr=s.refine_lr,
-                                   prior=s.refine_prior)
-            out.append(vq.decode(zb)[:, 0].float().cpu().numpy())
+                occ = torch.from_numpy(np.stack([voxelize_points(p, R, origin, voxel) for p in pts]))[:, None]
+                occ = occ.to(self.device)
+            if s.refine_steps > 0:  # pass-through to t2s_train.reconstruct.refine_latent (docs/models.md)
+                zb = refine_latent(dec, zb, pts, origin, voxel, steps=s.refine_steps, lr=s.refine_lr,
+                                   prior=s.refine_prior, occupancy=occ)
+            out.append(decode_with(dec, zb, occ).float().cpu().numpy())
             self.counts["decodes"] += len(out[-1])
         return np.concatenate(out) if out else np.zeros((0,) * 4, np.float32)
 
@@ -451,11 +471,22 @@ class GraspEnv:
     """Episodes of ``budget`` grasps over objects of a Reconstructor, stepped together (one batch per step).
 
     ``reset(indices)`` starts one episode per index; ``step(actions)`` applies one action per
-    running episode and returns (observations, rewards Eq. 5, done). Choosing a tried action or one
-    out of range raises ConfigError (the policy must respect the mask).
+    running episode and returns (observations, rewards, done). Choosing a tried action or one out
+    of range raises ConfigError (the policy must respect the mask).
+
+    Rewards (``REWARDS``): "ldiff" is Touch2Shape's Eq. 5 (1 when the diffusion loss of the object's
+    latent under the new condition does not increase); "cd" is ActiveVT's kind of reward, the drop
+    of the reconstruction's Chamfer distance against the ground truth relative to CD(0),
+    (CD(n − 1) − CD(n)) / CD(0) — available while training on objects whose ground truth is known,
+    and it needs the Reconstructor's decoder.
     """
 
-    def __init__(self, recon: Reconstructor, budget: int):
+    def __init__(self, recon: Reconstructor, budget: int, reward: str = "ldiff"):
+        if reward not in REWARDS:
+            raise ConfigError(f"--reward must be one of {', '.join(REWARDS)}, got {reward!r}")
+        if reward == "cd":
+            recon._require_decoder()
+        self.reward = reward
         if budget < 1:
             raise ConfigError(f"--budget must be ≥ 1, got {budget}")
         if budget > recon.max_grasps:
@@ -491,12 +522,25 @@ class GraspEnv:
                 raise ConfigError(f"action {a} is out of range or already tried for object {self.recon.ids[o.index]}")
             rows_prev.append(key_of(o.index, o.actions))
             rows_next.append((o.index, o.actions + (a,)))
-        l_prev, l_next = self.recon.losses(rows_prev), self.recon.losses(rows_next)
-        rewards = [reward(lp, ln) for lp, ln in zip(l_prev, l_next)]
+        if self.reward == "cd":
+            c0 = self.recon.cds([(i, ()) for i, _ in rows_prev])
+            c_prev, c_next = self.recon.cds(rows_prev), self.recon.cds(rows_next)
+            rewards = [cd_reward(cp, cn, z) for cp, cn, z in zip(c_prev, c_next, c0)]
+        else:
+            l_prev, l_next = self.recon.losses(rows_prev), self.recon.losses(rows_next)
+            rewards = [reward(lp, ln) for lp, ln in zip(l_prev, l_next)]
         self.obs = self._observe(rows_next)
         return self.obs, rewards, len(self.obs[0].actions) >= self.budget if self.obs else True
+
+
+REWARDS = ("ldiff", "cd")
 
 
 def reward(loss_prev: float, loss_next: float) -> float:
     """Eq. 5: R = 1 if L_diff(n − 1) − L_diff(n) ≥ 0 else 0."""
     return 1.0 if loss_prev - loss_next >= 0 else 0.0
+
+
+def cd_reward(cd_prev: float, cd_next: float, cd_0: float) -> float:
+    """The relative Chamfer drop (CD(n − 1) − CD(n)) / CD(0) (GraspEnv reward "cd"; 0 when CD(0) is 0)."""
+    return float((cd_prev - cd_next) / cd_0) if cd_0 > 0 else 0.0

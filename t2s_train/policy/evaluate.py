@@ -51,6 +51,7 @@ class PolicyEvalConfig:
     gallery: int = 2  # objects in gallery.png
     device: str = "auto"
     simulate: dict[str, Any] | None = None  # simulate.SimulateConfig: grasps of objects the store lacks (None: refused)
+    fusion: Path | None = None  # `t2s-train fusion` run decoding every reconstruction with its grasps' touches
 
     def validate(self) -> None:
         from .agents import POLICIES
@@ -84,7 +85,7 @@ class PolicyEvalConfig:
         d["policies"] = list(self.policies)
         if self.simulate is not None and self.simulate.get("touch_cnn") is not None:
             d["simulate"] = {**self.simulate, "touch_cnn": str(self.simulate["touch_cnn"])}
-        for k in ("store", "out", "policy_run", "contrastive", "vqvae"):
+        for k in ("store", "out", "policy_run", "contrastive", "vqvae", "fusion"):
             d[k] = None if d[k] is None else str(d[k])
         return d
 
@@ -124,7 +125,7 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
     recons = []
     for d in cfg.diffusion:
         r = Reconstructor(cfg.store, d, settings, contrastive=contrastive, vqvae=cfg.vqvae, device=device,
-                          simulate=SimulateConfig.from_dict(cfg.simulate))
+                          simulate=SimulateConfig.from_dict(cfg.simulate), fusion=cfg.fusion)
         if r.max_grasps < cfg.budget:
             raise ConfigError(f"--budget {cfg.budget}: --diffusion {d} was trained with at most {r.max_grasps} grasps")
         if q_net is not None:

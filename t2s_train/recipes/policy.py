@@ -72,6 +72,8 @@ class PolicyTrainConfig:
     action_dim: int = 16
     recon: dict[str, Any] = field(default_factory=dict)  # env.ReconSettings
     simulate: dict[str, Any] | None = None  # policy.simulate.SimulateConfig: grasps of objects the store lacks
+    reward: str = "ldiff"  # env.REWARDS: "ldiff" = Eq. 5 (the paper); "cd" = ActiveVT-style relative Chamfer drop
+    fusion: Path | None = None  # reward "cd": decode with this `t2s-train fusion` run (and the grasps' touches)
     split: str = "train"
     seed: int = 0
     device: str = "auto"
@@ -101,7 +103,13 @@ class PolicyTrainConfig:
             raise ConfigError(f"need 0 ≤ eps_end ≤ eps_start ≤ 1 and eps_decay ≥ 0 episodes, got {self.eps_start}, "
                               f"{self.eps_end}, {self.eps_decay}")
         ReconSettings.from_dict(self.recon).validate()
+        from ..policy.env import REWARDS
         from ..policy.simulate import SimulateConfig
+
+        if self.reward not in REWARDS:
+            raise ConfigError(f"--reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        if self.fusion is not None and self.reward != "cd":
+            raise ConfigError("--fusion decodes the reconstructions of the cd reward; add --reward cd")
 
         if self.simulate is not None:
             SimulateConfig.from_dict(self.simulate).validate()
@@ -110,14 +118,14 @@ class PolicyTrainConfig:
         d = asdict(self)
         if self.simulate is not None and self.simulate.get("touch_cnn") is not None:
             d["simulate"] = {**self.simulate, "touch_cnn": str(self.simulate["touch_cnn"])}
-        for k in ("store", "diffusion", "out", "contrastive"):
+        for k in ("store", "diffusion", "out", "contrastive", "fusion"):
             d[k] = None if d[k] is None else str(d[k])
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PolicyTrainConfig":
         kw = {k: v for k, v in d.items() if k in {f.name for f in fields(cls)}}
-        for k in ("store", "diffusion", "out", "contrastive"):
+        for k in ("store", "diffusion", "out", "contrastive", "fusion"):
             if kw.get(k) is not None:
                 kw[k] = Path(kw[k])
         return cls(**kw)
@@ -165,7 +173,8 @@ def _metrics_io(path: Path, rows=None, upto: int | None = None):
 
 def _cache_state(recon) -> dict[str, Any]:
     return {"loss": [[k[0], list(k[1]), v] for k, v in recon._loss.items()],
-            "feat": [[k[0], list(k[1]), v] for k, v in recon._feat.items()]}
+            "feat": [[k[0], list(k[1]), v] for k, v in recon._feat.items()],
+            "cd": [[k[0], list(k[1]), v] for k, v in recon._cd.items()]}
 
 
 def _load_cache(recon, d: dict[str, Any]) -> None:
@@ -173,6 +182,8 @@ def _load_cache(recon, d: dict[str, Any]) -> None:
         recon._loss[(int(i), tuple(a))] = float(v)
     for i, a, v in d.get("feat", []):
         recon._feat[(int(i), tuple(a))] = v
+    for i, a, v in d.get("cd", []):
+        recon._cd[(int(i), tuple(a))] = float(v)
 
 
 def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) -> PolicyTrainResult:
@@ -189,9 +200,10 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
     t0 = time.perf_counter()
     device = resolve_device(cfg.device)
     settings = ReconSettings.from_dict({**cfg.recon, "seed": cfg.recon.get("seed", cfg.seed)})
-    recon = Reconstructor(cfg.store, cfg.diffusion, settings, contrastive=cfg.contrastive, need_decoder=False,
+    recon = Reconstructor(cfg.store, cfg.diffusion, settings, contrastive=cfg.contrastive,
+                          need_decoder=cfg.reward == "cd", fusion=cfg.fusion,
                           device=device, simulate=SimulateConfig.from_dict(cfg.simulate))
-    env = GraspEnv(recon, cfg.budget)
+    env = GraspEnv(recon, cfg.budget, reward=cfg.reward)
     objs = recon.objects(cfg.split)
     if not len(objs):
         raise StoreError(f"store {cfg.store} has no ok object (T-SDF, latent, charts) in split {cfg.split!r}; see "
