@@ -246,12 +246,13 @@ def fusion(
                                        ckpt_every=ckpt_every)
     res = run(cfg, progress=functools.partial(progress_bar, f"fusion ({config})"))
     t = Table(title=f"fusion ({config}): {res.out}")
-    for col in ("step", "resumed from", "loss", "mean λ", "val L1", "val L1 VQ-VAE", "time"):
+    for col in ("step", "resumed from", "loss", "mean λ", "val L1", "val L1 VQ-VAE", "val L1 near touches "
+                "(other latent): with / without them", "time"):
         t.add_column(col, justify="right")
     m = res.metrics
     f = lambda k, fmt="{:.4g}": fmt.format(m[k]) if k in m else "—"  # noqa: E731
     t.add_row(str(res.step), str(res.resumed_from), f("loss"), f("lambda"), f("val_l1"), f("val_l1_vqvae"),
-              f"{res.seconds:.1f} s")
+              f"{f('val_near_touch')} / {f('val_near_none')}", f"{res.seconds:.1f} s")
     console.print(t)
     console.print(f"checkpoint [green]{res.checkpoint}[/]")
 

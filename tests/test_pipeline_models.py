@@ -17,7 +17,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def test_demo_pipeline_declares_every_stage(tmp_path):
     p = load(Path(__file__).parent.parent / "pipelines" / "demo.toml", {"workdir": str(tmp_path)})
     kinds = [s.kind.name for s in p.steps]
-    for k in ("sdf", "render-touch", "charts", "train-touch-cnn", "train-vqvae", "encode", "train-diffusion",
+    for k in ("sdf", "render-touch", "charts", "train-touch-cnn", "train-vqvae", "encode", "train-fusion", "train-diffusion",
               "reconstruct", "eval-metric", "report"):
         assert k in kinds, k
     assert kinds.count("reconstruct") == kinds.count("eval-metric") == 6  # 0…5 grasps

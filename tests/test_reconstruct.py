@@ -288,8 +288,11 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     model, payload = load_fusion(tmp_path / "fu")
     vq = load_vqvae(env["vq"])[0]
     ds = FusionDataset(env["store"], "train")
-    after, before = evaluate(model, vq, ds, 3, "cpu")
+    m = evaluate(model, vq, ds, 3, "cpu")
+    after, before = m["val_l1"], m["val_l1_vqvae"]
     assert after < 0.8 * before, (before, after)
+    # given another object's latent, the touches bring the decoded surface near them closer to the truth
+    assert m["val_near_touch"] < m["val_near_none"], m
     assert any(lam != 0 for lam in model.lambdas)  # λ learnt
     assert np.isfinite(res.metrics["val_l1"]) and payload["latent_shape"] == [3, 8, 8, 8]
     env["fusion"] = tmp_path / "fu"

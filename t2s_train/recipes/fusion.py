@@ -5,12 +5,17 @@ Steps of one iteration (``t2s_train.models.fusion``):
 1. a batch of train objects with an ok latent, T-SDF and grasps (``StepBatchSampler``); per object
    a random 1…max_grasps grasps are kept and the contact points of their valid touches
    (`touch/grasp/points` where `touch/grasp/status` = 2, canonical) are voxelised onto the T-SDF grid;
-2. T-SDF = FusionDecoder(latent, occupancy) (the latent snapped to the codebook, as the VQ-VAE
-   decodes); L = ‖T-SDF − GT‖₁ (canonical units), one Adam step on the whole decoder, the voxel
+2. the input latent: the object's encoded latent, or with ``latent_mix`` > 0 the mix
+   (1 − α) z + α z_o with another train object's latent z_o, α ~ U(0, latent_mix) (``mix_latents``);
+3. T-SDF = FusionDecoder(latent, occupancy) (the latent snapped to the codebook, as the VQ-VAE
+   decodes); L = mean of w · |T-SDF − GT| (canonical units) with w = 1 + ``touch_weight`` within
+   ``touch_band`` voxels of a touch point, else 1; one Adam step on the whole decoder, the voxel
    encoder and the λ's.
 
-The decoder starts as a copy of the VQ-VAE's with λ = 0, i.e. exactly the VQ-VAE's output; it is
-trained on the store's encoded latents (at reconstruction time it decodes sampled ones).
+The decoder starts as a copy of the VQ-VAE's with λ = 0, i.e. exactly the VQ-VAE's output. At
+reconstruction time it decodes *sampled* latents, wrong away from the touches; trained on the
+objects' own latents it reproduces them without the touches and its touch branch stays unused
+(docs/models.md), hence the mixing (default 1.0) and the weighting (default 20).
 Validation: L1 of the fusion decoder and of the plain VQ-VAE decoder on the val split with the
 first max_grasps grasps. The run folder holds ``config.json``, ``step-*.ckpt`` (``model_name:
 "fusion"``) and ``metrics.csv``.
@@ -33,14 +38,16 @@ from ..errors import CheckpointError, ConfigError, StoreError
 
 MODEL_NAME = "fusion"
 TOUCH_MODE = "grasp"
-METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "lambda", "val_l1", "val_l1_vqvae", "seconds"]
+METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "lambda", "val_l1", "val_l1_vqvae", "val_near_touch",
+                  "val_near_none", "seconds"]
 DEFAULTS: dict[str, dict[str, Any]] = {
     # PROTOCOLS.md, Touch2Shape training: fusion 250k iterations, lr 1e-4, batch 8
+    # (+ ours: inputs mixed with other objects' latents, L1 weighted near the touches; docs/models.md)
     "paper": {"lr": 1e-4, "batch_size": 8, "steps": 250_000, "max_grasps": 10, "val_every": 5000,
-              "fusion": {"width": 16}},
-    # CPU, minutes
-    "tiny": {"lr": 1e-3, "batch_size": 2, "steps": 60, "max_grasps": 5, "val_every": 30, "fusion": {"width": 4},
-             "lambda_lr": 1e-2},
+              "fusion": {"width": 16}, "latent_mix": 1.0, "touch_weight": 20.0},
+    # CPU, minutes (300 steps: 150 did not yet use the touches, docs/models.md)
+    "tiny": {"lr": 1e-3, "batch_size": 2, "steps": 300, "max_grasps": 5, "val_every": 100, "fusion": {"width": 8},
+             "lambda_lr": 5e-2, "latent_mix": 1.0, "touch_weight": 20.0},
 }
 
 
@@ -51,14 +58,14 @@ class FusionTrainConfig:
     vqvae: Path
     preset: str = "tiny"
     fusion: dict[str, Any] = field(default_factory=dict)  # FusionConfig
-    steps: int = 60
+    steps: int = 300
     batch_size: int = 2
     lr: float = 1e-3
     lambda_lr: float | None = None  # Adam learning rate of the λ's (None = lr): λ starts at 0 and moves ~lr per step
     seed: int = 0
     device: str = "auto"
     ckpt_every: int = 100
-    val_every: int = 30
+    val_every: int = 100
     log_every: int = 5
     max_grasps: int = 5
     min_grasps: int = 1
@@ -240,21 +247,34 @@ def check_latent_compat(vq_config, latent_shape, store: Path) -> None:
 
 
 @torch.no_grad()
-def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device) -> tuple[float, float]:
-    """(L1 of the fusion decoder, L1 of the plain VQ-VAE decoder) over ``ds`` with the first max_grasps grasps."""
+def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device, band: int = 2) -> dict[str, float]:
+    """Validation over ``ds`` with the first max_grasps grasps of each object.
+
+    val_l1 / val_l1_vqvae: L1 of the fusion / the plain VQ-VAE decoder on the object's own latent.
+    val_near_touch / val_near_none: L1 within ``band`` voxels of the touch points when the decoder is
+    given *another* val object's latent (the next one), with the object's touches / with none — what
+    a reconstruction from a wrong sample gains from the touch branch.
+    """
+    keys = ("val_l1", "val_l1_vqvae", "val_near_touch", "val_near_none")
     if len(ds) == 0:
-        return float("nan"), float("nan")
+        return {k: float("nan") for k in keys}
     model.eval()
-    a, b = [], []
+    out: dict[str, list[float]] = {k: [] for k in keys}
     for i in range(len(ds)):
         it = ds[i]
         occ = occupancy_batch(it["points"][None], it["status"][None], [range(max_grasps)], ds.resolution,
-                              ds.origin, ds.voxel)
+                              ds.origin, ds.voxel).to(device)
         z = it["latent"][None].to(device)
-        a.append(float((model(z, occ.to(device))[0, 0].cpu() - it["sdf"]).abs().mean()))
-        b.append(float((vqvae.decode(z)[0, 0].cpu() - it["sdf"]).abs().mean()))
+        out["val_l1"].append(float((model(z, occ)[0, 0].cpu() - it["sdf"]).abs().mean()))
+        out["val_l1_vqvae"].append(float((vqvae.decode(z)[0, 0].cpu() - it["sdf"]).abs().mean()))
+        if len(ds) > 1:
+            zo = ds[(i + 1) % len(ds)]["latent"][None].to(device)
+            near = F.max_pool3d(occ, 2 * band + 1, stride=1, padding=band)[0, 0].cpu() > 0
+            if near.any():
+                for k, o in (("val_near_touch", occ), ("val_near_none", torch.zeros_like(occ))):
+                    out[k].append(float((model(zo, o)[0, 0].cpu() - it["sdf"])[near].abs().mean()))
     model.train()
-    return float(np.mean(a)), float(np.mean(b))
+    return {k: float(np.mean(v)) if v else float("nan") for k, v in out.items()}
 
 
 def _metrics_io(path: Path, rows=None, upto: int | None = None):
@@ -366,7 +386,7 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
             last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr,
                     "loss": ddp.mean(float(loss.detach()), dist_ctx, device), "lambda": float(np.mean(model.lambdas))}
             if (step % cfg.val_every == 0 or step == cfg.steps) and dist_ctx.is_main:
-                last["val_l1"], last["val_l1_vqvae"] = evaluate(model, vqvae, val, cfg.max_grasps, device)
+                last.update(evaluate(model, vqvae, val, cfg.max_grasps, device, cfg.touch_band))
             if step % cfg.log_every == 0 or step == cfg.steps or "val_l1" in last:
                 rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
                              "seconds": f"{time.perf_counter() - t0:.2f}"})
