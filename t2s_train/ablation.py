@@ -47,7 +47,7 @@ class AblationConfig:
     split: str = "test"
     diffusion_steps: int = 60
     cl_steps: int = 200
-    fusion_steps: int = 30
+    fusion_steps: int = 300
     sample_steps: int = 50
     device: str = "auto"
     seed: int = 0

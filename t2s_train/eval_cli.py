@@ -138,7 +138,7 @@ def ablation(
     split: str = typer.Option("test", "--split", help="objects reconstructed and scored"),
     diffusion_steps: int = typer.Option(60, "--diffusion-steps", help="optimiser steps of each diffusion (tiny)"),
     cl_steps: int = typer.Option(200, "--cl-steps", help="optimiser steps of the contrastive encoder (tiny)"),
-    fusion_steps: int = typer.Option(30, "--fusion-steps", help="optimiser steps of the fusion decoder (tiny)"),
+    fusion_steps: int = typer.Option(300, "--fusion-steps", help="optimiser steps of the fusion decoder (tiny)"),
     sample_steps: int = typer.Option(50, "--sample-steps", help="DDIM steps"),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),

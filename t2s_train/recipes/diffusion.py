@@ -315,6 +315,9 @@ class LatentDiffusion(nn.Module):
         if self.unet.config.in_channels != self.unet.config.out_channels + self.spatial_channels:
             raise ConfigError(f"UNet in_channels {self.unet.config.in_channels} ≠ latent channels "
                               f"{self.unet.config.out_channels} + spatial channels {self.spatial_channels}")
+        if self.spatial_channels:  # the grid's input weights start at zero: a new model ignores it until
+            with torch.no_grad():  # gradients say otherwise (random weights made it a perturbation)
+                self.unet.conv_in.weight[:, self.latent_channels:] = 0.0
         build = {"touch": lambda d: TouchTokenizer(TouchTokenConfig.from_dict(d)),
                  "view": lambda d: ViewTokenizer(ViewTokenConfig.from_dict(d))}
         self.encoders = nn.ModuleDict({n: build[n](encoders[n]) for n in MODES[mode]})
