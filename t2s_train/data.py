@@ -20,6 +20,18 @@ SPLITS: dict[str, tuple[str, ...]] = {
 """Split groups: our names on the left, the store's names (demo/folder/shapenet and ActiveVT) on the right."""
 
 
+def split_mask(names, split: str) -> np.ndarray:
+    """Objects of ``split`` (a name of SPLITS, "all", or a comma list of them) among the store's split names."""
+    names = np.asarray([str(x) for x in names])
+    parts = [p.strip() for p in str(split).split(",") if p.strip()]
+    bad = [p for p in parts if p not in SPLITS and p != "all"]
+    if bad or not parts:
+        raise StoreError(f"unknown split {split!r}; available: {', '.join([*SPLITS, 'all'])} (comma-separated)")
+    if "all" in parts:
+        return np.ones(len(names), bool)
+    return np.isin(names, [n for p in parts for n in SPLITS[p]])
+
+
 def require_sdf(g, store: Path):
     """The store's `sdf` array, or StoreError saying which stage to run."""
     if "sdf" not in g or "status/sdf" not in g:

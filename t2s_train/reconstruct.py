@@ -217,7 +217,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     from t2s_data.store import OK, open_store
 
     from .checkpoint import load_vqvae, resolve_device
-    from .data import SPLITS
+    from .data import split_mask
     from .recipes.diffusion import MODES, load_diffusion, sample, touch_condition
     from .recipes.fusion import check_latent_compat, grid_of, require_touch_points, touch_points
 
@@ -269,8 +269,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     acts = chosen_actions(cfg.touches, n_actions, cfg.actions)
 
     ids_all = [str(x) for x in g["ids"][:]]
-    names = np.asarray([str(x) for x in g["split"][:]])
-    sel = np.isin(names, SPLITS[cfg.split]) if cfg.split != "all" else np.ones(len(ids_all), bool)
+    sel = split_mask(g["split"][:], cfg.split)
     sel &= g["status/sdf"][:] == OK
     for s, st in (("touch", "charts"), ("view", "view")):
         if s in sources and f"status/{st}" in g:
@@ -373,7 +372,7 @@ def reconstruct(
     vqvae: Optional[Path] = typer.Option(None, "--vqvae", help="VQ-VAE run (default: the one the diffusion names)"),
     touches: int = typer.Option(5, "--touches", "-n", help="grasps given per object"),
     actions: str = typer.Option("first", "--actions", help="first (actions 0…n−1) or spread (round(i·50/n))"),
-    split: str = typer.Option("test", "--split", help="train, val, test or all"),
+    split: str = typer.Option("test", "--split", help="train, val, test, all, or a comma list"),
     steps: int = typer.Option(50, "--steps", help="DDIM steps (PROTOCOLS.md: 100–200)"),
     guidance: float = typer.Option(1.0, "--guidance", help="classifier-free guidance scale s (1 = conditional only)"),
     seed: int = typer.Option(0, "--seed", help="sampling seed"),

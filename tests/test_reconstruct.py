@@ -447,3 +447,15 @@ def test_ablation_trains_every_row_and_writes_the_table(env, tmp_path):
     assert load_checkpoint(tmp_path / "abl" / "diff-tv-cl")["touch_encoder"] == str(tmp_path / "abl" / "cl")
     assert (tmp_path / "abl" / "ablation.csv").read_text().count("\n") == 7
     assert json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"][0]["row"] == "T"
+
+
+def test_split_mask_takes_comma_lists():
+    from t2s_train.data import split_mask
+    from t2s_train.errors import StoreError
+
+    names = ["train", "val", "test", "valid", "recon_train"]
+    assert split_mask(names, "val,test").tolist() == [False, True, True, True, False]
+    assert split_mask(names, "train").tolist() == [True, False, False, False, True]
+    assert split_mask(names, "all").all()
+    with pytest.raises(StoreError, match="unknown split 'val,tst'"):
+        split_mask(names, "val,tst")
