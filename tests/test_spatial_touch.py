@@ -112,7 +112,7 @@ def test_tv_modality_dropout_zeroes_the_touch_grid(store, vq, tmp_path):  # noqa
     cfg = _cfg(store, tmp_path / "tv", vq, mode="TV", conditioning="hybrid")
     ds = LatentDataset(store, "train", ("touch", "view"))
     model = build_model(cfg, ds.info, ds.latent_shape, 1.0)
-    w = model.unet.conv_in.weight
+    w = model.unet.conv_in.weight.detach()
     assert w.shape[1] == 3 + SPATIAL_CHANNELS and float(w[:, 3:].abs().sum()) == 0.0  # the grid starts ignored
     assert float(w[:, :3].abs().sum()) > 0
     batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
