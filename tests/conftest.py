@@ -18,6 +18,17 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.fixture(scope="module")
+def one_thread_module():
+    """``one_thread`` for a whole module (its module-scoped fixtures train small models too)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture()
 def torchrun_one_rank(monkeypatch):
     """The environment torchrun gives a run of one process (a free loopback port for the gloo group)."""

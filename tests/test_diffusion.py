@@ -18,13 +18,7 @@ MICRO_VIEW = {"width": 4, "stages": 2, "image_size": 32, "token_grid": 2}
 N_OBJ, ACTIONS, FINGERS = 6, 6, 2
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: on 2 shared, loaded cores two threads made small ops 20× slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 # ------------------------------------------------------------------------------------------ scheduler

@@ -13,12 +13,7 @@ BUDGET = 3  # the micro diffusion is trained with max_grasps 3
 FAST = {"sample_steps": 3, "loss_draws": 2, "points": 300, "batch_size": 8}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 @pytest.fixture(scope="module")

@@ -11,12 +11,7 @@ from t2s_train import charts as C
 from t2s_train.models.touch_grid import SPATIAL_CHANNELS, chart_normals, latent_coords, tangent_normals, touch_grid
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread_module")
 
 
 def _chart_at(centre, rot, status=2.0, scale=3.1):
