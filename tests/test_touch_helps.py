@@ -181,3 +181,73 @@ def test_refine_latent_mechanics():
         f1 = sample_sdf(decode_with(vq, z2), torch.from_numpy(pts).float()[None], (-1.0,) * 3, 2 / 15).abs().mean()
     assert f1 < 0.7 * f0, (float(f0), float(f1))
     assert all(torch.equal(a, b) and b.requires_grad for a, b in zip(before, vq.parameters()))
+
+
+def _touch_arrays(mesh, n_actions):
+    """Simulated grasps of a mesh → (points (A, F, K, 3) canonical, status (A, F)) as the store holds them."""
+    from t2s_data.stages.touch import TouchConfig, simulate_object
+
+    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    lo, hi = V.min(0), V.max(0)
+    mid, s = (lo + hi) / 2, (1 / 3.1) / float((hi - lo).max())
+    t = simulate_object((V - mid) * s, F, TouchConfig(store="unused", patch_points=64), "obj")
+    return (t.points[:n_actions] / s + mid).astype(np.float32), t.status[:n_actions]
+
+
+def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
+    """The touch-shape fusion decoder (Eq. 4), trained by `t2s-train fusion`'s recipe on mixed latents, decodes a
+    latent that knows nothing of a held-out shape closer to it the more grasps' touches it is given."""
+    from t2s_data.store import OK, ObjectTable, create_or_check_objects, ensure_stage_arrays
+    from t2s_train.checkpoint import save_checkpoint, sha256_file
+    from t2s_train.metrics import sample_surface
+    from t2s_train.models.fusion import voxelize_points
+    from t2s_train.recipes.fusion import FusionTrainConfig, load_fusion, run
+    from t2s_train.reconstruct import decode_with
+
+    rng = np.random.default_rng(0)
+    X = _grid()
+    train, held = _shapes(rng, 12), _shapes(rng, 3)
+    shapes = train + held
+    sdf = np.stack([_tsdf(*s, X) for s in shapes]).astype(np.float32)
+    vq = _train_vqvae(sdf[: len(train)])
+    ck = tmp_path / "vq" / "step-000000120.ckpt"
+    ck.parent.mkdir()
+    save_checkpoint(ck, {"model_name": "vqvae", "model_config": vq.config.to_dict(), "model": vq.state_dict()})
+    n, A = len(shapes), 10
+    store = tmp_path / "s.zarr"
+    split = ["train"] * (len(train) - 2) + ["val"] * 2 + ["test"] * len(held)
+    g = create_or_check_objects(store, {"name": "synthetic"}, ObjectTable([f"o{i}" for i in range(n)], split,
+                                                                          ["x"] * n, ["s"] * n), force=False)
+    g.create_array("sdf", shape=sdf.shape, dtype="float32", chunks=(1, R, R, R))[:] = sdf
+    g["sdf"].attrs.update({"grid_origin": [-1.0, -1.0, -1.0], "voxel_size": H})
+    with torch.no_grad():
+        lat = vq.encode(torch.from_numpy(sdf)[:, None]).numpy()
+    g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])[:] = lat
+    g["latent"].attrs.update({"checkpoint_sha256": sha256_file(ck), "checkpoint": str(ck)})
+    touches = [_touch_arrays(_mesh(*s), A) for s in shapes]
+    pts, st = np.stack([t[0] for t in touches]), np.stack([t[1] for t in touches])
+    g.create_array("touch/grasp/points", shape=pts.shape, dtype="float32", chunks=(1,) + pts.shape[1:])[:] = pts
+    g.create_array("touch/grasp/status", shape=st.shape, dtype="uint8", chunks=(1,) + st.shape[1:])[:] = st
+    for stage in ("sdf", "encode", "touch-grasp"):
+        ensure_stage_arrays(g, stage, n)
+        g[f"status/{stage}"][:] = OK
+    run(FusionTrainConfig.for_preset("tiny", store, tmp_path / "fu", ck.parent, steps=200, val_every=200,
+                                     max_grasps=5, device="cpu", fusion={"width": 4}))
+    fusion = load_fusion(tmp_path / "fu")[0]
+    # a plausible train shape that knows nothing of the held-out object stands in for a 0-grasp sample
+    z = torch.from_numpy(lat[: len(train) - 2]).mean(0, keepdim=True)
+    grasps = (0, 1, 5)
+    cds: dict[int, list[float]] = {k: [] for k in grasps}
+    for j, s in enumerate(held):
+        i = len(train) + j
+        mesh = _mesh(*s)
+        gt = np.asarray(sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), 4000, rng))
+        for k in grasps:
+            p = pts[i, :k][st[i, :k] == 2].reshape(-1, 3)
+            occ = torch.from_numpy(voxelize_points(p, R, (-1.0, -1.0, -1.0), H))[None, None]
+            with torch.no_grad():
+                cds[k].append(_cd(decode_with(fusion, z, occ)[0].numpy(), gt, np.random.default_rng(1)))
+    mean = {k: float(np.mean(v)) for k, v in cds.items()}
+    print("fusion CD (canonical L2) by grasps:", {k: round(v, 5) for k, v in mean.items()})
+    assert mean[1] < mean[0] and mean[5] < 0.9 * mean[0], mean
+    assert all(a > b for a, b in zip(cds[0], cds[5])), cds  # every held-out shape improves after 5 grasps
