@@ -72,15 +72,23 @@ def _mesh(kind, c, s):
     return m
 
 
-def _touch_points(mesh, n_actions):
-    """Simulated grasp touches (t2s_data.stages.touch.simulate_object) → per action the canonical contact points."""
-    from t2s_data.stages.touch import TOUCH, TouchConfig, simulate_object
+def _touch_arrays(mesh, n_actions):
+    """Simulated grasps (t2s_data.stages.touch.simulate_object) → (points (A, F, K, 3) canonical, status (A, F))."""
+    from t2s_data.stages.touch import TouchConfig, simulate_object
 
     V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
     lo, hi = V.min(0), V.max(0)
     mid, s = (lo + hi) / 2, (1 / 3.1) / float((hi - lo).max())  # ActiveVT's sim frame (PROTOCOLS.md)
     t = simulate_object((V - mid) * s, F, TouchConfig(store="unused", patch_points=64), "obj")
-    return [(t.points[a][t.status[a] == TOUCH].reshape(-1, 3) / s + mid) for a in range(n_actions)]
+    return t.points[:n_actions] / s + mid, t.status[:n_actions]
+
+
+def _touch_points(mesh, n_actions):
+    """Per action the canonical contact points of the valid touches of ``_touch_arrays``."""
+    from t2s_data.stages.touch import TOUCH
+
+    pts, st = _touch_arrays(mesh, n_actions)
+    return [pts[a][st[a] == TOUCH].reshape(-1, 3) for a in range(n_actions)]
 
 
 def _train_vqvae(sdf, steps=120):
@@ -183,17 +191,6 @@ def test_refine_latent_mechanics():
     assert all(torch.equal(a, b) and b.requires_grad for a, b in zip(before, vq.parameters()))
 
 
-def _touch_arrays(mesh, n_actions):
-    """Simulated grasps of a mesh → (points (A, F, K, 3) canonical, status (A, F)) as the store holds them."""
-    from t2s_data.stages.touch import TouchConfig, simulate_object
-
-    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
-    lo, hi = V.min(0), V.max(0)
-    mid, s = (lo + hi) / 2, (1 / 3.1) / float((hi - lo).max())
-    t = simulate_object((V - mid) * s, F, TouchConfig(store="unused", patch_points=64), "obj")
-    return (t.points[:n_actions] / s + mid).astype(np.float32), t.status[:n_actions]
-
-
 def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
     """The touch-shape fusion decoder (Eq. 4), trained by `t2s-train fusion`'s recipe on mixed latents, decodes a
     latent that knows nothing of a held-out shape closer to it the more grasps' touches it is given."""
@@ -225,7 +222,7 @@ def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
     g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])[:] = lat
     g["latent"].attrs.update({"checkpoint_sha256": sha256_file(ck), "checkpoint": str(ck)})
     touches = [_touch_arrays(_mesh(*s), A) for s in shapes]
-    pts, st = np.stack([t[0] for t in touches]), np.stack([t[1] for t in touches])
+    pts, st = np.stack([t[0] for t in touches]).astype(np.float32), np.stack([t[1] for t in touches])
     g.create_array("touch/grasp/points", shape=pts.shape, dtype="float32", chunks=(1,) + pts.shape[1:])[:] = pts
     g.create_array("touch/grasp/status", shape=st.shape, dtype="uint8", chunks=(1,) + st.shape[1:])[:] = st
     for stage in ("sdf", "encode", "touch-grasp"):
