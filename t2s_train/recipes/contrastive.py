@@ -219,12 +219,6 @@ def build_model(cfg: ContrastiveTrainConfig, latent_shape, latent_scale: float =
     return m
 
 
-def _metrics_io(path: Path, rows=None, upto: int | None = None):
-    from ..checkpoint import metrics_io
-
-    return metrics_io(path, METRIC_COLUMNS, rows, upto)
-
-
 @torch.no_grad()
 def precise_bn(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 64) -> None:
     """Recompute the BatchNorm running statistics of every head on ``ds`` (fixed grasps), as "precise BN".
@@ -289,7 +283,8 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
 
     require_single_process("t2s-train contrastive", "MoCo's queue and momentum encoder would need keys gathered "
                                                     "from every rank")
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
+                                metrics_io, resolve_device, save_checkpoint)
     from ..data import StepBatchSampler
     from .diffusion import _vqvae_for_latents
 
@@ -336,7 +331,7 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
     resumed_from = step
-    rows = _metrics_io(out / "metrics.csv", upto=step)
+    rows = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
     sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
     loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, num_workers=0)
     ck_path, last = latest, {}
@@ -351,7 +346,7 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
                             "latent_shape": list(ds.latent_shape), "fingers": ds.info["fingers"],
                             "actions": ds.info["actions"], "max_grasps": cfg.max_grasps,
                             "modality": cfg.modality})
-        _metrics_io(out / "metrics.csv", rows)
+        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
         return p
 
     model.train()

@@ -24,7 +24,6 @@ turns them into T-SDFs through the VQ-VAE decoder.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import time
@@ -544,23 +543,6 @@ class _LossModule(nn.Module):
         return diffusion_loss(self.model, self.scheduler, batch, generator, self.p_uncond, self.p_modality, self.device)
 
 
-def _read_metrics(path: Path, upto: int) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
-
-
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
-    tmp.replace(path)
-
-
 def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None) -> DiffusionResult:
     """Train (or resume) the diffusion model of ``cfg``; returns the last step's metrics.
 
@@ -577,7 +559,7 @@ def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None)
 
 def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, t_start: float) -> DiffusionResult:
     from .. import distributed as ddp
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, save_checkpoint
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, save_checkpoint
     from ..data import StepBatchSampler
     from ..diffusion import DDIMScheduler, ScheduleConfig
     from ..models.unet3d import parameter_count
@@ -634,7 +616,7 @@ def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, 
         if cfg.view_encoder is not None:
             init_view_encoder(model, cfg.view_encoder, ds.latent_shape, ds.latent_attrs.get("checkpoint_sha256"))
     resumed_from = step
-    rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
+    rows: list[dict[str, Any]] = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
     sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
     loader = torch.utils.data.DataLoader(ds, batch_sampler=ddp.ShardedBatches(sampler, dist_ctx), num_workers=0)
     loss_fn = ddp.wrap(_LossModule(model, scheduler, cfg.p_uncond, cfg.p_modality, device), dist_ctx, device)
@@ -649,7 +631,7 @@ def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, 
                             "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
                             "latent_shape": list(ds.latent_shape), "touch_encoder": cfg.to_dict()["touch_encoder"],
                             "view_encoder": cfg.to_dict()["view_encoder"]})
-        _write_metrics(out / "metrics.csv", rows)
+        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
         return p
 
     model.train()

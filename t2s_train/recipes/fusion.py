@@ -277,12 +277,6 @@ def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device, band: int
     return {k: float(np.mean(v)) if v else float("nan") for k, v in out.items()}
 
 
-def _metrics_io(path: Path, rows=None, upto: int | None = None):
-    from ..checkpoint import metrics_io
-
-    return metrics_io(path, METRIC_COLUMNS, rows, upto)
-
-
 def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) -> FusionResult:
     """Train (or resume) the fusion decoder of ``cfg``.
 
@@ -299,7 +293,8 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
 
 def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> FusionResult:
     from .. import distributed as ddp
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, load_vqvae, save_checkpoint
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
+                                load_vqvae, metrics_io, save_checkpoint)
     from ..data import StepBatchSampler
     from ..models.fusion import FusionConfig, FusionDecoder
     from .diffusion import _vqvae_for_latents
@@ -348,7 +343,7 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
     resumed_from = step
-    rows = _metrics_io(out / "metrics.csv", upto=step)
+    rows = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
     sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
     loader = torch.utils.data.DataLoader(ds, batch_sampler=ddp.ShardedBatches(sampler, dist_ctx), num_workers=0)
     net = ddp.wrap(model, dist_ctx, device)
@@ -361,7 +356,7 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
                             "train_config": cfg.to_dict(), "vqvae_checkpoint": str(vq_ckpt),
                             "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
                             "latent_shape": list(ds.latent_shape), "touch_mode": TOUCH_MODE})
-        _metrics_io(out / "metrics.csv", rows)
+        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
         return p
 
     model.train()

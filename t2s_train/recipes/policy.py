@@ -165,12 +165,6 @@ def round_plan(n_objects: int, envs: int, epochs: int, seed: int) -> list[tuple[
     return plan
 
 
-def _metrics_io(path: Path, rows=None, upto: int | None = None):
-    from ..checkpoint import metrics_io
-
-    return metrics_io(path, METRIC_COLUMNS, rows, upto)
-
-
 def _cache_state(recon) -> dict[str, Any]:
     return {"loss": [[k[0], list(k[1]), v] for k, v in recon._loss.items()],
             "feat": [[k[0], list(k[1]), v] for k, v in recon._feat.items()],
@@ -191,7 +185,8 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
     from ..distributed import require_single_process
 
     require_single_process("t2s-train policy", "its episodes are sequential reconstructions, not batches")
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
+                                metrics_io, resolve_device, save_checkpoint)
     from ..policy.agents import QNetwork, ReplayBuffer, copy_target, dqn_loss, epsilon_at, epsilon_greedy
     from ..policy.env import GraspEnv, ReconSettings, Reconstructor
     from ..policy.simulate import SimulateConfig
@@ -244,7 +239,7 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
         step, updates, episodes = int(ck["step"]), int(ck["updates"]), int(ck["episodes"])
         log.info("resuming from %s (round %d)", latest, step)
     resumed_from = step
-    rows = _metrics_io(out / "metrics.csv", upto=step)
+    rows = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
     ck_path, last = latest, {}
     # the initial states of all train objects, in fixed batches (the same in a resumed run)
     recon.features([(int(i), ()) for i in objs])
@@ -258,7 +253,7 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
                             "contrastive": None if cfg.contrastive is None else str(cfg.contrastive),
                             "state_encoder": recon.encoder_desc, "feature_dim": recon.feature_dim,
                             "n_actions": recon.n_actions, "budget": cfg.budget, "recon": settings.to_dict()})
-        _metrics_io(out / "metrics.csv", rows)
+        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
         return p
 
     with (progress(len(plan) - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:

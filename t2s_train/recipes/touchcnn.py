@@ -21,7 +21,6 @@ The run folder holds ``config.json`` (``TouchTrainConfig.load``), ``step-*.ckpt`
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import time
@@ -326,23 +325,6 @@ def save_preview(model, touches: TouchSet, device, path: Path, n: int, title: st
 
 # --- the loop --------------------------------------------------------------------------------------
 
-def _read_metrics(path: Path, upto: int) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
-
-
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
-    tmp.replace(path)
-
-
 def run(cfg: TouchTrainConfig, progress: Callable[[int], Any] | None = None) -> TouchTrainResult:
     """Train (or resume) TouchCNN as described by ``cfg``; returns the final step's metrics.
 
@@ -361,7 +343,7 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
     import torch
 
     from .. import distributed as ddp
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, save_checkpoint
+    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, save_checkpoint
     from ..data import StepBatchSampler
     from ..models.touchcnn import TouchCNN
 
@@ -409,7 +391,7 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
         step = int(ck["step"])
         log.info("resuming from %s (step %d)", latest, step)
     resumed_from = step
-    rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
+    rows: list[dict[str, Any]] = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
     sampler = StepBatchSampler(len(train), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
     net = ddp.wrap(model, dist_ctx, device)
     ck_path = latest
@@ -420,7 +402,7 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
         save_checkpoint(p, {"model_name": MODEL_NAME, "model_config": mcfg.to_dict(), "chart": chart_info(),
                             "model": model.state_dict(), "optimizer": opt.state_dict(),
                             "torch_rng": torch.get_rng_state(), "step": s, "train_config": cfg.to_dict()})
-        _write_metrics(out / "metrics.csv", rows)
+        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
         return p
 
     model.train()

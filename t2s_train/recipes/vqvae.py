@@ -16,7 +16,6 @@ The run folder holds ``config.json`` (this TrainConfig, reloadable with ``TrainC
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -196,23 +195,6 @@ def _check_store(cfg: TrainConfig, mcfg) -> tuple[Any, Any]:
     return train, val
 
 
-def _read_metrics(path: Path, upto: int) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [r for r in csv.DictReader(f) if int(r["step"]) <= upto]
-
-
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
-    tmp.replace(path)
-
-
 def _fmt(x: float) -> str:
     return repr(float(x))
 
@@ -347,7 +329,8 @@ def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> Train
     require_single_process("t2s-train vqvae", "its dead-code restarts draw from each rank's batch")
     import torch
 
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, resolve_device, save_checkpoint
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
+                                metrics_io, resolve_device, save_checkpoint)
     from ..data import StepBatchSampler
     from ..models.vqvae import VQVAE
 
@@ -391,7 +374,7 @@ def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> Train
         step = int(ck["step"])
         log.info("resuming from %s (step %d)", latest, step)
     resumed_from = step
-    rows: list[dict[str, Any]] = _read_metrics(out / "metrics.csv", step)
+    rows: list[dict[str, Any]] = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
 
     sampler = StepBatchSampler(len(train_ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
     loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, num_workers=0)
@@ -404,7 +387,7 @@ def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> Train
         save_checkpoint(p, {"model_name": "vqvae", "model_config": mcfg.to_dict(), "model": model.state_dict(),
                             "optimizer": opt.state_dict(), "generator": gen.get_state(), "usage": usage.clone(),
                             "torch_rng": torch.get_rng_state(), "step": s, "train_config": cfg.to_dict()})
-        _write_metrics(out / "metrics.csv", rows)
+        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
         return p
 
     from contextlib import nullcontext
