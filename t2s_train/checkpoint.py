@@ -118,3 +118,31 @@ def metrics_io(path: Path, columns: list[str], rows=None, upto: int | None = Non
         for r in rows:
             w.writerow({k: r.get(k, "") for k in columns})
     tmp.replace(path)
+
+
+def open_run_folder(cfg: Any, write: bool = True) -> Path:
+    """Create the run folder ``cfg.out`` and write ``config.json`` (when ``write``: rank 0 of a DDP run).
+
+    A folder that already holds a run is resumed only if its stored config has the same
+    ``identity()`` (the options that change the result); otherwise ConfigError names the
+    differing options. ``cfg``'s class provides ``load(path)``, ``identity()`` and ``to_dict()``.
+    """
+    import json
+
+    from .errors import ConfigError
+
+    out = Path(cfg.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        old, new = type(cfg).load(cfg_path).identity(), cfg.identity()
+        if old != new:
+            diff = {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v}
+            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
+                              "(stored, asked); rerun with the stored options or choose a new --out")
+    if write:
+        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    return out

@@ -283,8 +283,8 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
 
     require_single_process("t2s-train contrastive", "MoCo's queue and momentum encoder would need keys gathered "
                                                     "from every rank")
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
-                                metrics_io, resolve_device, save_checkpoint)
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
+                              resolve_device, save_checkpoint)
     from ..data import StepBatchSampler
     from .diffusion import _vqvae_for_latents
 
@@ -302,19 +302,7 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
     vq_ckpt = _vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
     if cfg.modality == "touch" and cfg.max_grasps > ds.info["actions"]:
         raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
-    out = Path(cfg.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
-    cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = ContrastiveTrainConfig.load(cfg_path).identity()
-        if old != cfg.identity():
-            diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
-            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
-                              "(stored, asked); rerun with the stored options or choose a new --out")
-    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    out = open_run_folder(cfg)
 
     torch.manual_seed(cfg.seed)
     latest = latest_checkpoint(out)

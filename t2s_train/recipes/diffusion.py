@@ -559,7 +559,8 @@ def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None)
 
 def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, t_start: float) -> DiffusionResult:
     from .. import distributed as ddp
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, save_checkpoint
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
+                              save_checkpoint)
     from ..data import StepBatchSampler
     from ..diffusion import DDIMScheduler, ScheduleConfig
     from ..models.unet3d import parameter_count
@@ -572,20 +573,7 @@ def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, 
     vq_ckpt = _vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
     if "touch" in MODES[cfg.mode] and cfg.max_grasps > ds.info["actions"]:
         raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
-    out = Path(cfg.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
-    cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = DiffusionTrainConfig.load(cfg_path).identity()
-        if old != cfg.identity():
-            diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
-            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
-                              "(stored, asked); rerun with the stored options or choose a new --out")
-    if dist_ctx.is_main:
-        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    out = open_run_folder(cfg, write=dist_ctx.is_main)
     if len(ds) < dist_ctx.world_size:
         raise ConfigError(f"{len(ds)} training objects cannot be shared by {dist_ctx.world_size} data-parallel ranks")
 

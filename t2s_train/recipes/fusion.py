@@ -293,8 +293,8 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
 
 def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> FusionResult:
     from .. import distributed as ddp
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
-                                load_vqvae, metrics_io, save_checkpoint)
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, load_vqvae, metrics_io,
+                              open_run_folder, save_checkpoint)
     from ..data import StepBatchSampler
     from ..models.fusion import FusionConfig, FusionDecoder
     from .diffusion import _vqvae_for_latents
@@ -311,20 +311,7 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
     if vqvae.config.resolution != ds.resolution:
         raise CheckpointError(f"the VQ-VAE decodes {vqvae.config.resolution}³, the store's T-SDFs are "
                               f"{ds.resolution}³")
-    out = Path(cfg.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
-    cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = FusionTrainConfig.load(cfg_path).identity()
-        if old != cfg.identity():
-            diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
-            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
-                              "(stored, asked); rerun with the stored options or choose a new --out")
-    if dist_ctx.is_main:
-        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    out = open_run_folder(cfg, write=dist_ctx.is_main)
     if len(ds) < dist_ctx.world_size:
         raise ConfigError(f"{len(ds)} training objects cannot be shared by {dist_ctx.world_size} data-parallel ranks")
 

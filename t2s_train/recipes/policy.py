@@ -185,8 +185,8 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
     from ..distributed import require_single_process
 
     require_single_process("t2s-train policy", "its episodes are sequential reconstructions, not batches")
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
-                                metrics_io, resolve_device, save_checkpoint)
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
+                              resolve_device, save_checkpoint)
     from ..policy.agents import QNetwork, ReplayBuffer, copy_target, dqn_loss, epsilon_at, epsilon_greedy
     from ..policy.env import GraspEnv, ReconSettings, Reconstructor
     from ..policy.simulate import SimulateConfig
@@ -203,19 +203,7 @@ def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) ->
     if not len(objs):
         raise StoreError(f"store {cfg.store} has no ok object (T-SDF, latent, charts) in split {cfg.split!r}; see "
                          "`t2s-data info`")
-    out = Path(cfg.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
-    cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = PolicyTrainConfig.load(cfg_path).identity()
-        if old != cfg.identity():
-            diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
-            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
-                              "(stored, asked); rerun with the stored options or choose a new --out")
-    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    out = open_run_folder(cfg)
 
     torch.manual_seed(cfg.seed)
     q_net = QNetwork(recon.feature_dim, recon.n_actions, cfg.hidden, cfg.action_dim).to(device)

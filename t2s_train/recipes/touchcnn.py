@@ -343,7 +343,8 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
     import torch
 
     from .. import distributed as ddp
-    from ..checkpoint import checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, save_checkpoint
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
+                              save_checkpoint)
     from ..data import StepBatchSampler
     from ..models.touchcnn import TouchCNN
 
@@ -356,20 +357,7 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
     if train.images.shape[-1] != mcfg.image_size:
         raise ConfigError(f"store {cfg.store} holds {train.images.shape[-1]}² tactile images, the model expects "
                           f"{mcfg.image_size}²")
-    out = Path(cfg.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
-    cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = TouchTrainConfig.load(cfg_path)
-        if old.identity() != cfg.identity():
-            diff = {k: (old.identity().get(k), v) for k, v in cfg.identity().items() if old.identity().get(k) != v}
-            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
-                              "(stored, asked); rerun with the stored options or choose a new --out")
-    if dist_ctx.is_main:
-        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    out = open_run_folder(cfg, write=dist_ctx.is_main)
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

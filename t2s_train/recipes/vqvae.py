@@ -329,8 +329,8 @@ def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> Train
     require_single_process("t2s-train vqvae", "its dead-code restarts draw from each rank's batch")
     import torch
 
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint,
-                                metrics_io, resolve_device, save_checkpoint)
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
+                              resolve_device, save_checkpoint)
     from ..data import StepBatchSampler
     from ..models.vqvae import VQVAE
 
@@ -339,19 +339,7 @@ def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> Train
     device = resolve_device(cfg.device)
     mcfg = cfg.model_config()
     train_ds, val_ds = _check_store(cfg, mcfg)
-    out = Path(cfg.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out} cannot be created ({exc.strerror or exc}); choose another folder") from None
-    cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = TrainConfig.load(cfg_path)
-        if old.identity() != cfg.identity():
-            diff = {k: (old.identity().get(k), v) for k, v in cfg.identity().items() if old.identity().get(k) != v}
-            raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
-                              "(stored, asked); rerun with the stored options or choose a new --out")
-    cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+    out = open_run_folder(cfg)
 
     _set_determinism(cfg.seed, cfg.deterministic)
     model = VQVAE(mcfg).to(device)
