@@ -41,6 +41,17 @@ def _recon(env, **kw):
 
 
 # ------------------------------------------------------------------------------------------ equations
+def test_table_error_is_the_standard_error_of_the_mean():
+    from t2s_train.policy.evaluate import sem, summarise
+
+    # by hand: values 1, 2, 3, 4: sample variance 5/3, s.e.m. sqrt(5/3) / 2
+    assert sem([1.0, 2.0, 3.0, 4.0]) == pytest.approx(np.sqrt(5 / 3) / 2, rel=1e-12)
+    assert np.isnan(sem([7.0])) and sem([2.0, np.nan, 4.0]) == pytest.approx(1.0, rel=1e-12)
+    rows = [{"mode": "T", "policy": "random", "cd_0": 2.0, "cd_1": c, "ratio_pct": 50.0 * c} for c in (1.0, 2.0, 3.0)]
+    t = summarise(rows, ["T"], ["random"], 1)[0]
+    assert t["T_ratio_pct"] == pytest.approx(100.0) and t["T_ratio_sem"] == pytest.approx(50.0 / np.sqrt(3))
+
+
 def test_reward_dqn_loss_replay_and_baselines_by_hand():
     from t2s_train.policy.agents import (EpisodeState, EvenPolicy, QNetwork, ReplayBuffer, dqn_loss, epsilon_at,
                                          epsilon_greedy, masked_argmax)

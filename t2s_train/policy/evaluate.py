@@ -172,6 +172,13 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
     return PolicyEvalResult(out, table, rows, files, summary["seconds"], summary)
 
 
+def sem(x) -> float:
+    """Standard error of the mean of the finite values of x: sample standard deviation (n − 1) / √n; nan for n < 2."""
+    x = np.asarray(x, np.float64)
+    x = x[np.isfinite(x)]
+    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
 def summarise(rows, modes, policies, budget) -> list[dict[str, Any]]:
     """One row per policy: per mode the mean ratio (%), mean CD(0), mean CD(budget), object count."""
     table = []
@@ -181,7 +188,7 @@ def summarise(rows, modes, policies, budget) -> list[dict[str, Any]]:
             rs = [r for r in rows if r["policy"] == p and r["mode"] == m]
             ratio = np.asarray([r["ratio_pct"] for r in rs], np.float64)
             t[f"{m}_ratio_pct"] = float(np.nanmean(ratio)) if len(rs) else float("nan")
-            t[f"{m}_ratio_sem"] = float(np.nanstd(ratio) / np.sqrt(max(1, np.isfinite(ratio).sum())))
+            t[f"{m}_ratio_sem"] = sem(ratio)
             t[f"{m}_cd_0"] = float(np.mean([r["cd_0"] for r in rs])) if rs else float("nan")
             t[f"{m}_cd_{budget}"] = float(np.mean([r[f"cd_{budget}"] for r in rs])) if rs else float("nan")
             t[f"{m}_objects"] = len(rs)
@@ -247,7 +254,7 @@ def plot_curves(path: Path, rows, modes, policies, budget: int, unit: str) -> No
             if not rs:
                 continue
             c = np.asarray([[r[f"cd_{k}"] / r["cd_0"] * 100 for k in n] for r in rs])
-            ax.errorbar(n, c.mean(0), yerr=c.std(0) / np.sqrt(len(rs)), marker="o", capsize=3, label=p)
+            ax.errorbar(n, c.mean(0), yerr=np.nan_to_num([sem(col) for col in c.T]), marker="o", capsize=3, label=p)
         ax.set_xlabel("grasps")
         ax.set_ylabel("CD(n) / CD(0) × 100 %")
         ax.set_title(f"mode {m}: {len(rs)} objects (mean ± s.e.)", fontsize=10)
