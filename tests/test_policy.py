@@ -223,6 +223,7 @@ def test_cd_reward_and_fusion_decoder(env, tmp_path):
 # ------------------------------------------------------------------------------------------ CLIs
 def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
     import csv
+    import json
 
     from typer.testing import CliRunner
 
@@ -254,6 +255,9 @@ def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
     assert len(zero) == 1  # CD with no grasp is shared by every policy
     md = (rep / "index.md").read_text()
     assert "| oracle |" in md and "gallery.png" in md and "L2 Chamfer" in md
+    trained = json.loads((rep / "report.json").read_text())["summary"]["policy_trained_on"]
+    assert trained["reward"] == "ldiff" and trained["fusion"] is None and trained["mode"] == "T"
+    assert "'reward': 'ldiff'" in md  # the report says which reward the RL policy learnt from
     # rl without a policy run, an unknown policy: named errors, exit 2
     r = CliRunner().invoke(eval_app, args + ["--policies", "rl"])
     assert r.exit_code == 2 and "--policy-run" in r.output

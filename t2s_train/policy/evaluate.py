@@ -162,8 +162,10 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
     summary = {"config": cfg.to_dict(), "objects": len(objs), "modes": modes, "unit": recons[0].unit(),
                "state_encoder": recons[0].encoder_desc if q_net is not None else None,
                "policy_run": None if qpay is None else qpay["path"],
-               "policy_trained_on": None if qpay is None else {"diffusion": qpay.get("diffusion"),
-                                                              "mode": qpay.get("mode")},
+               "policy_trained_on": None if qpay is None else {
+                   "diffusion": qpay.get("diffusion"), "mode": qpay.get("mode"),
+                   "reward": qpay.get("train_config", {}).get("reward", "ldiff"),
+                   "fusion": qpay.get("train_config", {}).get("fusion")},
                "settings": settings.to_dict(), "seconds_per_policy": timing,
                "counts": {r.mode: dict(r.counts) for r in recons}, "checks": checks(table, modes)}
     files = write(out, cfg, recons, objs, rows, table, summary)
