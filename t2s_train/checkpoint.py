@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
 from pathlib import Path
@@ -10,7 +11,7 @@ from typing import Any
 
 import torch
 
-from .errors import CheckpointError
+from .errors import CheckpointError, ConfigError
 
 CKPT_RE = re.compile(r"^step-(\d{9})\.ckpt$")
 
@@ -88,8 +89,6 @@ def load_vqvae(path: Path, device: str | torch.device = "cpu"):
 
 def resolve_device(device: str) -> torch.device:
     """'auto' = cuda if available else cpu; otherwise as given (checked)."""
-    from .errors import ConfigError
-
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -127,10 +126,6 @@ def open_run_folder(cfg: Any, write: bool = True) -> Path:
     ``identity()`` (the options that change the result); otherwise ConfigError names the
     differing options. ``cfg``'s class provides ``load(path)``, ``identity()`` and ``to_dict()``.
     """
-    import json
-
-    from .errors import ConfigError
-
     out = Path(cfg.out)
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -387,7 +387,8 @@ class Reconstructor:
         for b in range(0, len(z), s.batch_size):
             zb = z[b:b + s.batch_size].to(self.device)
             part = [key_of(*r) for r in rows[b:b + s.batch_size]]
-            pts = [self.touch_points(int(i), list(a)) for i, a in part] if s.refine_steps > 0 or self.fusion is not None else None
+            need_pts = s.refine_steps > 0 or self.fusion is not None
+            pts = [self.touch_points(int(i), list(a)) for i, a in part] if need_pts else None
             occ = None
             if self.fusion is not None:
                 from ..models.fusion import voxelize_points

@@ -159,13 +159,15 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
                                  "ratio_pct": 100.0 * curve[-1] / curve[0] if curve[0] > 0 else float("nan")})
                     advance(1)
     table = summarise(rows, modes, [p.name for p in policies], cfg.budget)
+    trained_on = None
+    if qpay is not None:
+        tc = qpay.get("train_config", {})
+        trained_on = {"diffusion": qpay.get("diffusion"), "mode": qpay.get("mode"),
+                      "reward": tc.get("reward", "ldiff"), "fusion": tc.get("fusion")}
     summary = {"config": cfg.to_dict(), "objects": len(objs), "modes": modes, "unit": recons[0].unit(),
                "state_encoder": recons[0].encoder_desc if q_net is not None else None,
                "policy_run": None if qpay is None else qpay["path"],
-               "policy_trained_on": None if qpay is None else {
-                   "diffusion": qpay.get("diffusion"), "mode": qpay.get("mode"),
-                   "reward": qpay.get("train_config", {}).get("reward", "ldiff"),
-                   "fusion": qpay.get("train_config", {}).get("fusion")},
+               "policy_trained_on": trained_on,
                "settings": settings.to_dict(), "seconds_per_policy": timing,
                "counts": {r.mode: dict(r.counts) for r in recons}, "checks": checks(table, modes)}
     files = write(out, cfg, recons, objs, rows, table, summary)
@@ -175,7 +177,7 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
 
 
 def sem(x) -> float:
-    """Standard error of the mean of the finite values of x: sample standard deviation (n − 1) / √n; nan for n < 2."""
+    """Standard error of the mean of the finite values of x: sample s.d. (n − 1) / √n; nan for n < 2."""
     x = np.asarray(x, np.float64)
     x = x[np.isfinite(x)]
     return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
