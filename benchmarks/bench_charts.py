@@ -28,7 +28,7 @@ import torch
 def _images(store: str, objects: int) -> np.ndarray:
     import zarr
 
-    from t2s_train.recipes.touchcnn import tactile_images
+    from t2s_data.tactile import tactile_images
 
     g = zarr.open_group(store, mode="r")
     st = g["touch/grasp/status"]
@@ -36,7 +36,7 @@ def _images(store: str, objects: int) -> np.ndarray:
 
 
 def _model_rates(images: np.ndarray, config: str) -> list[dict]:
-    from t2s_data.stages.charts import predict_offsets
+    from t2s_train.stages.charts import predict_offsets
     from t2s_train.models.touchcnn import TouchCNN, get_preset
 
     rows = []
@@ -66,7 +66,7 @@ def _stage_rates(store: str, objects: int, config: str, fit: bool) -> list[dict]
     import zarr
 
     from t2s_data.runner import ExecConfig
-    from t2s_data.stages.charts import ChartsConfig, run
+    from t2s_train.stages.charts import ChartsConfig, run
     from t2s_train.checkpoint import save_checkpoint
     from t2s_train.models.touchcnn import TouchCNN, get_preset
     from t2s_train.recipes.touchcnn import MODEL_NAME, chart_info

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import json
-import logging
 import sys
 from pathlib import Path
 from typing import Optional
@@ -12,72 +11,15 @@ from typing import Optional
 import typer
 from rich.table import Table
 
+from .cli_common import STORE_HELP, interruptible, local_out, print_summary, setup_logging, store_location
 from .ui import cli_boundary, console, progress_bar
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="t2s data pipeline: meshes -> T-SDFs -> simulated touch -> charts -> latents, in Zarr stores.")
 
 
-def _setup_logging(verbose: bool) -> None:
-    import os
-
-    from rich.logging import RichHandler
-
-    if not verbose:  # read by dask when distributed is first imported
-        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
-
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(message)s",
-                        handlers=[RichHandler(console=console, show_path=False)], force=True)
-    for noisy in ("distributed", "dask", "numba", "trimesh"):
-        logging.getLogger(noisy).setLevel(logging.INFO if verbose else logging.WARNING)
-
-
-def _print_summary(result) -> None:
-    t = Table(title=f"stage {result.stage}: {result.store}")
-    for col in ("objects", "ok (this run)", "failed", "skipped (done before)", "time"):
-        t.add_column(col, justify="right")
-    t.add_row(str(result.total), str(result.ok), str(result.failed), str(result.skipped), f"{result.seconds:.1f} s")
-    console.print(t)
-    if result.failures:
-        ft = Table(title="failed objects", show_lines=False)
-        ft.add_column("id")
-        ft.add_column("reason")
-        for f in result.failures[:20]:
-            ft.add_row(f["id"], f["error"])
-        if len(result.failures) > 20:
-            ft.add_row("…", f"{len(result.failures) - 20} more: t2s-data info {result.store}")
-        console.print(ft)
-    from .store import in_process_only
-
-    if in_process_only(result.store):
-        console.print(f"[yellow]note:[/] {result.store} lives in this process's memory and is gone when it exits")
-
-
-_interruptible = cli_boundary("finished objects are kept")
-
-STORE_HELP = "store: a folder or an fsspec URL (file://, s3://, …; docs/stores.md, Store locations)"
-
-
-def store_location(value: str):
-    """A --store value as a location (a URL stays a string; a path becomes absolute)."""
-    from .store import store_location as location
-
-    return location(value)
-
-
-def _local_out(out: str) -> Path:
-    """--out of a preview: a local file (a URL is refused: previews are for a person to open)."""
-    from .errors import ConfigError
-    from .store import is_url
-
-    if is_url(out):
-        raise ConfigError(f"--out {out}: previews are written to a local file; give a path such as preview.png "
-                          "(the store itself may be a URL)")
-    return Path(out)
-
-
 @app.command()
-@_interruptible
+@interruptible
 def sdf(
     dataset: str = typer.Option(..., "--dataset", "-d", help="data set reader: abc, shapenet, folder, demo"),
     store: str = typer.Option(..., "--store", "-s",
@@ -102,7 +44,7 @@ def sdf(
     from .runner import ExecConfig
     from .stages.sdf import SdfConfig, run
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     cats = tuple(c.strip() for c in categories.split(",") if c.strip())
     cfg = SdfConfig(dataset=dataset, store=store_location(store),
                     data=DatasetConfig(root=root.expanduser().absolute() if root else None, categories=cats,
@@ -111,37 +53,12 @@ def sdf(
                     seed=seed, max_faces=max_faces)
     execution = ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True)
     result = run(cfg, execution, progress=functools.partial(progress_bar, "sdf"))
-    _print_summary(result)
-    raise typer.Exit(result.exit_code)
-
-
-@app.command()
-@_interruptible
-def encode(
-    store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
-    checkpoint: Path = typer.Option(..., "--checkpoint", help="VQ-VAE step-*.ckpt file or run folder (its latest)"),
-    batch_size: int = typer.Option(8, "--batch-size", help="T-SDFs per encoder call (and per task)"),
-    device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
-    workers: Optional[int] = typer.Option(1, "--workers", "-j", help="local worker processes (1 = in-process)"),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786"),
-    force: bool = typer.Option(False, "--force", help="re-encode every object; accept another checkpoint"),
-    verbose: bool = typer.Option(False, "--verbose", "-v"),
-) -> None:
-    """Cache every object's VQ-VAE latent (`latent`) and code indices (`latent_codes`) in the store."""
-    from .runner import ExecConfig
-    from .stages.encode import EncodeConfig, run  # imports torch lazily: sdf/info/show stay torch-free
-
-    _setup_logging(verbose)
-    cfg = EncodeConfig(store=store_location(store), checkpoint=checkpoint.expanduser(),
-                       batch_size=batch_size, device=device)
-    result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
-                 progress=functools.partial(progress_bar, "encode"))
-    _print_summary(result)
+    print_summary(result)
     raise typer.Exit(result.exit_code)
 
 
 @app.command("render-touch")
-@_interruptible
+@interruptible
 def render_touch(
     store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
     mode: str = typer.Option("grasp", "--mode", help="grasp (ActiveVT: 50 actions x 4 fingers) or poke (TouchSDF)"),
@@ -159,12 +76,12 @@ def render_touch(
     from .runner import ExecConfig
     from .stages.touch import TouchConfig, run, touch_summary
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     cfg = TouchConfig(store=store_location(store), mode=mode, pokes=pokes, patch_points=patch_points,
                       min_contact_pixels=min_contact_pixels, seed=seed)
     result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, f"touch ({mode})"))
-    _print_summary(result)
+    print_summary(result)
     from .store import open_store
 
     s = touch_summary(open_store(cfg.store, "r"), mode)
@@ -177,7 +94,7 @@ def render_touch(
 
 
 @app.command("render-view")
-@_interruptible
+@interruptible
 def render_view(
     store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
     size: int = typer.Option(256, "--size", help="image width = height (pixels)"),
@@ -190,16 +107,16 @@ def render_view(
     from .runner import ExecConfig
     from .stages.view import ViewConfig, run
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     result = run(ViewConfig(store=store_location(store), size=size),
                  ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, "view"))
-    _print_summary(result)
+    print_summary(result)
     raise typer.Exit(result.exit_code)
 
 
 @app.command("import-activevt")
-@_interruptible
+@interruptible
 def import_activevt(
     root: Path = typer.Option(..., "--root", help="ActiveVT data folder with grasp_info/, images_colourful/, point_cloud_info/"),
     store: str = typer.Option(..., "--store", "-s", help="store with the abc T-SDFs of the same objects (t2s-data sdf --dataset abc)"),
@@ -214,12 +131,12 @@ def import_activevt(
     from .runner import ExecConfig
     from .stages.activevt import ImportConfig, run
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     cfg = ImportConfig(root=root.expanduser().absolute(), store=store_location(store),
                        patch_points=patch_points, seed=seed)
     result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, "import-activevt"))
-    _print_summary(result)
+    print_summary(result)
     raise typer.Exit(result.exit_code)
 
 
@@ -246,13 +163,13 @@ def pipeline_run(
     from .pipeline import run
     from .runner import ExecConfig
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     pipe = _load_pipeline(file, sets)
     console.print(f"[bold]{pipe.path}[/]: {len(pipe.steps)} steps, paths relative to {pipe.base}")
 
     def summary(outcome) -> None:
         if hasattr(outcome.result, "total") and hasattr(outcome.result, "skipped"):
-            _print_summary(outcome.result)
+            print_summary(outcome.result)
 
     res = run(pipe, ExecConfig(workers=workers, scheduler=scheduler, progress=True),
               progress=lambda label: functools.partial(progress_bar, label), echo=console.print, on_step=summary)
@@ -294,41 +211,7 @@ app.add_typer(pipeline_app, name="pipeline")
 
 
 @app.command()
-@_interruptible
-def charts(
-    store: str = typer.Option(..., "--store", "-s", help="store with touches (t2s-data render-touch)"),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="TouchCNN step-*.ckpt or run folder"),
-    ground_truth: bool = typer.Option(False, "--ground-truth", help="charts fitted to the GT patches (charts_gt)"),
-    points: bool = typer.Option(False, "--points", help="25 raw contact points per touch (charts_points)"),
-    mode: str = typer.Option("grasp", "--mode", help="grasp or poke touches"),
-    batch_size: int = typer.Option(4, "--batch-size", help="objects per task (one batched model call)"),
-    device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
-    fit_steps: int = typer.Option(40, "--fit-steps", help="--ground-truth: Adam steps of the chart fit"),
-    threads: int = typer.Option(0, "--threads", help="torch threads per task (0 = cores / workers)"),
-    workers: Optional[int] = typer.Option(1, "--workers", "-j", help="local worker processes (1 = in-process)"),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786"),
-    force: bool = typer.Option(False, "--force", help="recompute every object; accept another checkpoint/config"),
-    verbose: bool = typer.Option(False, "--verbose", "-v"),
-) -> None:
-    """Cache a touch chart (25 vertices + status, canonical frame) for every touch of every object."""
-    from .runner import ExecConfig
-    from .stages.charts import ChartsConfig, run  # imports torch lazily
-
-    _setup_logging(verbose)
-    if int(checkpoint is not None) + int(ground_truth) + int(points) != 1:
-        raise typer.BadParameter("give exactly one of --checkpoint RUN, --ground-truth or --points")
-    source = "checkpoint" if checkpoint is not None else "ground-truth" if ground_truth else "points"
-    cfg = ChartsConfig(store=store_location(store), source=source,
-                       checkpoint=checkpoint.expanduser() if checkpoint is not None else None, mode=mode,
-                       batch_size=batch_size, device=device, fit_steps=fit_steps, threads=threads)
-    result = run(cfg, ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
-                 progress=functools.partial(progress_bar, cfg.stage))
-    _print_summary(result)
-    raise typer.Exit(result.exit_code)
-
-
-@app.command()
-@_interruptible
+@interruptible
 def info(
     store: str = typer.Argument(..., help=STORE_HELP),
     as_json: bool = typer.Option(False, "--json", help="machine-readable output (a stable contract)"),
@@ -355,7 +238,7 @@ def info(
 
 
 @app.command()
-@_interruptible
+@interruptible
 def show(
     store: str = typer.Argument(..., help=STORE_HELP),
     object_id: Optional[str] = typer.Option(None, "--id", help="object id (default: the first done object)"),
@@ -367,14 +250,43 @@ def show(
     """PNG preview of an object: T-SDF slices and the marching-cubes mesh beside the input mesh (or --touch, --charts)."""
     from .show import show_object, show_touch
 
-    out = _local_out(out)
+    out = local_out(out)
     if charts:
-        from .stages.charts import charts_figure
+        from .show import charts_figure
 
         path = charts_figure(store, object_id, out)
     else:
         path = show_touch(store, object_id, out, mode) if touch else show_object(store, object_id, out)
     console.print(f"wrote [green]{path}[/]")
+
+
+def _unavailable(name: str, value: str, exc: Exception):
+    """A plugin command whose module cannot be imported: it still shows up and says why and how to fix."""
+    reason = f"{type(exc).__name__}: {exc}"
+
+    def command() -> None:
+        from .errors import ConfigError
+
+        raise ConfigError(f"`t2s-data {name}` comes from {value}, which cannot be loaded ({reason}); "
+                          "reinstall the package that provides it (e.g. `pip install -e .` in t2s)")
+
+    command.__doc__ = f"(unavailable: {reason[:80]})"
+    return cli_boundary("nothing was run")(command)
+
+
+def _add_plugin_commands() -> None:
+    """The `t2s.stages` entry points of installed packages (t2s_train's charts and encode, users' stages)."""
+    from .plugins import entry_points
+
+    for name, ep in entry_points("t2s.stages").items():
+        try:
+            fn = ep.load()
+        except Exception as exc:  # a broken plugin must not take the built-in commands down with it
+            fn = _unavailable(name, ep.value, exc)
+        app.command(name)(fn)
+
+
+_add_plugin_commands()
 
 
 def main() -> None:

@@ -113,3 +113,34 @@ def show_touch(store: Path, object_id: str | None, out: Path, mode: str | None =
     return render_touch_preview(rgb, labels, patches, np.stack([pos[a, f] for a, f in valid]) if len(valid) else
                                 np.zeros((0, 3)), np.stack([rot[a, f][:, 2] for a, f in valid]) if len(valid) else
                                 np.zeros((0, 3)), out, title=f"{oid} ({mode})", mesh=mesh)
+
+
+def charts_figure(store: Path, object_id: str | None, out: Path, array: str = "charts") -> Path:
+    """PNG of an object's cached charts (status-2 touches) over its GT patch points, canonical frame
+    (`t2s-data show --charts`; the charts come from `t2s-data charts`)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from .charts import faces
+
+    g = open_store(store, "r")
+    if array not in g:
+        raise StoreError(f"store {store} has no `{array}`; run `t2s-data charts --store {store} ...` first")
+    i = find_object(g, object_id) if object_id is not None else 0
+    ch = np.asarray(g[array][i])
+    valid = ch[..., 0, 3] == 2
+    fig = Figure(figsize=(7, 7), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(projection="3d")
+    mode = g[array].attrs.get("mode", "grasp")
+    if f"touch/{mode}/points" in g:
+        p = np.asarray(g[f"touch/{mode}/points"][i])[np.asarray(g[f"touch/{mode}/status"][i]) == 2].reshape(-1, 3)
+        ax.scatter(*p[::4].T, s=0.3, c="k", alpha=0.3)
+    F = faces()
+    for v in ch[valid][..., :3]:
+        ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=F, color=(0.95, 0.6, 0.3), alpha=0.7, linewidth=0)
+    ax.set_title(f"{g['ids'][i]}: {int(valid.sum())} charts ({array}, {g[array].attrs.get('source')}), "
+                 "canonical frame", fontsize=9)
+    ax.set_box_aspect((1, 1, 1))
+    fig.savefig(out, format="png")
+    return Path(out)

@@ -1,4 +1,4 @@
-"""Touch charts: the 5×5 template, moving a chart by a sensor pose, sampling on it, Chamfer, GT fitting.
+"""Touch charts, the torch half: sampling on a chart, Chamfer, GT fitting (geometry: ``t2s_data.charts``).
 
 Frames and units (see docs/conventions.md, "Touch" and docs/models.md, "TouchCNN"):
 
@@ -19,64 +19,11 @@ differentiable and follow their inputs' device and dtype.
 
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 
-GRID = 5
-N_VERTS = GRID * GRID  # 25 (PROTOCOLS.md: M = 25)
-SPACING_M = 4.358e-3  # PROTOCOLS.md: 4.358 mm spacing, 17.4 mm square
-CENTRE_VERTEX = N_VERTS // 2  # 12
-
-
-def template(spacing: float = SPACING_M, grid: int = GRID) -> np.ndarray:
-    """Flat chart (grid², 3) float64 in the sensor frame (metres), centre vertex at the origin."""
-    h = (grid - 1) / 2
-    r, c = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
-    return np.stack([(c.ravel() - h) * spacing, (r.ravel() - h) * spacing, np.zeros(grid * grid)], axis=1)
-
-
-def faces(grid: int = GRID) -> np.ndarray:
-    """Triangles (2·(grid−1)², 3) int64 of the chart grid, counter-clockwise seen from +z."""
-    out = []
-    for r in range(grid - 1):
-        for c in range(grid - 1):
-            a, b, d, e = r * grid + c, r * grid + c + 1, (r + 1) * grid + c, (r + 1) * grid + c + 1
-            out += [(a, b, e), (a, e, d)]
-    return np.asarray(out, np.int64)
-
-
-def edges(grid: int = GRID) -> np.ndarray:
-    """Unique undirected edges (E, 2) int64 of the triangles (56 for a 5×5 chart)."""
-    f = faces(grid)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
-
-
-def chart_to_world(offsets: np.ndarray, pos: np.ndarray, rot: np.ndarray, scale: Any) -> np.ndarray:
-    """Charts in the canonical frame: ``pos + scale · R · (template + offsets)``.
-
-    offsets : (..., 25, 3) sensor frame, metres (0 = the flat template)
-    pos : (..., 3) canonical gel centres; rot : (..., 3, 3) columns = sensor axes;
-    scale : (...) or scalar, canonical units per sim metre (norm_scale / sim_scale).
-    Returns (..., 25, 3) float64, canonical.
-    """
-    local = template() + np.asarray(offsets, np.float64)
-    return sensor_to_world(local, pos, rot, scale)
-
-
-def sensor_to_world(local: np.ndarray, pos: np.ndarray, rot: np.ndarray, scale: Any) -> np.ndarray:
-    """Points (..., K, 3) of the sensor frame (metres) → canonical (float64)."""
-    s = np.asarray(scale, np.float64)[..., None, None]
-    rot = np.asarray(rot, np.float64)
-    return np.asarray(pos, np.float64)[..., None, :] + s * np.einsum("...ij,...kj->...ki", rot, np.asarray(local, np.float64))
-
-
-def world_to_sensor(points: np.ndarray, pos: np.ndarray, rot: np.ndarray, scale: Any) -> np.ndarray:
-    """Inverse of ``sensor_to_world``: canonical points (..., K, 3) → sensor frame, metres (float64)."""
-    s = np.asarray(scale, np.float64)[..., None, None]
-    d = np.asarray(points, np.float64) - np.asarray(pos, np.float64)[..., None, :]
-    return np.einsum("...ji,...kj->...ki", np.asarray(rot, np.float64), d) / s
+from t2s_data.charts import (CENTRE_VERTEX, GRID, N_VERTS, SPACING_M, chart_to_world, edges, faces,  # noqa: F401
+                             sensor_to_world, template, world_to_sensor)
 
 
 # --- torch: sampling, Chamfer, fitting -------------------------------------------------------------

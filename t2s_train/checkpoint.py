@@ -2,35 +2,19 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import re
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from t2s_data.runfolder import CKPT_RE, checkpoint_name, latest_checkpoint, list_checkpoints, sha256_file
+
 from .errors import CheckpointError, ConfigError
 
-CKPT_RE = re.compile(r"^step-(\d{9})\.ckpt$")
-
-
-def checkpoint_name(step: int) -> str:
-    return f"step-{step:09d}.ckpt"
-
-
-def list_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return []
-    out = [(int(m.group(1)), p) for p in run_dir.iterdir() if (m := CKPT_RE.match(p.name))]
-    return sorted(out)
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    cks = list_checkpoints(run_dir)
-    return cks[-1][1] if cks else None
+__all__ = ["CKPT_RE", "checkpoint_name", "latest_checkpoint", "list_checkpoints", "sha256_file", "resolve_checkpoint",
+           "save_checkpoint", "load_checkpoint", "load_vqvae", "resolve_device", "metrics_io", "open_run_folder"]
 
 
 def resolve_checkpoint(path: Path) -> Path:
@@ -47,14 +31,6 @@ def resolve_checkpoint(path: Path) -> Path:
     raise CheckpointError(f"checkpoint {path} does not exist (give a step-*.ckpt file or a run folder)")
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """Write atomically (temporary file, then rename), so a killed run never leaves half a checkpoint."""
     path = Path(path)
@@ -66,7 +42,7 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = resolve_checkpoint(path)
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
+        payload = torch.load(path, map_location=map_location, weights_only=True)  # never runs code from the file
     except Exception as exc:
         raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from None
     if not isinstance(payload, dict) or "model" not in payload or "model_config" not in payload:

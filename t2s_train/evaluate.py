@@ -69,7 +69,7 @@ def _chamfer(pred_sdf, gt_sdf, origin, h, to_sim, points: int, draws: int, seed:
 def run(cfg: EvalConfig) -> EvalResult:
     import torch
 
-    from t2s_data.stages.encode import check_compatible
+    from .stages.encode import check_compatible
 
     from .checkpoint import load_vqvae, resolve_device
     from .data import SdfDataset

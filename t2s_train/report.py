@@ -239,7 +239,7 @@ def write_report(cfg: ReportConfig) -> Path:
             picture(f"tactile contact sheet of {oid}", lambda p, oid=oid: show_touch(store, oid, p),
                     f"touch-{_slug(oid)}.png")
             if "charts" in g:
-                from t2s_data.stages.charts import charts_figure
+                from t2s_data.show import charts_figure
 
                 picture(f"touch charts of {oid}", lambda p, oid=oid: charts_figure(store, oid, p),
                         f"charts-{_slug(oid)}.png")

@@ -181,7 +181,7 @@ def test_recipe_resumes(touch_run):
 
 
 def test_charts_stage_checkpoint_and_nan(touch_store, touch_run, monkeypatch):
-    from t2s_data.stages import charts as S
+    from t2s_train.stages import charts as S
 
     out, _ = touch_run
     res = S.run(S.ChartsConfig(store=touch_store, checkpoint=out, device="cpu", threads=1), LOCAL)
@@ -203,7 +203,7 @@ def test_charts_stage_checkpoint_and_nan(touch_store, touch_run, monkeypatch):
 
 
 def test_gt_charts_lie_on_the_surface(touch_store):
-    from t2s_data.stages import charts as S
+    from t2s_train.stages import charts as S
 
     res = S.run(S.ChartsConfig(store=touch_store, source="ground-truth", device="cpu", fit_steps=5, threads=1), LOCAL)
     assert res.ok == N
@@ -223,7 +223,7 @@ def test_gt_charts_lie_on_the_surface(touch_store):
 
 
 def test_bad_inputs(touch_store, touch_run, tmp_path):
-    from t2s_data.stages import charts as S
+    from t2s_train.stages import charts as S
     from t2s_train.checkpoint import load_checkpoint, save_checkpoint
 
     bare = tmp_path / "bare.zarr"

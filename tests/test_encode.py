@@ -23,7 +23,7 @@ def store(store32, tmp_path) -> Path:
 
 
 def test_encode_writes_latents_and_codes(store, micro_run):
-    from t2s_data.stages.encode import EncodeConfig, run
+    from t2s_train.stages.encode import EncodeConfig, run
     from t2s_train.checkpoint import latest_checkpoint, load_vqvae, sha256_file
     from t2s_train.decode import decode_codes, decode_latent, latent_to_mesh
 
@@ -69,7 +69,7 @@ def test_encode_writes_latents_and_codes(store, micro_run):
 
 def test_other_checkpoint_needs_force_and_failures_are_recorded(store, micro_run, tmp_path):
     from t2s_data.errors import StoreError
-    from t2s_data.stages.encode import EncodeConfig, run
+    from t2s_train.stages.encode import EncodeConfig, run
     from t2s_data.store import FAILED
 
     run(EncodeConfig(store=store, checkpoint=micro_run / "step-000000003.ckpt", device="cpu"), LOCAL)
@@ -87,7 +87,7 @@ def test_other_checkpoint_needs_force_and_failures_are_recorded(store, micro_run
 
 def test_encode_on_dask_workers(store, micro_run):
     """Two local Dask worker processes, one batch per task: the same latents as in-process."""
-    from t2s_data.stages.encode import EncodeConfig, run
+    from t2s_train.stages.encode import EncodeConfig, run
 
     ref = store.with_name("ref.zarr")
     shutil.copytree(store, ref)

@@ -206,7 +206,7 @@ def test_a_failing_step_stops_the_pipeline(tmp_path, monkeypatch):
     def broken(cfg, ex, progress):
         raise StoreError("disk full")
 
-    monkeypatch.setitem(pipeline._REGISTRY, "render-view", pipeline.StepKind(
+    monkeypatch.setitem(pipeline.registry._REGISTRY, "render-view", pipeline.StepKind(
         kind.name, kind.summary, kind.options, kind.build, broken, kind.needs, kind.produces, kind.state))
     pipe = load(p)
     monkeypatch.setattr(pipe.steps[0], "kind", pipeline.StepKind(
@@ -228,7 +228,7 @@ def test_registering_a_step_kind(tmp_path, monkeypatch):
         out: Path
         greeting: str = "hello"
 
-    monkeypatch.setitem(pipeline._REGISTRY, "hello", pipeline.StepKind(
+    monkeypatch.setitem(pipeline.registry._REGISTRY, "hello", pipeline.StepKind(
         "hello", "writes a file", lambda: pipeline.options_from_dataclass(HelloConfig),
         lambda opts: HelloConfig(**opts), lambda cfg, ex, pr: (calls.append(cfg), cfg.out.write_text(cfg.greeting)),
         lambda cfg: [], lambda cfg: [pipeline.Resource("file", cfg.out)],

@@ -20,7 +20,7 @@ def world(tmp_path_factory):
     """A real demo store (16³ T-SDFs, pybullet grasps, TouchCNN charts, micro-VQ-VAE latents) + a micro T diffusion."""
     from t2s_data.datasets import DatasetConfig
     from t2s_data.runner import ExecConfig
-    from t2s_data.stages.charts import ChartsConfig, run as run_charts
+    from t2s_train.stages.charts import ChartsConfig, run as run_charts
     from t2s_data.stages.sdf import SdfConfig, run as run_sdf
     from t2s_data.stages.touch import TouchConfig, run as run_touch
     from t2s_data.store import OK, ensure_stage_arrays, open_store

@@ -5,7 +5,7 @@ For an object without them — the store never ran `render-touch` / `charts` on 
 ``simulate_grasps`` runs the very same stages on that one object in an in-process ``memory://``
 store: a one-object copy of the rows the stages read (ids, source, its SHA-256, the normalisation
 and simulator transforms, the T-SDF status), then `t2s_data.stages.touch.run` (pybullet grasps of
-the 50 actions, PROTOCOLS.md) and `t2s_data.stages.charts.run` (TouchCNN predictions, or the
+the 50 actions, PROTOCOLS.md) and `t2s_train.stages.charts.run` (TouchCNN predictions, or the
 ground-truth chart fit). The result is what `t2s-data render-touch` + `t2s-data charts` would have
 written for the object (tested equal), and nothing is written to the user's store.
 
@@ -110,7 +110,7 @@ def simulate_grasps(g, index: int, cfg: SimulateConfig) -> SimulatedGrasps:
     import fsspec
 
     from t2s_data.runner import ExecConfig
-    from t2s_data.stages import charts as charts_stage
+    from ..stages import charts as charts_stage
     from t2s_data.stages import touch as touch_stage
     from t2s_data.store import OK, open_group
 

@@ -1,6 +1,6 @@
 """The `encode` stage: cache every object's VQ-VAE latent (un-quantised) and code indices in the store.
 
-Imports torch (through t2s_train) only inside its functions, so `t2s-data sdf` stays torch-free.
+Imports torch only inside its functions, so listing the `t2s-data` commands stays torch-free.
 A task encodes a batch of object indices; it writes each object's `latent` and `latent_codes`
 chunks, then its error and finally its status, and records a per-object failure.
 """
@@ -15,10 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, StoreError
-from ..runner import ExecConfig, kernel_threads_for, run_tasks
-from ..store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
-from .sdf import StageResult
+from t2s_data.errors import ConfigError, StoreError
+from t2s_data.runfolder import sha256_file
+from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
+from t2s_data.stages.sdf import StageResult
+from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,7 @@ class EncodeConfig:
 
 
 def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any]]:
-    from t2s_train.checkpoint import load_checkpoint, resolve_checkpoint, sha256_file
+    from ..checkpoint import load_checkpoint, resolve_checkpoint
 
     p = resolve_checkpoint(path).absolute()
     payload = load_checkpoint(p)
@@ -48,8 +49,8 @@ def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any]]:
 
 def check_compatible(model_config: dict[str, Any], sdf_shape: tuple[int, ...], checkpoint: Path, store: Path) -> tuple:
     """The latent shape (C, r, r, r) of the model, or CheckpointError if it does not fit the store."""
-    from t2s_train.errors import CheckpointError
-    from t2s_train.models.vqvae import VQVAEConfig
+    from ..errors import CheckpointError
+    from ..models.vqvae import VQVAEConfig
 
     mc = VQVAEConfig.from_dict(model_config)
     R = int(sdf_shape[1])
@@ -88,8 +89,8 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
 def _model(ckpt: str, sha: str, device: str):
     key = (ckpt, sha, device)
     if key not in _MODELS:
-        from t2s_train.checkpoint import load_vqvae, sha256_file
-        from t2s_train.errors import CheckpointError
+        from ..checkpoint import load_vqvae
+        from ..errors import CheckpointError
 
         if sha256_file(Path(ckpt)) != sha:
             raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
@@ -161,7 +162,7 @@ def process_batch(store_path: str, indices: list[int], ckpt: str, sha: str, devi
 
 def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Encode every object with an ok T-SDF whose `encode` status is not ok; record the rest as failed."""
-    from t2s_train.checkpoint import resolve_device
+    from ..checkpoint import resolve_device
 
     cfg.validate()
     t0 = time.perf_counter()

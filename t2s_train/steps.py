@@ -1,9 +1,12 @@
-"""Pipeline step kinds of the model side: training runs, chart caching, reconstruction, metrics, report.
+"""Pipeline step kinds of the model side: chart caching, encoding, training runs, evaluation,
+reconstruction, metrics, report.
 
-Registered into ``t2s_data.pipeline``'s registry when it is imported (docs/extending.md). Every
-training recipe of ``t2s_train.recipes`` has the same shape (a frozen config with ``for_preset``,
-``validate``, ``identity`` and ``load``; ``run(cfg, progress)``; a run folder with ``config.json``
-and ``step-*.ckpt``), so one factory, ``register_training``, makes a step kind of each.
+Each kind is a module-level ``StepKind`` that pyproject.toml declares as an entry point of the
+``t2s.steps`` group, exactly as a user's plugin would (docs/extending.md); t2s_data's runner loads
+one when a pipeline file uses it. Importing this module imports no torch. Every training recipe of
+``t2s_train.recipes`` has the same shape (a frozen config with ``for_preset``, ``validate``,
+``identity`` and ``load``; ``run(cfg, progress)``; a run folder with ``config.json`` and
+``step-*.ckpt``), so one factory, ``training_kind``, makes a step kind of each.
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from .pipeline import (Opt, Resource, StepKind, StepState, _checkpoints, _latest_checkpoint, _loc, _resolve,
-                       _store_attrs, data_stage_state, options_from_dataclass, register, register_data_stage)
+from t2s_data.pipeline import (Opt, Resource, StepKind, StepState, data_stage_kind, data_stage_state,
+                               options_from_dataclass, resolve, store_attrs, store_loc)
+from t2s_data.runfolder import latest_checkpoint, list_checkpoints, sha256_file
 
 # ---------------------------------------------------------------------------------------------------
 # Training runs
@@ -40,7 +44,7 @@ def _steps(cfg: Any) -> int | None:
 def _train_state_of(config_cls: str, final_step: Callable[[Any], int | None] = _steps) -> Callable[[TrainStep], StepState]:
     def state(step: TrainStep) -> StepState:
         cfg = step.config
-        cls = _resolve(config_cls)
+        cls = resolve(config_cls)
         out = Path(cfg.out)
         if (out / "config.json").is_file():
             try:
@@ -53,7 +57,7 @@ def _train_state_of(config_cls: str, final_step: Callable[[Any], int | None] = _
                 diff.update({k: (v, None) for k, v in old.items() if k not in new})
                 return StepState("conflict", detail=f"{out} holds a run with another config "
                                                     f"{json.dumps(diff, default=str)} (stored, asked)")
-        cks = _checkpoints(out)
+        cks = list_checkpoints(out)
         last = cks[-1][0] if cks else 0
         final = final_step(cfg)
         detail = f"step {last}/{'?' if final is None else final}"
@@ -64,16 +68,16 @@ def _train_state_of(config_cls: str, final_step: Callable[[Any], int | None] = _
     return state
 
 
-def register_training(name: str, summary: str, config: str, run: str, *, positional: tuple[str, ...],
-                      needs: Callable[[Any], list[Resource]], preset: str = "tiny",
-                      final_step: Callable[[Any], int | None] = _steps) -> None:
+def training_kind(name: str, summary: str, config: str, run: str, *, positional: tuple[str, ...],
+                  needs: Callable[[Any], list[Resource]], preset: str = "tiny",
+                  final_step: Callable[[Any], int | None] = _steps) -> StepKind:
     """A step kind for a ``t2s-train`` recipe: options are the config's flat fields (unset ones take
     the preset's defaults), ``config`` (the preset) and ``threads``; done when a checkpoint of the
     final step (``final_step(cfg)``, default ``cfg.steps``; None: not known yet) exists in ``out``; a
     run folder holding another config is a conflict."""
 
     def options() -> dict[str, Opt]:
-        cls = _resolve(config)
+        cls = resolve(config)
         opts = {}
         for k, o in options_from_dataclass(cls, exclude=("preset",)).items():
             opts[k] = Opt(o.type, None, required=k in positional)
@@ -81,12 +85,12 @@ def register_training(name: str, summary: str, config: str, run: str, *, positio
         return opts
 
     def build(opts: dict[str, Any]) -> TrainStep:
-        cls = _resolve(config)
+        cls = resolve(config)
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
         chosen = kw.pop("config", preset)
         threads = int(kw.pop("threads", 0) or 0)
         if threads < 0:
-            from .errors import ConfigError
+            from t2s_data.errors import ConfigError
 
             raise ConfigError(f"threads must be ≥ 0, got {threads}")
         pos = [kw.pop(k) for k in positional]
@@ -101,17 +105,16 @@ def register_training(name: str, summary: str, config: str, run: str, *, positio
         if step.threads:
             torch.set_num_threads(step.threads)
         try:
-            return _resolve(run)(step.config, progress=progress)
+            return resolve(run)(step.config, progress=progress)
         finally:
             torch.set_num_threads(before)
 
-    register(StepKind(name, summary, options, build, run_step, lambda s: needs(s.config),
-                      lambda s: [Resource("run", Path(s.config.out))], _train_state_of(config, final_step),
-                      data=False))
+    return StepKind(name, summary, options, build, run_step, lambda s: needs(s.config),
+                    lambda s: [Resource("run", Path(s.config.out))], _train_state_of(config, final_step), data=False)
 
 
 def _store(cfg: Any, *stages: str) -> list[Resource]:
-    return [Resource("stage", _loc(cfg.store), s) for s in stages]
+    return [Resource("stage", store_loc(cfg.store), s) for s in stages]
 
 
 def _run(path: Any) -> list[Resource]:
@@ -124,7 +127,7 @@ def _touch(cfg: Any, mode: str = "grasp") -> list[Resource]:
 
 
 def _diffusion_needs(cfg: Any) -> list[Resource]:
-    from t2s_train.recipes.diffusion import MODES
+    from .recipes.diffusion import MODES
 
     sources = MODES.get(cfg.mode, ())
     stages = ["encode"] + (["charts"] if "touch" in sources else []) + (["view"] if "view" in sources else [])
@@ -136,7 +139,7 @@ def _diffusion_needs(cfg: Any) -> list[Resource]:
 
 
 def _reconstruct_build(opts: dict[str, Any]) -> Any:
-    from t2s_train.reconstruct import ReconstructConfig
+    from .reconstruct import ReconstructConfig
 
     cfg = ReconstructConfig(**opts)
     cfg.validate()
@@ -150,7 +153,7 @@ def _reconstruct_state(cfg: Any) -> StepState:
     import numpy as np
 
     out = Path(cfg.out)
-    attrs = _store_attrs(out)
+    attrs = store_attrs(out)
     if attrs is None or "status/reconstruct" not in _arrays(out):
         return StepState("pending")
     stored = attrs.get("settings", {})
@@ -182,7 +185,7 @@ def _reconstruct_needs(cfg: Any) -> list[Resource]:
 def _reconstruct_run(cfg: Any, execution: Any, progress: Any) -> Any:
     from dataclasses import replace
 
-    from t2s_train.reconstruct import run
+    from .reconstruct import run
 
     # the step owns its output: settings changed (or the step reruns after its input changed) → rewrite
     return run(replace(cfg, force=True), progress=progress)
@@ -203,7 +206,7 @@ class MetricStep:
 
 
 def _metric_build(opts: dict[str, Any]) -> MetricStep:
-    from t2s_train.metric_eval import MetricConfig
+    from .metric_eval import MetricConfig
 
     out = Path(opts.pop("out"))
     cfg = MetricConfig(**opts).resolved()
@@ -225,7 +228,7 @@ def _metric_state(step: MetricStep) -> StepState:
 
 
 def _metric_run(step: MetricStep, execution: Any, progress: Any) -> Any:
-    from t2s_train.metric_eval import run, write
+    from .metric_eval import run, write
 
     holder: dict[str, Any] = {}
 
@@ -259,7 +262,7 @@ def _pred_or_gt(path: Path, stage: str) -> Resource:
 
 
 def _report_build(opts: dict[str, Any]) -> Any:
-    from t2s_train.report import ReportConfig
+    from .report import ReportConfig
 
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
     if "curve" in kw:
@@ -270,7 +273,7 @@ def _report_build(opts: dict[str, Any]) -> Any:
 
 
 def _report_state(cfg: Any) -> StepState:
-    from t2s_train.report import inputs_fingerprint
+    from .report import inputs_fingerprint
 
     try:
         stored = json.loads((Path(cfg.out) / "report.json").read_text())
@@ -293,7 +296,7 @@ def _report_needs(cfg: Any) -> list[Resource]:
 
 
 def _report_run(cfg: Any, execution: Any, progress: Any) -> Any:
-    from t2s_train.report import write_report
+    from .report import write_report
 
     return write_report(cfg)
 
@@ -306,16 +309,14 @@ def _charts_needs(cfg: Any) -> list[Resource]:
 
 
 def _charts_state(cfg: Any) -> StepState:
-    from .pipeline import _sha256
-
-    st = data_stage_state(_loc(cfg.store), cfg.stage, None)
+    st = data_stage_state(store_loc(cfg.store), cfg.stage, None)
     if st.state == "pending" or cfg.checkpoint is None:
         return st
-    ckpt = _latest_checkpoint(Path(cfg.checkpoint)) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint)
+    ckpt = latest_checkpoint(Path(cfg.checkpoint)) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint)
     if ckpt is None:
         return StepState("pending", detail="waits for a checkpoint")
-    stored = (_store_attrs(_loc(cfg.store)) or {}).get("stages", {}).get(cfg.stage, {}).get("config", {})
-    if stored.get("checkpoint_sha256") not in (None, _sha256(ckpt)):
+    stored = (store_attrs(store_loc(cfg.store)) or {}).get("stages", {}).get(cfg.stage, {}).get("config", {})
+    if stored.get("checkpoint_sha256") not in (None, sha256_file(ckpt)):
         return StepState("conflict", st.ok, st.failed, st.pending,
                          f"the charts of {cfg.store} were predicted by another checkpoint than {ckpt}; "
                          f"recompute with `t2s-data charts --store {cfg.store} --checkpoint {ckpt} --force`")
@@ -338,15 +339,15 @@ _RECON_OPTS = ("sample_steps", "guidance", "loss_draws", "points", "draws", "bat
 
 
 def _policy_eval_options() -> dict[str, Opt]:
-    opts = options_from_dataclass(_resolve("t2s_train.policy.evaluate:PolicyEvalConfig"))
+    opts = options_from_dataclass(resolve("t2s_train.policy.evaluate:PolicyEvalConfig"))
     opts["diffusion"] = Opt("paths", required=True)
-    for k, o in options_from_dataclass(_resolve("t2s_train.policy.env:ReconSettings"), exclude=("seed",)).items():
+    for k, o in options_from_dataclass(resolve("t2s_train.policy.env:ReconSettings"), exclude=("seed",)).items():
         opts[k] = Opt(o.type, o.default)
     return opts
 
 
 def _policy_eval_build(opts: dict[str, Any]) -> Any:
-    from t2s_train.policy.evaluate import PolicyEvalConfig
+    from .policy.evaluate import PolicyEvalConfig
 
     kw = dict(opts)
     recon = {k: kw.pop(k) for k in _RECON_OPTS if k in kw}
@@ -378,49 +379,129 @@ def _policy_eval_needs(cfg: Any) -> list[Resource]:
     return out + _run(cfg.policy_run) + _run(cfg.contrastive)
 
 
-def register_all() -> None:
-    register_data_stage("charts", "t2s_data.stages.charts:ChartsConfig", "t2s_data.stages.charts:run",
-                        stage=lambda cfg: cfg.stage, needs=("sdf",), default_workers=1,
-                        extra_needs=lambda cfg: _touch(cfg, cfg.mode) + _charts_needs(cfg),
-                        state=_charts_state, summary="touch-chart cache from TouchCNN or GT fits (t2s-data charts)")
-    register_training("train-touch-cnn", "train TouchCNN, tactile image -> chart (t2s-train touch-cnn)",
-                      "t2s_train.recipes.touchcnn:TouchTrainConfig", "t2s_train.recipes.touchcnn:run",
-                      positional=("store", "out"), needs=lambda cfg: _touch(cfg, cfg.mode))
-    register_training("train-contrastive", "contrastive touch or view / latent encoders, Eq. 3 (t2s-train contrastive)",
-                      "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
-                      positional=("store", "out", "vqvae"),
-                      needs=lambda cfg: _store(cfg, "encode", "view" if cfg.modality == "view" else "charts")
-                      + _run(cfg.vqvae))
-    register_training("train-diffusion", "touch/view-conditioned latent diffusion, Eq. 2 (t2s-train diffusion)",
-                      "t2s_train.recipes.diffusion:DiffusionTrainConfig", "t2s_train.recipes.diffusion:run",
-                      positional=("store", "out", "vqvae"), needs=_diffusion_needs)
-    register_training("train-fusion", "touch-shape fusion decoder, Eq. 4 (t2s-train fusion)",
-                      "t2s_train.recipes.fusion:FusionTrainConfig", "t2s_train.recipes.fusion:run",
-                      positional=("store", "out", "vqvae"),
-                      needs=lambda cfg: _store(cfg, "encode") + _touch(cfg) + _run(cfg.vqvae))
-    register_training("train-policy", "DQN grasp policy, Eq. 5-6 (t2s-train policy)",
-                      "t2s_train.recipes.policy:PolicyTrainConfig", "t2s_train.recipes.policy:run",
-                      positional=("store", "diffusion", "out"), final_step=_policy_rounds,
-                      needs=lambda cfg: _store(cfg, "encode", "charts") + _run(cfg.diffusion) + _run(cfg.contrastive))
-    register(StepKind(
-        "eval-policy", "Random / Even / Oracle / RL policies: CD-ratio table, plots, gallery (t2s-eval policy)",
-        _policy_eval_options, _policy_eval_build,
-        lambda cfg, ex, pr: _resolve("t2s_train.policy.evaluate:run")(cfg, progress=pr), _policy_eval_needs,
-        lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _policy_eval_state, data=False))
-    register(StepKind(
-        "reconstruct", "sample latents from touches (and view), decode, into a reconstruction store (t2s-reconstruct)",
-        lambda: options_from_dataclass(_resolve("t2s_train.reconstruct:ReconstructConfig"), exclude=("force",)),
-        _reconstruct_build, _reconstruct_run, _reconstruct_needs,
-        lambda cfg: [Resource("file", Path(cfg.out))], _reconstruct_state, data=False))
-    register(StepKind(
-        "eval-metric", "Chamfer / EMD of predictions against ground truth (t2s-eval --metric cd|emd --out OUT)",
-        lambda: {**options_from_dataclass(_resolve("t2s_train.metric_eval:MetricConfig")),
-                 "out": Opt("path", required=True)},
-        _metric_build, _metric_run, _metric_needs, lambda s: [Resource("file", s.summary)], _metric_state,
-        data=False))
-    register(StepKind(
-        "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE and CD tables, plots",
-        lambda: {**options_from_dataclass(_resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ())},
-        _report_build, _report_run, _report_needs,
-        lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False))
+# ---------------------------------------------------------------------------------------------------
+# Encoding and the VQ-VAE's evaluation
 
+
+def _encode_state(cfg: Any) -> StepState:
+    ckpt = latest_checkpoint(Path(cfg.checkpoint))
+    if ckpt is None:
+        return StepState("pending", detail="waits for a checkpoint")
+    st = data_stage_state(store_loc(cfg.store), "encode", None)
+    if st.state == "pending":
+        return st
+    stored = (store_attrs(store_loc(cfg.store)) or {}).get("stages", {}).get("encode", {}).get("config", {})
+    if stored.get("checkpoint_sha256") != sha256_file(ckpt):
+        return StepState("conflict", st.ok, st.failed, st.pending,
+                         f"the latents of {cfg.store} were written by another checkpoint than {ckpt}; "
+                         f"re-encode with `t2s-data encode --store {cfg.store} --checkpoint {ckpt} --force`")
+    return st
+
+
+def _eval_build(opts: dict[str, Any]) -> Any:
+    from .evaluate import EvalConfig
+
+    out = opts.pop("out")
+    cfg = EvalConfig(**opts)
+    cfg.validate()
+    return _EvalStep(cfg, Path(out))
+
+
+@dataclass(frozen=True)
+class _EvalStep:
+    eval: Any  # t2s_train.evaluate.EvalConfig
+    out: Path  # OUT.csv / OUT.json
+
+    @property
+    def json(self) -> Path:
+        stem = self.out.with_suffix("") if self.out.suffix in (".csv", ".json") else self.out
+        return stem.with_suffix(".json")
+
+
+def _eval_state(step: _EvalStep) -> StepState:
+    ckpt = latest_checkpoint(Path(step.eval.checkpoint))
+    try:
+        summary = json.loads(step.json.read_text())["summary"]
+    except (OSError, ValueError, KeyError):
+        return StepState("pending")
+    e = step.eval
+    same = (ckpt is not None and summary.get("checkpoint") == str(ckpt.absolute())
+            and summary.get("store") == str(e.store) and summary.get("split") == e.split
+            and summary.get("points") == e.points and summary.get("draws") == e.draws)
+    if not same:  # evaluation is cheap and writes nothing else: rerun it rather than refuse
+        return StepState("pending", detail=f"{step.json} is of another checkpoint or options")
+    return StepState("done", detail=f"{summary.get('objects')} objects, IoU {summary.get('iou_mean', float('nan')):.3f}")
+
+
+def _eval_run(step: _EvalStep, execution: Any, progress: Any) -> Any:
+    from .evaluate import run, write
+
+    res = run(step.eval)
+    write(res, step.out)
+    return res
+
+
+# ---------------------------------------------------------------------------------------------------
+# The kinds (entry points of the ``t2s.steps`` group in pyproject.toml)
+
+CHARTS = data_stage_kind(
+    "charts", "t2s_train.stages.charts:ChartsConfig", "t2s_train.stages.charts:run",
+    stage=lambda cfg: cfg.stage, needs=("sdf",), default_workers=1,
+    writes=("charts", "charts-gt", "charts-points", "charts-poke", "charts-poke-gt", "charts-poke-points"),
+    extra_needs=lambda cfg: _touch(cfg, cfg.mode) + _charts_needs(cfg),
+    state=_charts_state, summary="touch-chart cache from TouchCNN or GT fits (t2s-data charts)")
+ENCODE = data_stage_kind(
+    "encode", "t2s_train.stages.encode:EncodeConfig", "t2s_train.stages.encode:run",
+    extra_needs=lambda cfg: [Resource("run", Path(cfg.checkpoint))], default_workers=1,
+    state=_encode_state, summary="VQ-VAE latents of every object (t2s-data encode)")
+TRAIN_VQVAE = training_kind(
+    "train-vqvae", "train the 3D VQ-VAE (t2s-train vqvae); done when its final checkpoint exists",
+    "t2s_train.recipes.vqvae:TrainConfig", "t2s_train.recipes.vqvae:run",
+    positional=("store", "out"), needs=lambda cfg: [Resource("stage", store_loc(cfg.store), "sdf")])
+TRAIN_TOUCH_CNN = training_kind(
+    "train-touch-cnn", "train TouchCNN, tactile image -> chart (t2s-train touch-cnn)",
+    "t2s_train.recipes.touchcnn:TouchTrainConfig", "t2s_train.recipes.touchcnn:run",
+    positional=("store", "out"), needs=lambda cfg: _touch(cfg, cfg.mode))
+TRAIN_CONTRASTIVE = training_kind(
+    "train-contrastive", "contrastive touch or view / latent encoders, Eq. 3 (t2s-train contrastive)",
+    "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
+    positional=("store", "out", "vqvae"),
+    needs=lambda cfg: _store(cfg, "encode", "view" if cfg.modality == "view" else "charts") + _run(cfg.vqvae))
+TRAIN_DIFFUSION = training_kind(
+    "train-diffusion", "touch/view-conditioned latent diffusion, Eq. 2 (t2s-train diffusion)",
+    "t2s_train.recipes.diffusion:DiffusionTrainConfig", "t2s_train.recipes.diffusion:run",
+    positional=("store", "out", "vqvae"), needs=_diffusion_needs)
+TRAIN_FUSION = training_kind(
+    "train-fusion", "touch-shape fusion decoder, Eq. 4 (t2s-train fusion)",
+    "t2s_train.recipes.fusion:FusionTrainConfig", "t2s_train.recipes.fusion:run",
+    positional=("store", "out", "vqvae"), needs=lambda cfg: _store(cfg, "encode") + _touch(cfg) + _run(cfg.vqvae))
+TRAIN_POLICY = training_kind(
+    "train-policy", "DQN grasp policy, Eq. 5-6 (t2s-train policy)",
+    "t2s_train.recipes.policy:PolicyTrainConfig", "t2s_train.recipes.policy:run",
+    positional=("store", "diffusion", "out"), final_step=_policy_rounds,
+    needs=lambda cfg: _store(cfg, "encode", "charts") + _run(cfg.diffusion) + _run(cfg.contrastive))
+EVAL_VQVAE = StepKind(
+    "eval-vqvae", "IoU / Chamfer of decoded shapes (t2s-eval vqvae --out OUT)",
+    lambda: {**options_from_dataclass(resolve("t2s_train.evaluate:EvalConfig")), "out": Opt("path", required=True)},
+    _eval_build, _eval_run,
+    lambda s: [Resource("stage", store_loc(s.eval.store), "sdf"), Resource("run", Path(s.eval.checkpoint))],
+    lambda s: [Resource("file", s.json)], _eval_state, data=False)
+EVAL_POLICY = StepKind(
+    "eval-policy", "Random / Even / Oracle / RL policies: CD-ratio table, plots, gallery (t2s-eval policy)",
+    _policy_eval_options, _policy_eval_build,
+    lambda cfg, ex, pr: resolve("t2s_train.policy.evaluate:run")(cfg, progress=pr), _policy_eval_needs,
+    lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _policy_eval_state, data=False)
+RECONSTRUCT = StepKind(
+    "reconstruct", "sample latents from touches (and view), decode, into a reconstruction store (t2s-reconstruct)",
+    lambda: options_from_dataclass(resolve("t2s_train.reconstruct:ReconstructConfig"), exclude=("force",)),
+    _reconstruct_build, _reconstruct_run, _reconstruct_needs,
+    lambda cfg: [Resource("file", Path(cfg.out))], _reconstruct_state, data=False)
+EVAL_METRIC = StepKind(
+    "eval-metric", "Chamfer / EMD of predictions against ground truth (t2s-eval --metric cd|emd --out OUT)",
+    lambda: {**options_from_dataclass(resolve("t2s_train.metric_eval:MetricConfig")), "out": Opt("path", required=True)},
+    _metric_build, _metric_run, _metric_needs, lambda s: [Resource("file", s.summary)], _metric_state, data=False)
+REPORT = StepKind(
+    "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE and CD tables, plots",
+    lambda: {**options_from_dataclass(resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ())},
+    _report_build, _report_run, _report_needs,
+    lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False)

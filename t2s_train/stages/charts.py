@@ -8,7 +8,7 @@ Three sources (``ChartsConfig.source``), each its own array and stage status:
 
 Every array is (N, A, F, 25, 4) float32 in the **canonical frame**: channels x, y, z and status
 (2 touch; 1 no touch, every vertex at the sensor position; 0 no intersection, zeros). Imports torch
-(through t2s_train) only inside its functions. A task handles a batch of objects: it writes each
+only inside its functions. A task handles a batch of objects: it writes each
 object's chunk, then its error, finally its status; a non-finite chart fails that object only.
 """
 
@@ -23,25 +23,17 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, StoreError
-from ..runner import ExecConfig, kernel_threads_for, run_tasks
-from ..store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
-from .sdf import StageResult
+from t2s_data.charts import SOURCES, array_name, assemble, chart_info, stage_name
+from t2s_data.errors import ConfigError, StoreError
+from t2s_data.runfolder import sha256_file
+from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
+from t2s_data.stages.sdf import StageResult
+from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
+from t2s_data.tactile import object_scale, tactile_images
 
 log = logging.getLogger(__name__)
 
-SOURCES = ("checkpoint", "ground-truth", "points")
 _MODELS: dict[tuple[str, str, str], Any] = {}  # per worker process: (path, sha, device) -> model
-
-
-def array_name(mode: str, source: str) -> str:
-    """`charts` (grasp, TouchCNN), `charts_gt`, `charts_points`; `charts_poke…` for pokes."""
-    return "charts" + ("" if mode == "grasp" else f"_{mode}") + {"checkpoint": "", "ground-truth": "_gt",
-                                                                 "points": "_points"}[source]
-
-
-def stage_name(mode: str, source: str) -> str:
-    return array_name(mode, source).replace("_", "-")
 
 
 @dataclass(frozen=True)
@@ -80,9 +72,8 @@ class ChartsConfig:
 def _model(ckpt: str, sha: str, device: str):
     key = (ckpt, sha, device)
     if key not in _MODELS:
-        from t2s_train.checkpoint import sha256_file
-        from t2s_train.errors import CheckpointError
-        from t2s_train.recipes.touchcnn import load_touchcnn
+        from ..errors import CheckpointError
+        from ..recipes.touchcnn import load_touchcnn
 
         if sha256_file(Path(ckpt)) != sha:
             raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
@@ -102,18 +93,6 @@ def predict_offsets(model, images_u8: np.ndarray, batch: int = 256) -> np.ndarra
             x = torch.as_tensor(images_u8[s:s + batch], device=p.device).float() / 255.0
             out.append(model(x).double().cpu().numpy())
     return np.concatenate(out) if out else np.zeros((0, 25, 3))
-
-
-def assemble(status: np.ndarray, pos: np.ndarray, valid_charts: np.ndarray) -> np.ndarray:
-    """The (A, F, 25, 4) float32 chunk of an object from its touch status (A, F), sensor positions
-    (A, F, 3) and the canonical charts (n_valid, 25, 3) of its status-2 touches (in (a, f) order)."""
-    A, F = status.shape
-    out = np.zeros((A, F, 25, 4), np.float32)
-    none = status == 1
-    out[none, :, :3] = np.asarray(pos, np.float32)[none][:, None, :]
-    out[status == 2, :, :3] = valid_charts
-    out[..., 3] = status[..., None]
-    return out
 
 
 def sdf_at(sdf: np.ndarray, attrs: dict[str, Any], points: np.ndarray) -> np.ndarray:
@@ -141,8 +120,7 @@ def process_batch(store_path: str, indices: list[int], cfg_d: dict[str, Any], ck
 
 def _process(store_path: str, indices: list[int], cfg_d: dict[str, Any], ckpt: str | None, sha: str | None,
              device: str, t0: float) -> dict[str, Any]:
-    from t2s_train.charts import chart_to_world, fit_charts, sensor_to_world, world_to_sensor
-    from t2s_train.recipes.touchcnn import object_scale, tactile_images
+    from ..charts import chart_to_world, fit_charts, sensor_to_world, world_to_sensor
 
     mode, source, name, stage = cfg_d["mode"], cfg_d["source"], cfg_d["array"], cfg_d["stage"]
     g = open_group(store_path, "r+")
@@ -226,8 +204,8 @@ def _process(store_path: str, indices: list[int], cfg_d: dict[str, Any], ckpt: s
 # --- the stage -------------------------------------------------------------------------------------
 
 def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any], dict[str, Any]]:
-    from t2s_train.checkpoint import load_checkpoint, resolve_checkpoint, sha256_file
-    from t2s_train.recipes.touchcnn import check_payload
+    from ..checkpoint import load_checkpoint, resolve_checkpoint
+    from ..recipes.touchcnn import check_payload
 
     p = resolve_checkpoint(path).absolute()
     payload = load_checkpoint(p)
@@ -239,8 +217,7 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     """Write the charts of every object whose touch stage is ok and whose charts stage is not yet ok."""
     from zarr.codecs import BloscCodec
 
-    from t2s_train.checkpoint import resolve_device
-    from t2s_train.recipes.touchcnn import chart_info
+    from ..checkpoint import resolve_device
 
     cfg.validate()
     t0 = time.perf_counter()
@@ -316,38 +293,3 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     summary = stage_summary(g, cfg.stage)
     return StageResult(cfg.stage, n, done["ok"], summary["failed"], skipped, time.perf_counter() - t0,
                        summary["failures"], store)
-
-
-def charts_figure(store: Path, object_id: str | None, out: Path, array: str = "charts") -> Path:
-    """PNG of an object's cached charts (status-2 touches) over its GT patch points, canonical frame.
-
-    For `t2s-data show --charts` (hook: see docs/cli.md, `t2s-data charts`).
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from t2s_train.charts import faces
-
-    from ..store import find_object
-
-    g = open_store(store, "r")
-    if array not in g:
-        raise StoreError(f"store {store} has no `{array}`; run `t2s-data charts --store {store} ...` first")
-    i = find_object(g, object_id) if object_id is not None else 0
-    ch = np.asarray(g[array][i])
-    valid = ch[..., 0, 3] == 2
-    fig = Figure(figsize=(7, 7), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(projection="3d")
-    mode = g[array].attrs.get("mode", "grasp")
-    if f"touch/{mode}/points" in g:
-        p = np.asarray(g[f"touch/{mode}/points"][i])[np.asarray(g[f"touch/{mode}/status"][i]) == 2].reshape(-1, 3)
-        ax.scatter(*p[::4].T, s=0.3, c="k", alpha=0.3)
-    F = faces()
-    for v in ch[valid][..., :3]:
-        ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=F, color=(0.95, 0.6, 0.3), alpha=0.7, linewidth=0)
-    ax.set_title(f"{g['ids'][i]}: {int(valid.sum())} charts ({array}, {g[array].attrs.get('source')}), "
-                 "canonical frame", fontsize=9)
-    ax.set_box_aspect((1, 1, 1))
-    fig.savefig(out, format="png")
-    return Path(out)
