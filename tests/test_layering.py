@@ -51,8 +51,26 @@ def _csv_print(path: Path) -> list[dict]:
         return [{k: v for k, v in r.items() if k not in VOLATILE_COLUMNS} for r in csv.DictReader(f)]
 
 
+def _weights_print(ckpt: Path) -> dict:
+    """Sums over a checkpoint's model weights (and step): equal weights give equal prints."""
+    import torch
+
+    payload = torch.load(ckpt, map_location="cpu", weights_only=True)
+    model = payload["model"]
+    tensors = [v.double() for v in model.values() if torch.is_tensor(v) and v.is_floating_point()]
+    return {"step": int(payload.get("step", -1)), "tensors": len(tensors),
+            "sum": float(sum(t.sum() for t in tensors)), "abs": float(sum(t.abs().sum() for t in tensors)),
+            "sq": float(sum((t * t).sum() for t in tensors))}
+
+
 def fingerprint(work: Path) -> dict:
-    fp = {"stores": {}, "metrics": {}, "summaries": {}}
+    from t2s_data.runfolder import latest_checkpoint
+
+    fp = {"stores": {}, "metrics": {}, "summaries": {}, "weights": {}}
+    for run in sorted(p.parent for p in work.rglob("config.json")):
+        ck = latest_checkpoint(run)
+        if ck is not None:
+            fp["weights"][str(run.relative_to(work))] = _weights_print(ck)
     for store in sorted(work.rglob("*.zarr")):
         if (store / "zarr.json").is_file():
             fp["stores"][str(store.relative_to(work))] = _store_print(store)
@@ -99,8 +117,9 @@ def _close(a, b, where: str, problems: list[str]) -> None:
 @pytest.mark.slow
 def test_tiny_pipeline_outputs_match_the_recorded_fingerprint(tmp_path, one_thread):
     """sdf → render-touch → render-view → TouchCNN → charts → VQ-VAE → encode → diffusion → fusion →
-    reconstruct → CD: every store array, metrics.csv (but wall times) and CD summary as recorded before
-    the layering move (T2S_RECORD_FINGERPRINT=1 rewrites the record)."""
+    reconstruct → CD → contrastive → policy: every store array, metrics.csv (but wall times), CD summary
+    and the final weights of every run as recorded before the layering and Trainer moves
+    (T2S_RECORD_FINGERPRINT=1 rewrites the record)."""
     from t2s_data.pipeline import load, run
 
     shutil.copy(DATA / "tiny-pipeline.toml", tmp_path / "p.toml")
