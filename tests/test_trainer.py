@@ -1,0 +1,207 @@
+"""The Trainer (issue 18) on a toy recipe: EMA against its closed form, precision, accumulation,
+learning-rate schedule, checkpoint retention and best, damaged-checkpoint fallback, resume safety."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from t2s_train.errors import CheckpointError, ConfigError
+from t2s_train.trainer import EMA, VOLATILE, Recipe, Trainer, TrainingOptions, lr_at, split_batch
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@dataclass(frozen=True)
+class ToyConfig(TrainingOptions):
+    out: Path
+    store: Path | None = None
+    steps: int = 6
+    lr: float = 0.05
+    batch_size: int = 8
+    seed: int = 0
+    device: str = "cpu"
+    ckpt_every: int = 2
+    val_every: int = 2
+    log_every: int = 1
+
+    def to_dict(self):
+        d = asdict(self)
+        d["out"] = str(self.out)
+        d["store"] = None if self.store is None else str(self.store)
+        return d
+
+    @classmethod
+    def load(cls, path):
+        d = json.loads((Path(path) / "config.json" if Path(path).is_dir() else Path(path)).read_text())
+        d["out"] = Path(d["out"])
+        d["store"] = None if d["store"] is None else Path(d["store"])
+        return cls(**d)
+
+    def identity(self):
+        d = self.to_dict()
+        for k in ("steps", "out", "store", *VOLATILE):
+            d.pop(k, None)
+        return d
+
+
+class Linear(torch.nn.Linear):
+    def model_config(self):
+        return {"in": self.in_features, "out": self.out_features}
+
+
+class ToyRecipe(Recipe):
+    """Least squares y = x·w on fixed data; validation = the loss on held-out rows."""
+
+    name = "toy"
+    columns = ["step", "loss", "lr", "val_loss", "grad_norm", "seconds"]
+    best = ("val_loss", "min")
+
+    def build(self, t, ck):
+        torch.manual_seed(self.cfg.seed)
+        g = torch.Generator().manual_seed(123)
+        self.x = torch.randn(64, 4, generator=g)
+        self.y = self.x @ torch.tensor([[1.0], [-2.0], [0.5], [3.0]]) + 0.01 * torch.randn(64, 1, generator=g)
+        t.model = Linear(4, 1)
+        t.optimizer = torch.optim.SGD(t.model.parameters(), lr=self.cfg.lr)
+
+    def batches(self, t, start):
+        for s in range(start, self.cfg.steps):
+            i = (torch.arange(self.cfg.batch_size) + s * self.cfg.batch_size) % 48
+            yield {"x": self.x[i], "y": self.y[i]}
+
+    def loss(self, t, batch, step):
+        loss = ((t.model(batch["x"]) - batch["y"]) ** 2).mean()
+        return loss, {"loss": float(loss.detach())}
+
+    def validate(self, t, step):
+        with torch.no_grad():
+            return {"val_loss": float(((t.model(self.x[48:]) - self.y[48:]) ** 2).mean())}
+
+
+def fit(cfg, **kw):
+    return Trainer(cfg, ToyRecipe(cfg), **kw).fit()
+
+
+def weights(out: Path, name: str | None = None) -> dict:
+    from t2s_data.runfolder import latest_checkpoint
+
+    return torch.load(out / name if name else latest_checkpoint(out), weights_only=True)
+
+
+def test_ema_is_the_closed_form_average():
+    """After k updates with decay d the shadow is d^k·w0 + Σ_i (1−d)·d^(k−i)·w_i."""
+    m = torch.nn.Linear(3, 2)
+    d = 0.9
+    ema = EMA(m, d)
+    hist = [m.weight.detach().clone()]
+    for i in range(5):
+        with torch.no_grad():
+            m.weight.add_(torch.full_like(m.weight, 0.1 * (i + 1)))
+        ema.update(m)
+        hist.append(m.weight.detach().clone())
+    k = 5
+    want = d ** k * hist[0] + sum((1 - d) * d ** (k - i) * hist[i] for i in range(1, k + 1))
+    torch.testing.assert_close(ema.shadow["weight"], want, rtol=1e-6, atol=1e-7)
+    with ema.applied(m):
+        torch.testing.assert_close(m.weight, want, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(m.weight.detach(), hist[-1])  # own weights back
+
+
+def test_trainer_ema_checkpoint_and_resume(tmp_path):
+    cfg = ToyConfig(out=tmp_path / "a", ema=0.5)
+    res = fit(cfg)
+    ck = weights(res.out)
+    assert res.step == 6 and "ema" in ck
+    w = ck["model"]["weight"]
+    assert not torch.equal(ck["ema"]["weight"], w)
+    # interrupted at step 4 and resumed: the same weights, EMA included
+    part = fit(replace(cfg, out=tmp_path / "b", steps=4))
+    assert part.step == 4
+    full = fit(replace(cfg, out=tmp_path / "b"))
+    assert full.resumed_from == 4 and full.step == 6
+    ck2 = weights(full.out)
+    assert torch.equal(ck2["model"]["weight"], w) and torch.equal(ck2["ema"]["weight"], ck["ema"]["weight"])
+
+
+def test_keep_last_and_best(tmp_path):
+    res = fit(ToyConfig(out=tmp_path / "r", steps=8, keep_last=2))
+    names = sorted(p.name for p in res.out.glob("*.ckpt"))
+    assert names == ["best.ckpt", "step-000000006.ckpt", "step-000000008.ckpt"]
+    best = weights(res.out, "best.ckpt")
+    rows = [r for r in __import__("csv").DictReader(open(res.out / "metrics.csv")) if r["val_loss"]]
+    vals = [float(r["val_loss"]) for r in rows]
+    assert best["best"]["value"] == pytest.approx(min(vals)) and best["step"] == int(rows[int(np.argmin(vals))]["step"])
+
+
+def test_a_truncated_latest_checkpoint_falls_back_with_a_warning(tmp_path, caplog):
+    cfg = ToyConfig(out=tmp_path / "r", steps=4)
+    fit(cfg)
+    full = weights(cfg.out)
+    p = cfg.out / "step-000000004.ckpt"
+    p.write_bytes(p.read_bytes()[:100])  # truncated
+    with caplog.at_level("WARNING"):
+        res = fit(cfg)
+    assert res.resumed_from == 2 and res.step == 4 and "cannot be read" in caplog.text
+    assert torch.equal(weights(cfg.out)["model"]["weight"], full["model"]["weight"])
+
+
+def _store(path: Path, ids):
+    import zarr
+
+    g = zarr.open_group(str(path), mode="w")
+    g.attrs.update({"objects": len(ids), "stages": {}, "t2s_schema_version": 1})
+    g.create_array("ids", shape=(len(ids),), dtype=str)
+    g["ids"][:] = np.array(ids)
+    return path
+
+
+def test_resume_refuses_another_store_but_not_another_cadence(tmp_path):
+    s1, s2 = _store(tmp_path / "a.zarr", ["x", "y"]), _store(tmp_path / "b.zarr", ["x", "z"])
+    cfg = ToyConfig(out=tmp_path / "r", store=s1, steps=2)
+    fit(cfg)
+    with pytest.raises(ConfigError, match="trained on store"):
+        fit(replace(cfg, store=s2, steps=4))
+    res = fit(replace(cfg, steps=4, ckpt_every=1, val_every=1, keep_last=1))  # cadences may change
+    assert res.step == 4
+    _store(s1, ["x", "w"])  # the same store with other content
+    with pytest.raises(ConfigError, match="changed since the run"):
+        fit(replace(cfg, steps=6))
+
+
+def test_precision_bf16_close_to_fp32_and_fp16_scaled(tmp_path):
+    a = fit(ToyConfig(out=tmp_path / "a", steps=20))
+    b = fit(ToyConfig(out=tmp_path / "b", steps=20, precision="bf16"))
+    assert b.metrics["loss"] == pytest.approx(a.metrics["loss"], rel=0.05, abs=0.02)
+    c = fit(ToyConfig(out=tmp_path / "c", steps=4, precision="fp16"))
+    assert "grad_scaler" in weights(c.out) and np.isfinite(c.metrics["loss"])
+
+
+def test_grad_accumulation_equals_the_whole_batch(tmp_path):
+    a = fit(ToyConfig(out=tmp_path / "a"))
+    b = fit(ToyConfig(out=tmp_path / "b", grad_accum=2))
+    torch.testing.assert_close(weights(b.out)["model"]["weight"], weights(a.out)["model"]["weight"],
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="exceeds the batch"):
+        split_batch(torch.zeros(2), 3)
+
+
+def test_clipping_bounds_the_gradient_norm(tmp_path):
+    res = fit(ToyConfig(out=tmp_path / "a", grad_clip=1e-3, lr=1.0, steps=2))
+    w = weights(res.out)["model"]["weight"]
+    torch.manual_seed(0)
+    w0 = torch.nn.Linear(4, 1).weight.detach()
+    assert float((w - w0).norm()) <= 2 * 1e-3 + 1e-6  # two steps of lr 1, each clipped to norm 1e-3
+
+
+def test_lr_schedule():
+    assert [lr_at(1.0, s, 10, warmup=2) for s in (0, 1, 2, 9)] == [0.5, 1.0, 1.0, 1.0]
+    assert lr_at(1.0, 2, 10, 2, "cosine") == pytest.approx(1.0) and lr_at(1.0, 10, 10, 2, "cosine") == pytest.approx(0)
+    assert lr_at(2.0, 6, 10, 2, "linear", 0.5) == pytest.approx(2.0 * (0.5 + 0.5 * 0.5))
+    with pytest.raises(ConfigError, match="--precision"):
+        ToyConfig(out=Path("x"), precision="fp8").validate_training()
