@@ -1,16 +1,23 @@
-"""Torch access to a t2s store: T-SDFs one Zarr chunk per item, split by the store's `split` array."""
+"""Torch access to a t2s store, split by the store's `split` array; every dataset reads one Zarr chunk per item.
+
+``SdfDataset`` (the VQ-VAE's T-SDFs), ``LatentDataset`` (the diffusion's latents + conditions),
+``ChartLatentDataset`` (the contrastive encoder's latent + query pairs), ``FusionDataset`` (the
+fusion decoder's latent, T-SDF and touch points), and the store readers of the grasps' touch points
+(``touch_points``, ``grid_of``). Groups are opened lazily (also in DataLoader workers).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 
 from t2s_data.store import OK, open_store
 
-from .errors import StoreError
+from .errors import ConfigError, StoreError
+from .models.latent_diffusion import CONDITIONS
 
 SPLITS: dict[str, tuple[str, ...]] = {
     "train": ("train", "recon_train"),
@@ -116,3 +123,161 @@ class StepBatchSampler(torch.utils.data.Sampler):
 
     def __len__(self) -> int:
         return max(0, self.steps - self.start)
+
+
+class LatentDataset(torch.utils.data.Dataset):
+    """Item i = {"latent": (C, r, r, r) float32, <source>: raw condition, "index": int}; lazy Zarr reads.
+
+    ``sources``: condition names of ``t2s_train.models.latent_diffusion.CONDITIONS`` (touch: `charts`
+    (A, F, 25, 4); view: `view/rgb` (H, W, 3) uint8); an object is used when its latent and every
+    source are ok.
+    """
+
+    def __init__(self, store: Path, split: str, sources: Sequence[str]):
+        self.store, self.sources = Path(store), tuple(sources)
+        g = open_store(self.store, "r")
+        if "latent" not in g or "status/encode" not in g:
+            raise StoreError(f"store {store} has no latents (array `latent`); run `t2s-data encode --store {store} "
+                             "--checkpoint RUN` first (RUN = a `t2s-train vqvae` run folder)")
+        for s in self.sources:
+            CONDITIONS[s].check(g, self.store)
+        ok = g["status/encode"][:] == OK
+        for s in self.sources:
+            m = CONDITIONS[s].ok(g)
+            ok = ok if m is None else ok & m
+        names = np.asarray([str(x) for x in g["split"][:]])
+        ok &= np.isin(names, SPLITS[split]) if split != "all" else True
+        self.indices = np.flatnonzero(ok).astype(np.int64)
+        self.latent_shape = tuple(g["latent"].shape[1:])
+        self.latent_attrs = dict(g["latent"].attrs)
+        self.info = {"fingers": int(g["charts"].shape[2]) if "charts" in g else 0,
+                     "actions": int(g["charts"].shape[1]) if "charts" in g else 0,
+                     "resolution": int(g["sdf"].shape[1]) if "sdf" in g else 0}
+        self._g = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _group(self):
+        if self._g is None:
+            self._g = open_store(self.store, "r")
+        return self._g
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        index = int(self.indices[i])
+        g = self._group()
+        item = {"latent": torch.from_numpy(np.asarray(g["latent"][index], np.float32)), "index": index}
+        for s in self.sources:
+            item[s] = torch.from_numpy(np.ascontiguousarray(CONDITIONS[s].load(g, index)))
+        return item
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_g"] = None
+        return d
+
+    def latent_std(self, limit: int = 256) -> float:
+        g = self._group()
+        z = np.stack([np.asarray(g["latent"][int(j)], np.float32) for j in self.indices[:limit]])
+        return float(z.std())
+
+
+QUERY_MODALITIES = ("touch", "view")
+"""Query inputs of the contrastive encoder: touch charts (`charts`) or the initial view (`view/rgb`)."""
+
+
+class ChartLatentDataset(torch.utils.data.Dataset):
+    """Item i = {"latent": (C, r, r, r), <modality>: raw query input, "index": int} of one split.
+
+    The query input is "touch" (A, F, 25, 4) charts or "view" (H, W, 3) uint8 (`view/rgb`); an object
+    is used when its latent and that input are ok (status/encode, status/charts or status/view).
+    """
+
+    def __init__(self, store: Path, split: str, modality: str = "touch"):
+        if modality not in QUERY_MODALITIES:
+            raise ConfigError(f"modality must be one of {', '.join(QUERY_MODALITIES)}, got {modality!r}")
+        self.modality = modality
+        try:
+            self._ds = LatentDataset(store, split, (modality,))
+        except StoreError as exc:  # names the missing array's stage (t2s-data encode / charts / render-view)
+            raise StoreError(f"t2s-train contrastive --modality {modality}: {exc}") from None
+        self.indices, self.latent_shape, self.latent_attrs, self.info = (
+            self._ds.indices, self._ds.latent_shape, self._ds.latent_attrs, self._ds.info)
+
+    def __len__(self) -> int:
+        return len(self._ds)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self._ds[i]
+
+    def latent_std(self) -> float:
+        return self._ds.latent_std()
+
+
+TOUCH_MODE = "grasp"
+"""The touch mode whose points the fusion decoder voxelises (`touch/grasp/...`)."""
+
+
+def require_touch_points(g, store: Path) -> None:
+    """StoreError naming `t2s-data render-touch` unless the store holds the grasps' touch points and status."""
+    for a in (f"touch/{TOUCH_MODE}/points", f"touch/{TOUCH_MODE}/status"):
+        if a not in g:
+            raise StoreError(f"store {store} has no `{a}`; run `t2s-data render-touch --store {store}` first")
+
+
+def touch_points(g, index: int, actions: Sequence[int]) -> np.ndarray:
+    """Contact points (P, 3) canonical of the valid touches (status 2) of ``actions`` of object ``index``."""
+    actions = np.asarray(list(actions), np.int64)
+    if not len(actions):
+        return np.zeros((0, 3), np.float32)
+    pts = np.asarray(g[f"touch/{TOUCH_MODE}/points"][index])[actions]  # (n, F, K, 3)
+    st = np.asarray(g[f"touch/{TOUCH_MODE}/status"][index])[actions]  # (n, F)
+    return pts[st == 2].reshape(-1, 3)
+
+
+def grid_of(g) -> tuple[np.ndarray, float, int]:
+    """(grid origin (3,) float64, voxel size, resolution R) of the store's `sdf` T-SDF grid."""
+    a, R = g["sdf"].attrs, int(g["sdf"].shape[1])
+    return np.asarray(a.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64), float(a.get("voxel_size", 2 / (R - 1))), R
+
+
+class FusionDataset(torch.utils.data.Dataset):
+    """Item i = {"latent", "sdf" (R³), "points" (A, F, K, 3), "status" (A, F), "index"} of one split."""
+
+    def __init__(self, store: Path, split: str):
+        self.store = Path(store)
+        g = open_store(self.store, "r")
+        if "latent" not in g or "status/encode" not in g:
+            raise StoreError(f"store {store} has no latents (array `latent`); run `t2s-data encode --store {store} "
+                             "--checkpoint RUN` first")
+        require_touch_points(g, self.store)
+        ok = (g["status/encode"][:] == OK) & (g["status/sdf"][:] == OK)
+        if f"status/touch-{TOUCH_MODE}" in g:
+            ok &= g[f"status/touch-{TOUCH_MODE}"][:] == OK
+        names = np.asarray([str(x) for x in g["split"][:]])
+        ok &= np.isin(names, SPLITS[split]) if split != "all" else True
+        self.indices = np.flatnonzero(ok).astype(np.int64)
+        self.latent_shape, self.latent_attrs = tuple(g["latent"].shape[1:]), dict(g["latent"].attrs)
+        self.origin, self.voxel, self.resolution = grid_of(g)
+        self.actions = int(g[f"touch/{TOUCH_MODE}/status"].shape[1])
+        self._g = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def group(self):
+        if self._g is None:
+            self._g = open_store(self.store, "r")
+        return self._g
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        j, g = int(self.indices[i]), self.group()
+        return {"latent": torch.from_numpy(np.asarray(g["latent"][j], np.float32)),
+                "sdf": torch.from_numpy(np.asarray(g["sdf"][j], np.float32)),
+                "points": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/points"][j], np.float32)),
+                "status": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/status"][j], np.uint8)), "index": j}
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_g"] = None
+        return d

@@ -71,14 +71,16 @@ def run(cfg: EvalConfig) -> EvalResult:
 
     from t2s_data.stages.encode import check_compatible
 
-    from .checkpoint import load_vqvae, resolve_device
+    from .checkpoint import resolve_device
     from .data import SdfDataset
     from .metrics import canonical_to_sim, occupancy_iou
+    from .runs import load_run
 
     cfg.validate()
     device = resolve_device(cfg.device)
     ds = SdfDataset(cfg.store, cfg.split)
-    model, payload, ckpt = load_vqvae(cfg.checkpoint, device)
+    vq = load_run(cfg.checkpoint, device, kind="vqvae")
+    model, payload, ckpt = vq.model, vq.payload, vq.path
     check_compatible(payload["model_config"], (0, ds.resolution), ckpt, cfg.store)
     if len(ds) == 0:
         raise ConfigError(f"store {cfg.store} has no ok T-SDF in split {cfg.split!r}; see `t2s-data info {cfg.store}`")

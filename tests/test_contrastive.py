@@ -77,9 +77,10 @@ def touch_run(env):
 
 def _in_batch(path, store) -> tuple[float, float]:
     """(cross-entropy, top-1) of the view queries of all train objects against their latent keys (no queue)."""
-    from t2s_train.recipes.contrastive import ChartLatentDataset, load_contrastive
+    from t2s_train.data import ChartLatentDataset
+    from t2s_train.runs import load_run
 
-    m = load_contrastive(path)[0]
+    m = load_run(path).model
     ds = ChartLatentDataset(store, "train", "view")
     items = [ds[i] for i in range(len(ds))]
     with torch.no_grad():
@@ -140,13 +141,16 @@ def test_old_config_json_loads_as_touch(tmp_path):
 
 # ------------------------------------------------------------------------------------------ recipe
 def test_view_training_learns_and_logs(env, view_run):
-    from t2s_train.recipes.contrastive import ChartLatentDataset, load_contrastive, retrieval_top1
+    from t2s_train.data import ChartLatentDataset
+    from t2s_train.recipes.contrastive import retrieval_top1
+    from t2s_train.runs import load_run
 
     first_loss, first_top1 = _in_batch(view_run / "step-000000001.ckpt", env["store"])
     last_loss, last_top1 = _in_batch(view_run, env["store"])
     assert np.isfinite(first_loss) and last_loss < 0.8 * first_loss, (first_loss, last_loss)
     assert last_top1 > 0.25, (first_top1, last_top1)  # 4 train objects: chance 0.25
-    m, payload = load_contrastive(view_run)
+    run_ = load_run(view_run)
+    m, payload = run_.model, run_.payload
     top1, chance = retrieval_top1(m, ChartLatentDataset(env["store"], "train", "view"), 3)
     assert chance == 0.25 and top1 > chance
     assert payload["modality"] == "view" and payload["latent_shape"] == list(LATENT_SHAPE)
@@ -161,7 +165,8 @@ def test_view_training_learns_and_logs(env, view_run):
 
 def test_view_checkpoint_round_trip_and_resume_equals_uninterrupted(env, tmp_path):
     from t2s_train.checkpoint import load_checkpoint
-    from t2s_train.recipes.contrastive import load_contrastive, run
+    from t2s_train.recipes.contrastive import run
+    from t2s_train.runs import load_run
 
     a = run(_cfg(env, tmp_path / "a", 6, ckpt_every=6))
     run(_cfg(env, tmp_path / "b", 3, ckpt_every=3))
@@ -172,7 +177,8 @@ def test_view_checkpoint_round_trip_and_resume_equals_uninterrupted(env, tmp_pat
     for k in ca["model"]:
         assert torch.equal(ca["model"][k], cb["model"][k]), k
     assert a.metrics["loss"] == b.metrics["loss"]
-    m, payload = load_contrastive(tmp_path / "a")
+    run_ = load_run(tmp_path / "a")
+    m, payload = run_.model, run_.payload
     assert m.modality == "view" and m.model_config() == ca["model_config"]
     for k, v in m.state_dict().items():
         assert torch.equal(v, ca["model"][k]), k
@@ -206,7 +212,8 @@ def test_view_modality_needs_view_rgb(env, tmp_path):
 # ------------------------------------------------------------------------------------------ init
 def test_view_encoder_initialises_diffusion_and_mismatches_are_refused(env, view_run, touch_run, tmp_path):
     from t2s_train.errors import CheckpointError, ConfigError
-    from t2s_train.recipes.contrastive import init_touch_encoder, init_view_encoder, load_contrastive
+    from t2s_train.encoders import init_touch_encoder, init_view_encoder
+    from t2s_train.runs import load_run
     from t2s_train.recipes.diffusion import DiffusionTrainConfig, build_model
 
     def model(mode="V", **kw):
@@ -215,12 +222,12 @@ def test_view_encoder_initialises_diffusion_and_mismatches_are_refused(env, view
                                               view={**MICRO_VIEW, **kw})
         return build_model(cfg, {"fingers": FINGERS, "actions": 6}, LATENT_SHAPE, 1.0)
 
-    sha = load_contrastive(view_run)[1]["latent_sha256"]
+    sha = load_run(view_run).payload["latent_sha256"]
     for mode in ("V", "TV"):
         d = model(mode)
         before = {k: v.clone() for k, v in d.encoders["view"].state_dict().items()}
         assert Path(init_view_encoder(d, view_run, LATENT_SHAPE, sha)).parent == view_run
-        cl = load_contrastive(view_run)[0]
+        cl = load_run(view_run).model
         for k, v in cl.view.state_dict().items():
             assert torch.equal(d.encoders["view"].state_dict()[k], v), k
         assert any(not torch.equal(before[k], v) for k, v in d.encoders["view"].state_dict().items())
@@ -255,9 +262,9 @@ def test_ablation_v_cl_row(env, tmp_path):
                          metric={"frame": "canonical", "units": "l2", "points": 200, "draws": 1})
     (row,) = run(cfg, log=lambda s: None)
     assert row["row"] == "V + CL" and row["mode"] == "V" and row["cl"] is True
-    from t2s_train.recipes.contrastive import load_contrastive
+    from t2s_train.runs import load_run
     from t2s_train.recipes.diffusion import DiffusionTrainConfig
 
     assert row["status"] == "ok" and row["objects"] == 1, row
-    assert load_contrastive(tmp_path / "abl" / "cl-view")[0].modality == "view"
+    assert load_run(tmp_path / "abl" / "cl-view").model.modality == "view"
     assert Path(DiffusionTrainConfig.load(tmp_path / "abl" / "diff-v-cl").view_encoder) == tmp_path / "abl" / "cl-view"

@@ -254,7 +254,8 @@ def _cfg(store, out, vq, mode="TV", steps=6, **kw):
 def _fixed_loss(model, store) -> float:
     """Mean ε-loss over every train object at fixed t, ε and conditions (no dropout)."""
     from t2s_train.diffusion import DDIMScheduler
-    from t2s_train.recipes.diffusion import MODES, LatentDataset, diffusion_loss
+    from t2s_train.data import LatentDataset
+    from t2s_train.recipes.diffusion import MODES, diffusion_loss
 
     ds = LatentDataset(store, "train", MODES[model.mode])
     batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
@@ -265,14 +266,17 @@ def _fixed_loss(model, store) -> float:
 
 
 def test_training_reduces_loss_and_sampling(store, vq, tmp_path):
-    from t2s_train.recipes.diffusion import load_diffusion, run, sample, touch_condition
+    from t2s_train.inference import sample, touch_condition
+    from t2s_train.recipes.diffusion import run
+    from t2s_train.runs import load_run
 
     out = tmp_path / "run"
     r1 = run(_cfg(store, out, vq, mode="T", steps=1, ckpt_every=1))
-    before = _fixed_loss(load_diffusion(out)[0], store)
+    before = _fixed_loss(load_run(out).model, store)
     r2 = run(_cfg(store, out, vq, mode="T", steps=40, ckpt_every=20))
     assert r1.step == 1 and r2.resumed_from == 1 and r2.step == 40
-    model, sched, payload = load_diffusion(out)
+    d = load_run(out)
+    model, sched, payload = d.model, d.scheduler, d.payload
     after = _fixed_loss(model, store)
     assert after < 0.8 * before, (before, after)
     assert (out / "config.json").is_file() and (out / "metrics.csv").read_text().count("\n") == 41

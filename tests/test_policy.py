@@ -162,7 +162,7 @@ def _train_cfg(env, out, epochs, **kw):
 
 
 def test_training_is_deterministic_and_resume_equals_uninterrupted(env, tmp_path):
-    from t2s_train.policy.agents import load_q_network
+    from t2s_train.runs import load_run
     from t2s_train.recipes.policy import run
 
     a = run(_train_cfg(env, tmp_path / "a", 2))
@@ -170,8 +170,10 @@ def test_training_is_deterministic_and_resume_equals_uninterrupted(env, tmp_path
     b1 = run(_train_cfg(env, tmp_path / "b", 1))
     b2 = run(_train_cfg(env, tmp_path / "b", 2))
     assert b1.step == 2 and b2.resumed_from == 2 and b2.step == 4
-    qa, pa = load_q_network(tmp_path / "a")
-    qb, pb = load_q_network(tmp_path / "b")
+    run_ = load_run(tmp_path / "a")
+    qa, pa = run_.model, run_.payload
+    run_ = load_run(tmp_path / "b")
+    qb, pb = run_.model, run_.payload
     for k, v in qa.state_dict().items():
         assert torch.equal(v, qb.state_dict()[k]), k
     assert pa["updates"] == pb["updates"] > 0 and pa["replay"]["size"] == BUDGET * 8
@@ -191,9 +193,10 @@ def test_cd_reward_and_fusion_decoder(env, tmp_path):
     from t2s_train.errors import ConfigError
     from t2s_train.models.fusion import voxelize_points
     from t2s_train.policy.env import GraspEnv, Reconstructor, cd_reward
-    from t2s_train.recipes.fusion import FusionTrainConfig, grid_of, run as run_fusion, touch_points
+    from t2s_train.data import grid_of, touch_points
+    from t2s_train.recipes.fusion import FusionTrainConfig, run as run_fusion
     from t2s_train.recipes.policy import run
-    from t2s_train.reconstruct import decode_with
+    from t2s_train.inference import decode_with
 
     fu = tmp_path / "fu"
     run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=2, batch_size=2,

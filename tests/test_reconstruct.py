@@ -166,9 +166,10 @@ def test_moco_queue_and_momentum_mechanics():
 def _in_batch_loss(path, store) -> float:
     """Cross-entropy of touch queries against the latent keys of all train objects (fixed grasps, no queue)."""
     from t2s_train.models.touch_tokens import select_grasps
-    from t2s_train.recipes.contrastive import ChartLatentDataset, load_contrastive
+    from t2s_train.data import ChartLatentDataset
+    from t2s_train.runs import load_run
 
-    m = load_contrastive(path)[0]
+    m = load_run(path).model
     ds = ChartLatentDataset(store, "train")
     items = [ds[i] for i in range(len(ds))]
     ch = select_grasps(torch.stack([it["touch"] for it in items]), 3, torch.Generator().manual_seed(1),
@@ -180,14 +181,16 @@ def _in_batch_loss(path, store) -> float:
 
 
 def test_contrastive_training_reduces_loss_and_resumes(env, cl_run):
-    from t2s_train.recipes.contrastive import encode_latent, load_contrastive
+    from t2s_train.recipes.contrastive import encode_latent
+    from t2s_train.runs import load_run
 
     first = _in_batch_loss(cl_run / "step-000000001.ckpt", env["store"])
     last = _in_batch_loss(cl_run, env["store"])
     assert last < 0.8 * first, (first, last)
     rows = (cl_run / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("step,") and len(rows) == 41
-    m, payload = load_contrastive(cl_run)
+    run_ = load_run(cl_run)
+    m, payload = run_.model, run_.payload
     assert payload["latent_shape"] == [3, 8, 8, 8] and payload["fingers"] == FINGERS
     f = encode_latent(cl_run, torch.zeros(2, 3, 8, 8, 8))
     assert f.shape == (2, MICRO_LATENT["dim"]) and torch.isfinite(f).all()
@@ -196,7 +199,8 @@ def test_contrastive_training_reduces_loss_and_resumes(env, cl_run):
 def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_run, tmp_path):
     from t2s_train.checkpoint import load_checkpoint
     from t2s_train.errors import CheckpointError, ConfigError
-    from t2s_train.recipes.contrastive import init_touch_encoder, load_contrastive
+    from t2s_train.encoders import init_touch_encoder
+    from t2s_train.runs import load_run
     from t2s_train.recipes.diffusion import DiffusionTrainConfig, build_model, run
 
     def dcfg(out, **kw):
@@ -207,7 +211,7 @@ def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_
     info = {"fingers": FINGERS, "actions": ACTIONS}
     model = build_model(dcfg(tmp_path / "x", mode="T"), info, (3, 8, 8, 8), 1.0)
     init_touch_encoder(model, cl_run, (3, 8, 8, 8), FINGERS)
-    cl = load_contrastive(cl_run)[0]
+    cl = load_run(cl_run).model
     for k, v in cl.touch.state_dict().items():
         assert torch.equal(model.encoders["touch"].state_dict()[k], v), k
     with pytest.raises(CheckpointError, match="latents"):
@@ -273,13 +277,16 @@ def test_fusion_weighting_and_voxelisation():
 
 def test_fusion_training_reduces_loss(env, tmp_path):
     from t2s_train.checkpoint import load_vqvae
-    from t2s_train.recipes.fusion import FusionDataset, FusionTrainConfig, evaluate, load_fusion, run
+    from t2s_train.data import FusionDataset
+    from t2s_train.recipes.fusion import FusionTrainConfig, evaluate, run
+    from t2s_train.runs import load_run
 
     cfg = FusionTrainConfig.for_preset("tiny", env["store"], tmp_path / "fu", env["vq"], steps=12, batch_size=2,
                                        lr=3e-3, device="cpu", val_every=12, ckpt_every=6, log_every=1)
     res = run(cfg)
     assert res.step == 12 and (tmp_path / "fu" / "step-000000006.ckpt").is_file()
-    model, payload = load_fusion(tmp_path / "fu")
+    run_ = load_run(tmp_path / "fu")
+    model, payload = run_.model, run_.payload
     vq = load_vqvae(env["vq"])[0]
     ds = FusionDataset(env["store"], "train")
     m = evaluate(model, vq, ds, 3, "cpu")
@@ -359,8 +366,9 @@ def test_reconstruct_refine_steps_fit_the_touch_points(env, diff_run, tmp_path):
     """--refine-steps: the decoded T-SDF is nearer zero at the grasps' touch points; 0 grasps are left alone."""
     import zarr
 
-    from t2s_train.recipes.fusion import touch_points
-    from t2s_train.reconstruct import ReconstructConfig, run, sample_sdf
+    from t2s_train.data import touch_points
+    from t2s_train.inference import sample_sdf
+    from t2s_train.reconstruct import ReconstructConfig, run
 
     def recon(name, touches, steps):
         run(ReconstructConfig(env["store"], diff_run, tmp_path / name, touches=touches, split="all", steps=3,

@@ -62,14 +62,18 @@ def test_zero_charts_give_a_zero_grid_and_overlaps_clip():
 
 def test_hybrid_trains_round_trips_and_drops(store, vq, tmp_path):  # noqa: F811
     from t2s_train.diffusion import DDIMScheduler
-    from t2s_train.recipes.diffusion import (Condition, DiffusionTrainConfig, LatentDataset, load_diffusion, run,
-                                             sample, touch_condition)
+    from t2s_train.data import LatentDataset
+    from t2s_train.inference import sample, touch_condition
+    from t2s_train.models.latent_diffusion import Condition
+    from t2s_train.recipes.diffusion import DiffusionTrainConfig, run
+    from t2s_train.runs import load_run
 
     out = tmp_path / "hy"
     res = run(_cfg(store, out, vq, mode="T", steps=4, ckpt_every=4, conditioning="hybrid"))
     assert res.step == 4
     assert DiffusionTrainConfig.load(out).conditioning == "hybrid"
-    model, sched, payload = load_diffusion(out)
+    d = load_run(out)
+    model, sched, payload = d.model, d.scheduler, d.payload
     mc = payload["model_config"]
     assert mc["conditioning"] == "hybrid" and mc["spatial"] == {"channels": SPATIAL_CHANNELS, "resolution": 32}
     assert mc["unet"]["in_channels"] == 3 + SPATIAL_CHANNELS and mc["unet"]["out_channels"] == 3
@@ -82,7 +86,8 @@ def test_hybrid_trains_round_trips_and_drops(store, vq, tmp_path):  # noqa: F811
     assert len(ctx.repeat_interleave(3)) == 6 and torch.equal(ctx.repeat_interleave(3)[3:6].spatial[0], ctx.spatial[1])
     z = sample(model, sched, cond, steps=4, guidance=2.0, seed=1)
     # reload: same weights, same samples
-    model2, sched2, _ = load_diffusion(out)
+    d2 = load_run(out)
+    model2, sched2 = d2.model, d2.scheduler
     assert torch.equal(z, sample(model2, sched2, cond, steps=4, guidance=2.0, seed=1))
     # the condition matters: a zero grid (the null) changes ε
     x, t = torch.randn(2, 3, 8, 8, 8), torch.tensor([500, 500])
@@ -102,7 +107,8 @@ def test_hybrid_trains_round_trips_and_drops(store, vq, tmp_path):  # noqa: F811
 
 
 def test_tv_modality_dropout_zeroes_the_touch_grid(store, vq, tmp_path):  # noqa: F811
-    from t2s_train.recipes.diffusion import LatentDataset, build_model
+    from t2s_train.data import LatentDataset
+    from t2s_train.models.latent_diffusion import build_model
 
     cfg = _cfg(store, tmp_path / "tv", vq, mode="TV", conditioning="hybrid")
     ds = LatentDataset(store, "train", ("touch", "view"))
@@ -126,14 +132,17 @@ def test_tv_modality_dropout_zeroes_the_touch_grid(store, vq, tmp_path):  # noqa
 
 def test_old_config_builds_cross_attention_only(store, vq, tmp_path):  # noqa: F811
     from t2s_train.errors import ConfigError
-    from t2s_train.recipes.diffusion import DiffusionTrainConfig, LatentDiffusion, load_diffusion, run
+    from t2s_train.models.latent_diffusion import LatentDiffusion
+    from t2s_train.recipes.diffusion import DiffusionTrainConfig, run
+    from t2s_train.runs import load_run
 
     cfg = _cfg(store, tmp_path / "old", vq, mode="T", steps=1, ckpt_every=1)
     d = cfg.to_dict()
     d.pop("conditioning")
     assert DiffusionTrainConfig.from_dict(d).conditioning == "crossattn"
     run(cfg)
-    model, _, payload = load_diffusion(tmp_path / "old")
+    d = load_run(tmp_path / "old")
+    model, payload = d.model, d.payload
     assert "conditioning" not in payload["model_config"] and model.conditioning == "crossattn"
     assert model.spatial_channels == 0 and model.unet.config.in_channels == 3
     rebuilt = LatentDiffusion.from_config(payload["model_config"])

@@ -5,7 +5,7 @@ train shapes (real optimiser steps), and for the held-out shapes the touch point
 grasp protocol simulated by t2s_data (pybullet hand + depth sensor, ``simulate_object``) on their
 meshes. The reconstruction starts from a latent that knows nothing about the object (the mean of
 the train latents, standing in for a 0-grasp diffusion sample) and is refined with the touch
-points of the first n grasps (``t2s_train.reconstruct.refine_latent``). CD (canonical frame, L2
+points of the first n grasps (``t2s_train.inference.refine_latent``). CD (canonical frame, L2
 Chamfer, pred↔GT surface samples) must fall from 0 to 1 to 5 grasps by clear margins. The decoder of
 a 120-step VQ-VAE limits how well any latent can fit a shape, so the gains are modest (−16 % / −24 %).
 """
@@ -129,7 +129,7 @@ def _cd(sdf, gt_pts, rng):
 
 def test_touch_refinement_lowers_cd_with_more_grasps_on_held_out_shapes():
     from t2s_train.metrics import sample_surface
-    from t2s_train.reconstruct import decode_with, refine_latent
+    from t2s_train.inference import decode_with, refine_latent
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)
@@ -168,7 +168,7 @@ def test_touch_refinement_lowers_cd_with_more_grasps_on_held_out_shapes():
 def test_refine_latent_mechanics():
     """No points → unchanged; points → the decoded |SDF| at them falls; the decoder's weights are untouched."""
     from t2s_train.models.vqvae import VQVAE, get_preset
-    from t2s_train.reconstruct import decode_with, refine_latent, sample_sdf
+    from t2s_train.inference import decode_with, refine_latent, sample_sdf
 
     torch.manual_seed(0)
     vq = VQVAE(get_preset("tiny", resolution=16, n_embed=32)).eval()
@@ -198,8 +198,9 @@ def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
     from t2s_train.checkpoint import save_checkpoint, sha256_file
     from t2s_train.metrics import sample_surface
     from t2s_train.models.fusion import voxelize_points
-    from t2s_train.recipes.fusion import FusionTrainConfig, load_fusion, run
-    from t2s_train.reconstruct import decode_with
+    from t2s_train.inference import decode_with
+    from t2s_train.recipes.fusion import FusionTrainConfig, run
+    from t2s_train.runs import load_run
 
     rng = np.random.default_rng(0)
     X = _grid()
@@ -230,7 +231,7 @@ def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
         g[f"status/{stage}"][:] = OK
     run(FusionTrainConfig.for_preset("tiny", store, tmp_path / "fu", ck.parent, steps=200, val_every=200,
                                      max_grasps=5, device="cpu", fusion={"width": 4}))
-    fusion = load_fusion(tmp_path / "fu")[0]
+    fusion = load_run(tmp_path / "fu").model
     # a plausible train shape that knows nothing of the held-out object stands in for a 0-grasp sample
     z = torch.from_numpy(lat[: len(train) - 2]).mean(0, keepdim=True)
     grasps = (0, 1, 5)

@@ -16,7 +16,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..errors import ConfigError
+from ..errors import CheckpointError, ConfigError
+
+MODEL_NAME = "touchcnn"
 
 ARCHITECTURE = "touchcnn"
 
@@ -103,3 +105,22 @@ class TouchCNN(nn.Module):
                               f"got {tuple(image.shape)}")
         y = self.out(self.head(self.encoder(image)))
         return y.view(-1, self.config.n_verts, 3) * self.config.offset_unit_m
+
+
+def chart_info() -> dict[str, Any]:
+    """What a checkpoint records about the chart it predicts (checked by `t2s-data charts`)."""
+    from ..charts import GRID, N_VERTS, SPACING_M
+
+    return {"grid": GRID, "n_verts": N_VERTS, "spacing_m": SPACING_M}
+
+
+def check_payload(payload: dict[str, Any], path) -> None:
+    """CheckpointError unless ``payload`` is a TouchCNN predicting this version's chart (``chart_info``)."""
+    name = payload.get("model_name", "vqvae")
+    if name != MODEL_NAME:
+        raise CheckpointError(f"checkpoint {path} holds a {name!r} model, not TouchCNN; train one with "
+                              "`t2s-train touch-cnn --store S --out runs/touchcnn`")
+    if payload.get("chart") != chart_info() or int(payload["model_config"].get("n_verts", -1)) != chart_info()["n_verts"]:
+        raise CheckpointError(f"checkpoint {path} predicts charts {payload.get('chart')} "
+                              f"(n_verts {payload['model_config'].get('n_verts')}), this version uses {chart_info()}; "
+                              "retrain TouchCNN")

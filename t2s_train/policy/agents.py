@@ -256,27 +256,6 @@ def rollout(policy: Policy, recon, index: int, budget: int, seed: int) -> list[i
     return st.actions
 
 
-def load_q_network(path, device="cpu") -> tuple[QNetwork, dict[str, Any]]:
-    """(Q network in eval mode, checkpoint payload) of a `t2s-train policy` run folder or checkpoint."""
-    from pathlib import Path
-
-    from ..checkpoint import load_checkpoint, resolve_checkpoint
-
-    p = Path(path).expanduser()
-    if not p.exists():
-        raise CheckpointError(f"policy run {p} does not exist; train it with `t2s-train policy --store S "
-                              f"--diffusion RUN --out {p}`")
-    p = resolve_checkpoint(p)
-    payload = load_checkpoint(p)
-    if payload.get("model_name") != "policy":
-        raise CheckpointError(f"{p} holds a {payload.get('model_name', 'vqvae')!r} model, not a grasp policy "
-                              "(`t2s-train policy`)")
-    q = QNetwork.from_config(payload["model_config"])
-    q.load_state_dict(payload["model"])
-    payload["path"] = str(p)
-    return q.to(device).eval(), payload
-
-
 def make_policies(names: Sequence[str], q_net: QNetwork | None = None) -> list[Policy]:
     out = []
     for n in names:

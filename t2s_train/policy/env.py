@@ -103,9 +103,10 @@ def load_state_encoder(contrastive: Path | None, latent_shape: Sequence[int], la
     if contrastive is None:
         enc = PooledLatent(latent_scale).to(device)
         return enc, int(latent_shape[0]) * 8, "latent average-pooled to 2³ (no --contrastive)"
-    from ..recipes.contrastive import load_contrastive
+    from ..runs import load_run
 
-    cl, payload = load_contrastive(contrastive, device)
+    run = load_run(contrastive, device, kind="contrastive")
+    cl, payload = run.model, run.payload
     if list(payload.get("latent_shape", [])) != list(latent_shape):
         raise CheckpointError(f"--contrastive {contrastive} was trained on latents {tuple(payload.get('latent_shape', []))}"
                               f", the diffusion's are {tuple(latent_shape)}; train it on this store's latents")
@@ -126,22 +127,23 @@ class Reconstructor:
                  contrastive: Path | None = None, vqvae: Path | None = None, need_decoder: bool = True,
                  device: str | torch.device = "cpu", simulate: "SimulateConfig | None" = None,
                  fusion: Path | None = None):
+        from t2s_data.hand import FINGERS
+        from t2s_data.sphere import N_ACTIONS
         from t2s_data.store import OK, open_store
 
-        from ..checkpoint import load_vqvae
-        from ..recipes.diffusion import MODES, load_diffusion
-        from ..reconstruct import _touch_fingers
+        from ..inference import Touch2ShapePipeline
+        from ..runs import load_run
 
         self.settings = settings or ReconSettings()
         self.settings.validate()
         self.store, self.device = Path(store), torch.device(device)
         g = self.g = open_store(self.store, "r")
-        self.model, self.sched, self.payload = load_diffusion(diffusion, self.device)
         self.diffusion_path = Path(diffusion)
-        self.mode = self.model.mode
-        self.sources = MODES[self.mode]
-        mcfg = self.payload["model_config"]
-        self.max_grasps = int(mcfg["token_cfg"]["max_grasps"])
+        # the diffusion alone first: a mode without touch is refused before any VQ-VAE / fusion is read
+        d_run = load_run(diffusion, self.device, kind="diffusion")
+        pipe = Touch2ShapePipeline(d_run.model, d_run.scheduler, diffusion_payload=d_run.payload)
+        self.model, self.sched, self.payload = pipe.diffusion, pipe.scheduler, pipe.diffusion_payload
+        self.mode, self.sources, self.max_grasps = pipe.mode, pipe.sources, pipe.max_grasps
         if "touch" not in self.sources:
             raise ConfigError(f"--diffusion {diffusion} is a mode-{self.mode} model without touch: a grasp policy "
                               "needs a touch-conditioned diffusion (mode T or TV)")
@@ -155,16 +157,7 @@ class Reconstructor:
         if "latent" not in g:
             raise StoreError(f"store {self.store} has no `latent`; run `t2s-data encode --store {self.store} "
                              "--checkpoint RUN` (the VQ-VAE the diffusion was trained on) first")
-        from t2s_data.hand import FINGERS
-        from t2s_data.sphere import N_ACTIONS
-
-        want_f = _touch_fingers(mcfg)
-        have_f = int(g["charts"].shape[2]) if "charts" in g else len(FINGERS)
-        if want_f != have_f:
-            raise CheckpointError(f"the diffusion's touch tokens expect {want_f} charts per grasp, store "
-                                  f"{self.store} has {have_f}")
-        if "view" in self.sources and "view/rgb" not in g:
-            raise StoreError(f"mode {self.mode} needs `view/rgb`; run `t2s-data render-view --store {self.store}`")
+        pipe.check_store(g, self.store, fingers=len(FINGERS))
         want_sha, have_sha = self.payload.get("latent_sha256"), g["latent"].attrs.get("checkpoint_sha256")
         if want_sha and have_sha and want_sha != have_sha:
             raise CheckpointError(f"the store's latents come from another VQ-VAE checkpoint than the diffusion's "
@@ -189,24 +182,16 @@ class Reconstructor:
         self.encoder, self.feature_dim, self.encoder_desc = load_state_encoder(
             contrastive, self.latent_shape, float(self.model.latent_scale), want_sha, self.device)
         self.contrastive = contrastive
-        self.vqvae = None
-        if need_decoder:
-            vq_path = vqvae or Path(self.payload.get("vqvae_checkpoint", ""))
-            if not vq_path or not Path(vq_path).exists():
-                raise CheckpointError(f"the diffusion's VQ-VAE checkpoint {vq_path or '?'} does not exist; give the "
-                                      "run that encoded its latents with --vqvae")
-            self.vqvae = load_vqvae(vq_path, self.device)[0]
-        self.fusion = None
-        if fusion is not None:  # decode with the touch-shape fusion decoder (Eq. 4) and the grasps' touch points
-            from ..recipes.fusion import require_touch_points
-            from ..reconstruct import load_matching_fusion
+        if fusion is not None and not need_decoder:
+            raise ConfigError("a fusion decoder needs the Reconstructor's VQ-VAE (need_decoder=True)")
+        if need_decoder:  # the same diffusion with its VQ-VAE and optional fusion decoder (Eq. 4)
+            from ..data import require_touch_points
 
-            if self.vqvae is None:
-                raise ConfigError("a fusion decoder needs the Reconstructor's VQ-VAE (need_decoder=True)")
-            self.fusion = load_matching_fusion(Path(fusion), self.vqvae, vq_path, self.diffusion_path, self.payload,
-                                               self.device)
-            if simulate is None:
+            pipe = Touch2ShapePipeline.from_runs(d_run, fusion=fusion, vqvae=vqvae, device=self.device)
+            if pipe.fusion is not None and simulate is None:
                 require_touch_points(g, self.store)
+        self.pipeline = pipe
+        self.vqvae, self.fusion = pipe.vqvae, pipe.fusion
         self._gt: dict[int, tuple[list[np.ndarray], Any]] = {}
         self._lat: dict[Key, torch.Tensor] = {}
         self._loss: dict[Key, float] = {}
@@ -266,7 +251,7 @@ class Reconstructor:
 
     def touch_points(self, index: int, actions: Sequence[int]) -> np.ndarray:
         """Contact points (P, 3) canonical of the valid touches of ``actions`` (stored or simulated)."""
-        from ..recipes.fusion import touch_points
+        from ..data import touch_points
 
         if self.stored_grasps[index]:
             return touch_points(self.g, index, actions)
@@ -275,38 +260,25 @@ class Reconstructor:
         return s.points[a][s.status[a] == 2].reshape(-1, 3) if len(a) else np.zeros((0, 3), np.float32)
 
     def condition(self, rows: Sequence[Key]) -> dict[str, Any]:
-        from ..recipes.diffusion import touch_condition
-
+        """The raw condition of rows (object, sorted actions) (``Touch2ShapePipeline.condition``)."""
         for i, acts in rows:
             if len(acts) > self.max_grasps:
                 raise ConfigError(f"{len(acts)} grasps: the diffusion {self.diffusion_path} was trained with at most "
                                   f"{self.max_grasps}; lower --budget")
             if any(not 0 <= a < self.n_actions for a in acts):
                 raise ConfigError(f"actions {acts} out of range [0, {self.n_actions})")
-        cond: dict[str, Any] = {"touch": np.stack([touch_condition(self._object_charts(i), list(a), self.max_grasps)
-                                                   for i, a in rows])}
-        if "view" in self.sources:
-            cond["view"] = np.stack([np.asarray(self.g["view/rgb"][i]) for i, _ in rows])
-        return cond
+        view = np.stack([np.asarray(self.g["view/rgb"][i]) for i, _ in rows]) if "view" in self.sources else None
+        return self.pipeline.condition([self._object_charts(i) for i, _ in rows], view, [list(a) for _, a in rows])
 
     # ------------------------------------------------------------------ latents z^n
-    @torch.no_grad()
     def _sample(self, rows: Sequence[Key]) -> torch.Tensor:
-        from ..diffusion import classifier_free_guidance, ddim_sample
-
+        """z^n of rows: DDIM from each object's own x_T (seeded by its id), no other draw."""
         s = self.settings
         x_T = torch.cat([torch.randn((1,) + self.latent_shape, generator=torch.Generator().manual_seed(self._seed(i, 1)))
                          for i, _ in rows]).to(self.device)
-        cond = {k: torch.as_tensor(v) for k, v in self.condition(rows).items()}
-        ctx = self.model.context(cond, train=False)
-
-        def eps_fn(x, t):
-            e_c = self.model(x, t, ctx)
-            return e_c if s.guidance == 1.0 else classifier_free_guidance(self.model(x, t, None), e_c, s.guidance)
-
-        z = ddim_sample(eps_fn, x_T.shape, self.sched, s.sample_steps, eta=0.0, x_T=x_T, device=self.device)
+        z = self.pipeline.sample(self.condition(rows), steps=s.sample_steps, guidance=s.guidance, seed=None, x_T=x_T)
         self.counts["samples"] += len(rows)
-        return (z / self.model.latent_scale).float()
+        return z
 
     def latents(self, rows: Sequence[Key]) -> list[torch.Tensor]:
         """z^n (C, r, r, r) in the store's latent units, per row (i, sorted actions)."""
@@ -372,33 +344,22 @@ class Reconstructor:
             raise ConfigError("this Reconstructor was built without the VQ-VAE (need_decoder=False)")
         return self.vqvae
 
-    @torch.no_grad()
     def sdfs(self, rows: Sequence[Key]) -> np.ndarray:
-        """Decoded T-SDFs (n, R, R, R) float32 (not cached: 1 MB each at 64³)."""
-        from ..recipes.fusion import grid_of
-        from ..reconstruct import decode_with, refine_latent
+        """Decoded T-SDFs (n, R, R, R) float32 (not cached: 1 MB each at 64³), through the pipeline's decoder."""
+        from ..data import grid_of
+        from ..inference import RefineSettings
 
-        vq = self._require_decoder()
-        dec = self.fusion if self.fusion is not None else vq
+        self._require_decoder()
         z = torch.stack(self.latents(rows)) if rows else torch.zeros((0,) + self.latent_shape)
         out = []
         s = self.settings
-        origin, voxel, R = grid_of(self.g)
+        refine = RefineSettings(s.refine_steps, s.refine_lr, s.refine_prior)  # t2s_train.inference.refine_latent
+        origin, voxel, _ = grid_of(self.g)
         for b in range(0, len(z), s.batch_size):
-            zb = z[b:b + s.batch_size].to(self.device)
             part = [key_of(*r) for r in rows[b:b + s.batch_size]]
             need_pts = s.refine_steps > 0 or self.fusion is not None
             pts = [self.touch_points(int(i), list(a)) for i, a in part] if need_pts else None
-            occ = None
-            if self.fusion is not None:
-                from ..models.fusion import voxelize_points
-
-                occ = torch.from_numpy(np.stack([voxelize_points(p, R, origin, voxel) for p in pts]))[:, None]
-                occ = occ.to(self.device)
-            if s.refine_steps > 0:  # pass-through to t2s_train.reconstruct.refine_latent (docs/models.md)
-                zb = refine_latent(dec, zb, pts, origin, voxel, steps=s.refine_steps, lr=s.refine_lr,
-                                   prior=s.refine_prior, occupancy=occ)
-            out.append(decode_with(dec, zb, occ).float().cpu().numpy())
+            out.append(self.pipeline.decode(z[b:b + s.batch_size], pts, (origin, voxel), refine))
             self.counts["decodes"] += len(out[-1])
         return np.concatenate(out) if out else np.zeros((0,) * 4, np.float32)
 

@@ -103,7 +103,8 @@ class PolicyEvalResult:
 def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> PolicyEvalResult:
     """Roll out every policy on every object of every diffusion's mode; write the report into ``cfg.out``."""
     from ..checkpoint import resolve_device
-    from .agents import load_q_network, make_policies, rollout
+    from ..runs import load_run
+    from .agents import make_policies, rollout
     from .env import ReconSettings, Reconstructor
     from .simulate import SimulateConfig
 
@@ -114,7 +115,8 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
     q_net, qpay = (None, None)
     contrastive = cfg.contrastive
     if "rl" in cfg.policies:
-        q_net, qpay = load_q_network(cfg.policy_run, device)
+        q_run = load_run(cfg.policy_run, device, kind="policy")
+        q_net, qpay = q_run.model, q_run.payload
         if qpay.get("contrastive"):
             contrastive = Path(qpay["contrastive"])
     out = Path(cfg.out)

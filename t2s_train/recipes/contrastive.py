@@ -15,14 +15,14 @@ Validation every ``val_every`` steps: retrieval top-1 of each val object's touch
 ``modality="view"`` (the ablation's "V + CL") trains the same MoCo with the diffusion's view
 tokenizer as the query encoder on each object's `view/rgb` (the whole image, no grasp draw; the
 validation queries are the val objects' views). ``init_view_encoder`` loads it into a diffusion
-model's view tokens, as ``init_touch_encoder`` does for the touch tokens.
+model's view tokens (``t2s_train.encoders``), as ``init_touch_encoder`` does for the touch tokens.
 
 The run folder holds ``config.json`` (``ContrastiveTrainConfig``), ``step-*.ckpt``
 (``model_name: "contrastive"``, the model config, weights incl. queues and ``latent_scale``,
 optimiser, step, ``latent_shape``, ``fingers``, the latents' VQ-VAE SHA-256) and ``metrics.csv``.
-``init_touch_encoder`` loads the touch encoder into a diffusion model (``--touch-encoder``),
-``init_view_encoder`` a view run's encoder (``--view-encoder``);
-``encode_latent`` is the latent encoder's entry point for the policy.
+``t2s_train.runs.load_run`` loads a run; ``t2s_train.encoders.init_touch_encoder`` loads its touch
+encoder into a diffusion model (``--touch-encoder``), ``init_view_encoder`` a view run's encoder
+(``--view-encoder``); ``encode_latent`` is the latent encoder's entry point for the policy.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from typing import Any, Callable
 
 import torch
 
+from ..data import QUERY_MODALITIES, ChartLatentDataset
 from ..errors import CheckpointError, ConfigError, StoreError
 
 log = logging.getLogger(__name__)
@@ -44,7 +45,7 @@ log = logging.getLogger(__name__)
 MODEL_NAME = "contrastive"
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "loss_touch", "loss_view", "loss_latent", "acc", "val_top1",
                   "val_chance", "seconds"]
-MODALITIES = ("touch", "view")  # the query encoder: touch charts or the initial RGB view (models.contrastive)
+MODALITIES = QUERY_MODALITIES  # the query encoder: touch charts or the initial RGB view (models.contrastive)
 SOURCES = {"touch": "charts", "view": "view/rgb"}  # the store array each modality's queries read
 
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -56,7 +57,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
              "moco": {"proj_dim": 32, "queue_size": 32, "temperature": 0.1, "momentum": 0.9}},
 }
 # The touch (view) encoder must match the diffusion's touch (view) tokens of the same preset (TOKEN_PRESETS
-# there, dim = the UNet's context_dim) so that --touch-encoder (--view-encoder) can load it.
+# of models/latent_diffusion.py, dim = the UNet's context_dim) so that --touch-encoder (--view-encoder) can load it.
 ENCODER_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {"touch": {"width": 64, "dim": 768}, "latent": {"width": 64, "levels": 2, "dim": 256},
               "view": {"dim": 768}},
@@ -67,7 +68,7 @@ ENCODER_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 def view_preset(preset: str) -> dict[str, Any]:
     """The view encoder of ``preset``: the diffusion's view tokens of that preset (TOKEN_PRESETS), dim = its context."""
-    from .diffusion import TOKEN_PRESETS
+    from ..models.latent_diffusion import TOKEN_PRESETS
 
     return {**TOKEN_PRESETS[preset]["view"], **ENCODER_PRESETS[preset]["view"]}
 
@@ -163,36 +164,6 @@ class ContrastiveResult:
     parameters: int
 
 
-class ChartLatentDataset(torch.utils.data.Dataset):
-    """Item i = {"latent": (C, r, r, r), <modality>: raw query input, "index": int} of one split.
-
-    The query input is "touch" (A, F, 25, 4) charts or "view" (H, W, 3) uint8 (`view/rgb`); an object
-    is used when its latent and that input are ok (status/encode, status/charts or status/view).
-    """
-
-    def __init__(self, store: Path, split: str, modality: str = "touch"):
-        from .diffusion import LatentDataset
-
-        if modality not in MODALITIES:
-            raise ConfigError(f"modality must be one of {', '.join(MODALITIES)}, got {modality!r}")
-        self.modality = modality
-        try:
-            self._ds = LatentDataset(store, split, (modality,))
-        except StoreError as exc:  # names the missing array's stage (t2s-data encode / charts / render-view)
-            raise StoreError(f"t2s-train contrastive --modality {modality}: {exc}") from None
-        self.indices, self.latent_shape, self.latent_attrs, self.info = (
-            self._ds.indices, self._ds.latent_shape, self._ds.latent_attrs, self._ds.info)
-
-    def __len__(self) -> int:
-        return len(self._ds)
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        return self._ds[i]
-
-    def latent_std(self) -> float:
-        return self._ds.latent_std()
-
-
 def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + step + 104_729)
 
@@ -286,7 +257,7 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
     from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
                               resolve_device, save_checkpoint)
     from ..data import StepBatchSampler
-    from .diffusion import _vqvae_for_latents
+    from ..runs import vqvae_for_latents
 
     cfg.validate()
     t0 = time.perf_counter()
@@ -299,7 +270,7 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
         raise StoreError(f"store {cfg.store} has {len(ds)} train object with {what}; contrastive "
                          "training needs at least 2 (negatives, BatchNorm)")
     val = ChartLatentDataset(cfg.store, "val", cfg.modality)
-    vq_ckpt = _vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
+    vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
     if cfg.modality == "touch" and cfg.max_grasps > ds.info["actions"]:
         raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
     out = open_run_folder(cfg)
@@ -367,92 +338,15 @@ def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = Non
 
 
 # ---------------------------------------------------------------------------------------------------
-# Loading, the policy's latent encoder, the diffusion's touch / view encoders
+# The policy's latent encoder (loading: t2s_train.runs.load_run; into the diffusion: t2s_train.encoders)
 # ---------------------------------------------------------------------------------------------------
-def load_contrastive(path: Path, device: str | torch.device = "cpu"):
-    """(TouchShapeMoCo in eval mode, checkpoint payload) of a contrastive checkpoint or run folder."""
-    from ..checkpoint import load_checkpoint, resolve_checkpoint
-    from ..models.contrastive import TouchShapeMoCo
-
-    p = Path(path).expanduser()
-    if not p.exists():
-        raise CheckpointError(f"contrastive checkpoint {p} does not exist; train it with "
-                              f"`t2s-train contrastive --store S --vqvae RUN --out {p}`")
-    p = resolve_checkpoint(p)
-    payload = load_checkpoint(p)
-    if payload.get("model_name") != MODEL_NAME:
-        raise CheckpointError(f"{p} holds a {payload.get('model_name', 'vqvae')!r} model, not a contrastive "
-                              "touch / view encoder (`t2s-train contrastive`)")
-    model = TouchShapeMoCo.from_config(payload["model_config"])
-    model.load_state_dict(payload["model"])
-    payload["path"] = str(p)
-    return model.to(device).eval(), payload
-
-
 def encode_latent(model, latent) -> torch.Tensor:
     """Shape latents (B, C, r, r, r) (store units) → (B, dim) features of the CL latent encoder (the policy's state).
 
     ``model`` is a TouchShapeMoCo or a checkpoint / run folder path.
     """
     if not isinstance(model, torch.nn.Module):
-        model = load_contrastive(model)[0]
+        from ..runs import load_run
+
+        model = load_run(model, kind="contrastive").model
     return model.encode_latent(latent)
-
-
-def _query_encoder_for(diffusion_model, path: Path, modality: str, latent_shape, latent_sha256: str | None):
-    """The contrastive run's query encoder to load into ``diffusion_model.encoders[modality]``, with its payload.
-
-    The checks init_touch_encoder and init_view_encoder share: the diffusion has that condition, the
-    run's queries are of that modality, its latents have the store's shape and VQ-VAE, the token
-    configs are equal.
-    """
-    flag = f"--{modality}-encoder"
-    if modality not in diffusion_model.encoders:
-        need = "a touch condition (mode T or TV)" if modality == "touch" else "a view condition (mode V or TV)"
-        raise ConfigError(f"{flag} needs {need}, the mode is {diffusion_model.mode}")
-    cl, payload = load_contrastive(path)
-    if cl.modality != modality:
-        raise CheckpointError(f"{flag} {path} is a contrastive {cl.modality} encoder, not a {modality} one; train "
-                              f"one with `t2s-train contrastive --modality {modality}`")
-    if list(payload.get("latent_shape", [])) != list(latent_shape):
-        raise CheckpointError(f"{flag} {path} was trained on latents "
-                              f"{tuple(payload.get('latent_shape', []))}, "
-                              f"the store's are {tuple(latent_shape)}; train the contrastive encoder on this store")
-    if latent_sha256 and payload.get("latent_sha256") and payload["latent_sha256"] != latent_sha256:
-        raise CheckpointError(f"{flag} {path} was trained on latents of another VQ-VAE checkpoint "
-                              f"(sha256 {payload['latent_sha256'][:12]}…, the store's {latent_sha256[:12]}…)")
-    want, have = diffusion_model.encoders[modality].config.to_dict(), cl.query_encoder.config.to_dict()
-    if want != have:
-        diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
-        raise ConfigError(f"{flag} {path}: its {modality} encoder differs from the diffusion's {diff} "
-                          "(CL, diffusion); train both with the same --config")
-    return cl, payload
-
-
-def init_touch_encoder(diffusion_model, path: Path, latent_shape, fingers: int, latent_sha256: str | None = None):
-    """Load the CL touch encoder of ``path`` into ``diffusion_model.encoders["touch"]``; returns the checkpoint path.
-
-    Refused (ConfigError / CheckpointError) when the diffusion has no touch condition, the run is a
-    view encoder, the token configs differ (width, n_freqs, dim = the UNet's context_dim), or the CL
-    was trained on latents of another size / another VQ-VAE or on charts with another finger count.
-    """
-    cl, payload = _query_encoder_for(diffusion_model, path, "touch", latent_shape, latent_sha256)
-    if int(payload.get("fingers", fingers)) != int(fingers):
-        raise CheckpointError(f"--touch-encoder {path} was trained on charts of {payload.get('fingers')} fingers per "
-                              f"grasp, the store has {fingers}")
-    diffusion_model.encoders["touch"].load_state_dict(cl.touch.state_dict())
-    return Path(payload["path"])
-
-
-def init_view_encoder(diffusion_model, path: Path, latent_shape, latent_sha256: str | None = None):
-    """Load the CL view encoder of ``path`` (``--modality view``) into ``diffusion_model.encoders["view"]``.
-
-    Returns the checkpoint path. Refused (ConfigError / CheckpointError) when the diffusion has no
-    view condition (mode T), the run is a touch encoder, the view token configs differ (width,
-    stages, image_size, token_grid, dim = the UNet's context_dim), or the CL was trained on latents
-    of another size / another VQ-VAE checkpoint (``latent_sha256``: the store's
-    ``latent.attrs["checkpoint_sha256"]``).
-    """
-    cl, payload = _query_encoder_for(diffusion_model, path, "view", latent_shape, latent_sha256)
-    diffusion_model.encoders["view"].load_state_dict(cl.view.state_dict())
-    return Path(payload["path"])

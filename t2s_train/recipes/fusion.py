@@ -18,7 +18,8 @@ objects' own latents it reproduces them without the touches and its touch branch
 (docs/models.md), hence the mixing (default 1.0) and the weighting (default 20).
 Validation: L1 of the fusion decoder and of the plain VQ-VAE decoder on the val split with the
 first max_grasps grasps. The run folder holds ``config.json``, ``step-*.ckpt`` (``model_name:
-"fusion"``) and ``metrics.csv``.
+"fusion"``) and ``metrics.csv``; ``t2s_train.runs.load_run`` loads it, ``FusionDataset`` and the touch
+point readers are ``t2s_train.data``'s.
 """
 
 from __future__ import annotations
@@ -34,10 +35,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..data import TOUCH_MODE, FusionDataset
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..runs import check_latent_compat, load_run, vqvae_for_latents
 
 MODEL_NAME = "fusion"
-TOUCH_MODE = "grasp"
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "lambda", "val_l1", "val_l1_vqvae", "val_near_touch",
                   "val_near_none", "seconds"]
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -130,75 +132,6 @@ class FusionResult:
     parameters: int
 
 
-def require_touch_points(g, store: Path) -> None:
-    for a in (f"touch/{TOUCH_MODE}/points", f"touch/{TOUCH_MODE}/status"):
-        if a not in g:
-            raise StoreError(f"store {store} has no `{a}`; run `t2s-data render-touch --store {store}` first")
-
-
-def touch_points(g, index: int, actions: Sequence[int]) -> np.ndarray:
-    """Contact points (P, 3) canonical of the valid touches (status 2) of ``actions`` of object ``index``."""
-    actions = np.asarray(list(actions), np.int64)
-    if not len(actions):
-        return np.zeros((0, 3), np.float32)
-    pts = np.asarray(g[f"touch/{TOUCH_MODE}/points"][index])[actions]  # (n, F, K, 3)
-    st = np.asarray(g[f"touch/{TOUCH_MODE}/status"][index])[actions]  # (n, F)
-    return pts[st == 2].reshape(-1, 3)
-
-
-def grid_of(g) -> tuple[np.ndarray, float, int]:
-    a, R = g["sdf"].attrs, int(g["sdf"].shape[1])
-    return np.asarray(a.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64), float(a.get("voxel_size", 2 / (R - 1))), R
-
-
-class FusionDataset(torch.utils.data.Dataset):
-    """Item i = {"latent", "sdf" (R³), "points" (A, F, K, 3), "status" (A, F), "index"} of one split."""
-
-    def __init__(self, store: Path, split: str):
-        from t2s_data.store import OK, open_store
-
-        from ..data import SPLITS
-
-        self.store = Path(store)
-        g = open_store(self.store, "r")
-        if "latent" not in g or "status/encode" not in g:
-            raise StoreError(f"store {store} has no latents (array `latent`); run `t2s-data encode --store {store} "
-                             "--checkpoint RUN` first")
-        require_touch_points(g, self.store)
-        ok = (g["status/encode"][:] == OK) & (g["status/sdf"][:] == OK)
-        if f"status/touch-{TOUCH_MODE}" in g:
-            ok &= g[f"status/touch-{TOUCH_MODE}"][:] == OK
-        names = np.asarray([str(x) for x in g["split"][:]])
-        ok &= np.isin(names, SPLITS[split]) if split != "all" else True
-        self.indices = np.flatnonzero(ok).astype(np.int64)
-        self.latent_shape, self.latent_attrs = tuple(g["latent"].shape[1:]), dict(g["latent"].attrs)
-        self.origin, self.voxel, self.resolution = grid_of(g)
-        self.actions = int(g[f"touch/{TOUCH_MODE}/status"].shape[1])
-        self._g = None
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def group(self):
-        from t2s_data.store import open_store
-
-        if self._g is None:
-            self._g = open_store(self.store, "r")
-        return self._g
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        j, g = int(self.indices[i]), self.group()
-        return {"latent": torch.from_numpy(np.asarray(g["latent"][j], np.float32)),
-                "sdf": torch.from_numpy(np.asarray(g["sdf"][j], np.float32)),
-                "points": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/points"][j], np.float32)),
-                "status": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/status"][j], np.uint8)), "index": j}
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_g"] = None
-        return d
-
-
 def occupancy_batch(points: torch.Tensor, status: torch.Tensor, actions: list[Sequence[int]], resolution: int,
                     origin, voxel: float) -> torch.Tensor:
     """Per object the union of the valid touches' points of its actions, voxelised → (B, 1, R, R, R)."""
@@ -238,12 +171,6 @@ def mix_latents(ds: FusionDataset, batch: dict[str, Any], mix: float, generator:
     zo = torch.stack(other).to(z.dtype)
     a = alpha.to(z.dtype)[:, None, None, None, None]
     return (1 - a) * z + a * zo
-
-
-def check_latent_compat(vq_config, latent_shape, store: Path) -> None:
-    if tuple(vq_config.latent_shape) != tuple(latent_shape):
-        raise CheckpointError(f"the VQ-VAE's latent is {tuple(vq_config.latent_shape)}, store {store} holds latents "
-                              f"{tuple(latent_shape)}; give the run that encoded them")
 
 
 @torch.no_grad()
@@ -293,11 +220,10 @@ def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) ->
 
 def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> FusionResult:
     from .. import distributed as ddp
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, load_vqvae, metrics_io,
-                              open_run_folder, save_checkpoint)
+    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
+                              save_checkpoint)
     from ..data import StepBatchSampler
     from ..models.fusion import FusionConfig, FusionDecoder
-    from .diffusion import _vqvae_for_latents
 
     ds, val = FusionDataset(cfg.store, "train"), FusionDataset(cfg.store, "val")
     if len(ds) == 0:
@@ -305,8 +231,8 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
                          "`t2s-data info`")
     if cfg.max_grasps > ds.actions:
         raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.actions} actions")
-    vq_ckpt = _vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
-    vqvae, _, vq_ckpt = load_vqvae(vq_ckpt, device)
+    vq_run = load_run(vqvae_for_latents(cfg.vqvae, ds.latent_attrs), device, kind="vqvae")
+    vqvae, vq_ckpt = vq_run.model, vq_run.path
     check_latent_compat(vqvae.config, ds.latent_shape, cfg.store)
     if vqvae.config.resolution != ds.resolution:
         raise CheckpointError(f"the VQ-VAE decodes {vqvae.config.resolution}³, the store's T-SDFs are "
@@ -385,22 +311,3 @@ def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> Fus
         last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
     return FusionResult(out, step, resumed_from, ck_path, last, time.perf_counter() - t0,
                         sum(p.numel() for p in model.parameters()))
-
-
-def load_fusion(path: Path, device: str | torch.device = "cpu"):
-    """(FusionDecoder in eval mode, checkpoint payload) of a fusion checkpoint or run folder."""
-    from ..checkpoint import load_checkpoint, resolve_checkpoint
-    from ..models.fusion import FusionDecoder
-
-    p = Path(path).expanduser()
-    if not p.exists():
-        raise CheckpointError(f"fusion checkpoint {p} does not exist; train it with "
-                              f"`t2s-train fusion --store S --vqvae RUN --out {p}`")
-    p = resolve_checkpoint(p)
-    payload = load_checkpoint(p)
-    if payload.get("model_name") != MODEL_NAME:
-        raise CheckpointError(f"{p} holds a {payload.get('model_name', 'vqvae')!r} model, not a fusion decoder "
-                              "(`t2s-train fusion`)")
-    model = FusionDecoder.from_config(payload["model_config"])
-    model.load_state_dict(payload["model"])
-    return model.to(device).eval(), payload

@@ -32,10 +32,10 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..models.touchcnn import MODEL_NAME, chart_info, check_payload  # noqa: F401  (t2s-data charts uses them from here)
 
 log = logging.getLogger(__name__)
 
-MODEL_NAME = "touchcnn"
 CD_SCALE = 9000.0  # PROTOCOLS.md: loss = 9000 × Chamfer (metres²)
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "chamfer_mm2", "val_chamfer_mm2", "val_flat_chamfer_mm2",
                   "val_improvement", "seconds"]
@@ -46,13 +46,6 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # tiny: 10× the learning rate and 1,000 samples so a few minutes of 2 CPU cores beat the template
     "tiny": {"lr": 3e-3, "batch_size": 16, "steps": 150, "chart_samples": 1000, "val_every": 50, "ckpt_every": 50},
 }
-
-
-def chart_info() -> dict[str, Any]:
-    """What a checkpoint records about the chart it predicts (checked by `t2s-data charts`)."""
-    from ..charts import GRID, N_VERTS, SPACING_M
-
-    return {"grid": GRID, "n_verts": N_VERTS, "spacing_m": SPACING_M}
 
 
 @dataclass(frozen=True)
@@ -442,25 +435,9 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
 
 
 def load_touchcnn(path: Path, device="cpu"):
-    """(model in eval mode, payload, resolved path) of a TouchCNN checkpoint; CheckpointError for
-    another architecture or chart size."""
-    from ..checkpoint import load_checkpoint, resolve_checkpoint
-    from ..models.touchcnn import TouchCNN, TouchCNNConfig
+    """(model in eval mode, payload, resolved path) of a TouchCNN checkpoint (``t2s_train.runs.load_run``);
+    CheckpointError for another architecture or chart size. Kept for the `t2s-data charts` stage."""
+    from ..runs import load_run
 
-    path = resolve_checkpoint(path)
-    payload = load_checkpoint(path, map_location="cpu")
-    check_payload(payload, path)
-    model = TouchCNN(TouchCNNConfig.from_dict(payload["model_config"]))
-    model.load_state_dict(payload["model"])
-    return model.to(device).eval(), payload, path
-
-
-def check_payload(payload: dict[str, Any], path: Path) -> None:
-    name = payload.get("model_name", "vqvae")
-    if name != MODEL_NAME:
-        raise CheckpointError(f"checkpoint {path} holds a {name!r} model, not TouchCNN; train one with "
-                              "`t2s-train touch-cnn --store S --out runs/touchcnn`")
-    if payload.get("chart") != chart_info() or int(payload["model_config"].get("n_verts", -1)) != chart_info()["n_verts"]:
-        raise CheckpointError(f"checkpoint {path} predicts charts {payload.get('chart')} "
-                              f"(n_verts {payload['model_config'].get('n_verts')}), this version uses {chart_info()}; "
-                              "retrain TouchCNN")
+    r = load_run(path, device, kind="touchcnn")
+    return r.model, r.payload, r.path
