@@ -178,6 +178,11 @@ def test_recipe_resumes(touch_run):
     res = run(replace(cfg, steps=3))
     assert res.resumed_from == 2 and res.step == 3 and (out / "step-000000003.ckpt").is_file()
     assert res.preview is not None and res.preview.is_file()
+    from t2s_train.models.touchcnn import TouchCNN
+    from t2s_train.runs import TouchCNNRun, load_run
+
+    r = load_run(out)
+    assert type(r) is TouchCNNRun and isinstance(r.model, TouchCNN) and r.step == 3
 
 
 def test_charts_stage_checkpoint_and_nan(touch_store, touch_run, monkeypatch):

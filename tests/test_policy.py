@@ -162,8 +162,8 @@ def _train_cfg(env, out, epochs, **kw):
 
 
 def test_training_is_deterministic_and_resume_equals_uninterrupted(env, tmp_path):
-    from t2s_train.runs import load_run
     from t2s_train.recipes.policy import run
+    from t2s_train.runs import PolicyRun, load_run
 
     a = run(_train_cfg(env, tmp_path / "a", 2))
     assert a.step == 4 and a.episodes == 8  # 4 train objects, 2 per round, 2 epochs
@@ -171,6 +171,7 @@ def test_training_is_deterministic_and_resume_equals_uninterrupted(env, tmp_path
     b2 = run(_train_cfg(env, tmp_path / "b", 2))
     assert b1.step == 2 and b2.resumed_from == 2 and b2.step == 4
     run_ = load_run(tmp_path / "a")
+    assert type(run_) is PolicyRun and type(load_run(tmp_path / "a", kind="policy")) is PolicyRun
     qa, pa = run_.model, run_.payload
     run_ = load_run(tmp_path / "b")
     qb, pb = run_.model, run_.payload

@@ -328,16 +328,23 @@ def diff_run(env):
     return out
 
 
-def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, tmp_path):
+@pytest.fixture(scope="module")
+def fu_run(env):
+    from t2s_train.recipes.fusion import FusionTrainConfig, run as run_fusion
+
+    fu = env["dir"] / "fu1"
+    run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=1, batch_size=2,
+                                            device="cpu"))
+    return fu
+
+
+def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, fu_run, tmp_path):
     from typer.testing import CliRunner
 
     from t2s_train.eval_cli import app as eval_app
     from t2s_train.reconstruct import app
-    from t2s_train.recipes.fusion import FusionTrainConfig, run as run_fusion
 
-    fu = tmp_path / "fu"
-    run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=1, batch_size=2,
-                                            device="cpu"))
+    fu = fu_run
     out = tmp_path / "recon.zarr"
     r = CliRunner().invoke(app, ["--store", str(env["store"]), "--diffusion", str(diff_run), "--fusion", str(fu),
                                  "--touches", "2", "--split", "all", "--steps", "3", "--previews", "1",
@@ -360,6 +367,58 @@ def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, tmp_path
     # an existing --out is refused without --force
     r = CliRunner().invoke(app, ["--store", str(env["store"]), "--diffusion", str(diff_run), "--out", str(out)])
     assert r.exit_code == 2 and "--force" in r.output
+
+
+def test_load_run_gives_each_run_its_type(env, cl_run, diff_run, fu_run):
+    from t2s_train.diffusion import DDIMScheduler
+    from t2s_train.errors import CheckpointError
+    from t2s_train.models.contrastive import TouchShapeMoCo
+    from t2s_train.models.fusion import FusionDecoder
+    from t2s_train.models.latent_diffusion import LatentDiffusion
+    from t2s_train.models.vqvae import VQVAE
+    from t2s_train.runs import ContrastiveRun, DiffusionRun, FusionRun, VQVAERun, load_run
+
+    for path, cls, model in ((env["vq"], VQVAERun, VQVAE), (cl_run, ContrastiveRun, TouchShapeMoCo),
+                             (diff_run, DiffusionRun, LatentDiffusion), (fu_run, FusionRun, FusionDecoder)):
+        r = load_run(path)
+        assert type(r) is cls and isinstance(r.model, model) and not r.model.training, path
+        assert r.path.parent == path and r.path.suffix == ".ckpt" and r.config == r.payload["model_config"]
+        assert r.train_config.get("out", str(path)) == str(path) and r.step == r.payload.get("step")
+        assert type(load_run(r.path, kind=cls.kind)) is cls  # a .ckpt file as well as its folder
+    d = load_run(diff_run)
+    assert isinstance(d.scheduler, DDIMScheduler) and d.latent_shape == (3, 8, 8, 8) and d.vqvae_checkpoint.is_file()
+    with pytest.raises(CheckpointError, match="not a diffusion model"):
+        load_run(env["vq"], kind="diffusion")
+    with pytest.raises(CheckpointError, match="not a fusion decoder"):
+        load_run(diff_run, kind="fusion")
+
+
+def test_pipeline_reproduces_t2s_reconstruct(env, diff_run, fu_run, tmp_path):
+    """Touch2ShapePipeline on one object = reconstruct.run's T-SDF, with and without the fusion decoder."""
+    import zarr
+
+    from t2s_train.data import grid_of, touch_points
+    from t2s_train.inference import Touch2ShapePipeline, decode_with
+    from t2s_train.reconstruct import ReconstructConfig, run
+
+    g = zarr.open_group(str(env["store"]), mode="r")
+    origin, voxel, _ = grid_of(g)
+    seed, obj, acts = 3, 1, [0, 2]
+    for fusion in (None, fu_run):
+        out = tmp_path / f"r{fusion is not None}.zarr"
+        run(ReconstructConfig(env["store"], diff_run, out, fusion=fusion, touches=3, split="all", steps=3, seed=seed,
+                              previews=0, device="cpu", batch_size=1, limit=obj + 1))
+        want = zarr.open_group(str(out), mode="r")["sdf"][obj]
+        pipe = Touch2ShapePipeline.from_runs(diff_run, fusion=fusion)
+        res = pipe(charts=g["charts"][obj:obj + 1], actions=[0, 1, 2], steps=3, seed=seed * 1_000_003 + obj,
+                   touch_points=[touch_points(g, obj, [0, 1, 2])], grid=(origin, voxel))
+        np.testing.assert_array_equal(res.sdf[0], want)
+        assert res.latents.shape == (1, 3, 8, 8, 8) and (res.occupancy is None) == (fusion is None)
+        if fusion is None:  # the latents are those reconstruct decoded through the VQ-VAE
+            with torch.no_grad():
+                np.testing.assert_array_equal(decode_with(pipe.vqvae, res.latents).numpy()[0], want)
+    other = pipe(charts=g["charts"][obj:obj + 1], actions=acts, steps=3, seed=seed, decode=False)
+    assert other.sdf is None and not torch.equal(other.latents, res.latents)
 
 
 def test_reconstruct_refine_steps_fit_the_touch_points(env, diff_run, tmp_path):
