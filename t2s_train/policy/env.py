@@ -65,7 +65,7 @@ class ReconSettings:
     draws: int = 1  # CD averaged over this many seeded draws
     seed: int = 0  # of x_T, the loss draws and the CD samples
     batch_size: int = 8  # rows per UNet / decoder call
-    refine_steps: int = 0  # touch-consistency refinement before decoding (t2s_train.reconstruct.refine_latent)
+    refine_steps: int = 0  # touch-consistency refinement before decoding (t2s_train.inference.refine_latent)
     refine_lr: float = 0.05
     refine_prior: float = 1.0
 
