@@ -166,9 +166,10 @@ def test_moco_queue_and_momentum_mechanics():
 def _in_batch_loss(path, store) -> float:
     """Cross-entropy of touch queries against the latent keys of all train objects (fixed grasps, no queue)."""
     from t2s_train.models.touch_tokens import select_grasps
-    from t2s_train.recipes.contrastive import ChartLatentDataset, load_contrastive
+    from t2s_train.data import ChartLatentDataset
+    from t2s_train.runs import load_run
 
-    m = load_contrastive(path)[0]
+    m = load_run(path).model
     ds = ChartLatentDataset(store, "train")
     items = [ds[i] for i in range(len(ds))]
     ch = select_grasps(torch.stack([it["touch"] for it in items]), 3, torch.Generator().manual_seed(1),
@@ -180,14 +181,16 @@ def _in_batch_loss(path, store) -> float:
 
 
 def test_contrastive_training_reduces_loss_and_resumes(env, cl_run):
-    from t2s_train.recipes.contrastive import encode_latent, load_contrastive
+    from t2s_train.recipes.contrastive import encode_latent
+    from t2s_train.runs import load_run
 
     first = _in_batch_loss(cl_run / "step-000000001.ckpt", env["store"])
     last = _in_batch_loss(cl_run, env["store"])
     assert last < 0.8 * first, (first, last)
     rows = (cl_run / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("step,") and len(rows) == 41
-    m, payload = load_contrastive(cl_run)
+    run_ = load_run(cl_run)
+    m, payload = run_.model, run_.payload
     assert payload["latent_shape"] == [3, 8, 8, 8] and payload["fingers"] == FINGERS
     f = encode_latent(cl_run, torch.zeros(2, 3, 8, 8, 8))
     assert f.shape == (2, MICRO_LATENT["dim"]) and torch.isfinite(f).all()
@@ -196,7 +199,8 @@ def test_contrastive_training_reduces_loss_and_resumes(env, cl_run):
 def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_run, tmp_path):
     from t2s_train.checkpoint import load_checkpoint
     from t2s_train.errors import CheckpointError, ConfigError
-    from t2s_train.recipes.contrastive import init_touch_encoder, load_contrastive
+    from t2s_train.encoders import init_touch_encoder
+    from t2s_train.runs import load_run
     from t2s_train.recipes.diffusion import DiffusionTrainConfig, build_model, run
 
     def dcfg(out, **kw):
@@ -207,7 +211,7 @@ def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_
     info = {"fingers": FINGERS, "actions": ACTIONS}
     model = build_model(dcfg(tmp_path / "x", mode="T"), info, (3, 8, 8, 8), 1.0)
     init_touch_encoder(model, cl_run, (3, 8, 8, 8), FINGERS)
-    cl = load_contrastive(cl_run)[0]
+    cl = load_run(cl_run).model
     for k, v in cl.touch.state_dict().items():
         assert torch.equal(model.encoders["touch"].state_dict()[k], v), k
     with pytest.raises(CheckpointError, match="latents"):
@@ -273,13 +277,16 @@ def test_fusion_weighting_and_voxelisation():
 
 def test_fusion_training_reduces_loss(env, tmp_path):
     from t2s_train.checkpoint import load_vqvae
-    from t2s_train.recipes.fusion import FusionDataset, FusionTrainConfig, evaluate, load_fusion, run
+    from t2s_train.data import FusionDataset
+    from t2s_train.recipes.fusion import FusionTrainConfig, evaluate, run
+    from t2s_train.runs import load_run
 
     cfg = FusionTrainConfig.for_preset("tiny", env["store"], tmp_path / "fu", env["vq"], steps=12, batch_size=2,
                                        lr=3e-3, device="cpu", val_every=12, ckpt_every=6, log_every=1)
     res = run(cfg)
     assert res.step == 12 and (tmp_path / "fu" / "step-000000006.ckpt").is_file()
-    model, payload = load_fusion(tmp_path / "fu")
+    run_ = load_run(tmp_path / "fu")
+    model, payload = run_.model, run_.payload
     vq = load_vqvae(env["vq"])[0]
     ds = FusionDataset(env["store"], "train")
     m = evaluate(model, vq, ds, 3, "cpu")
@@ -321,16 +328,23 @@ def diff_run(env):
     return out
 
 
-def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, tmp_path):
+@pytest.fixture(scope="module")
+def fu_run(env):
+    from t2s_train.recipes.fusion import FusionTrainConfig, run as run_fusion
+
+    fu = env["dir"] / "fu1"
+    run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=1, batch_size=2,
+                                            device="cpu"))
+    return fu
+
+
+def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, fu_run, tmp_path):
     from typer.testing import CliRunner
 
     from t2s_train.eval_cli import app as eval_app
     from t2s_train.reconstruct import app
-    from t2s_train.recipes.fusion import FusionTrainConfig, run as run_fusion
 
-    fu = tmp_path / "fu"
-    run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=1, batch_size=2,
-                                            device="cpu"))
+    fu = fu_run
     out = tmp_path / "recon.zarr"
     r = CliRunner().invoke(app, ["--store", str(env["store"]), "--diffusion", str(diff_run), "--fusion", str(fu),
                                  "--touches", "2", "--split", "all", "--steps", "3", "--previews", "1",
@@ -355,12 +369,65 @@ def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, tmp_path
     assert r.exit_code == 2 and "--force" in r.output
 
 
+def test_load_run_gives_each_run_its_type(env, cl_run, diff_run, fu_run):
+    from t2s_train.diffusion import DDIMScheduler
+    from t2s_train.errors import CheckpointError
+    from t2s_train.models.contrastive import TouchShapeMoCo
+    from t2s_train.models.fusion import FusionDecoder
+    from t2s_train.models.latent_diffusion import LatentDiffusion
+    from t2s_train.models.vqvae import VQVAE
+    from t2s_train.runs import ContrastiveRun, DiffusionRun, FusionRun, VQVAERun, load_run
+
+    for path, cls, model in ((env["vq"], VQVAERun, VQVAE), (cl_run, ContrastiveRun, TouchShapeMoCo),
+                             (diff_run, DiffusionRun, LatentDiffusion), (fu_run, FusionRun, FusionDecoder)):
+        r = load_run(path)
+        assert type(r) is cls and isinstance(r.model, model) and not r.model.training, path
+        assert r.path.parent == path and r.path.suffix == ".ckpt" and r.config == r.payload["model_config"]
+        assert r.train_config.get("out", str(path)) == str(path) and r.step == r.payload.get("step")
+        assert type(load_run(r.path, kind=cls.kind)) is cls  # a .ckpt file as well as its folder
+    d = load_run(diff_run)
+    assert isinstance(d.scheduler, DDIMScheduler) and d.latent_shape == (3, 8, 8, 8) and d.vqvae_checkpoint.is_file()
+    with pytest.raises(CheckpointError, match="not a diffusion model"):
+        load_run(env["vq"], kind="diffusion")
+    with pytest.raises(CheckpointError, match="not a fusion decoder"):
+        load_run(diff_run, kind="fusion")
+
+
+def test_pipeline_reproduces_t2s_reconstruct(env, diff_run, fu_run, tmp_path):
+    """Touch2ShapePipeline on one object = reconstruct.run's T-SDF, with and without the fusion decoder."""
+    import zarr
+
+    from t2s_train.data import grid_of, touch_points
+    from t2s_train.inference import Touch2ShapePipeline, decode_with
+    from t2s_train.reconstruct import ReconstructConfig, run
+
+    g = zarr.open_group(str(env["store"]), mode="r")
+    origin, voxel, _ = grid_of(g)
+    seed, obj, acts = 3, 1, [0, 2]
+    for fusion in (None, fu_run):
+        out = tmp_path / f"r{fusion is not None}.zarr"
+        run(ReconstructConfig(env["store"], diff_run, out, fusion=fusion, touches=3, split="all", steps=3, seed=seed,
+                              previews=0, device="cpu", batch_size=1, limit=obj + 1))
+        want = zarr.open_group(str(out), mode="r")["sdf"][obj]
+        pipe = Touch2ShapePipeline.from_runs(diff_run, fusion=fusion)
+        res = pipe(charts=g["charts"][obj:obj + 1], actions=[0, 1, 2], steps=3, seed=seed * 1_000_003 + obj,
+                   touch_points=[touch_points(g, obj, [0, 1, 2])], grid=(origin, voxel))
+        np.testing.assert_array_equal(res.sdf[0], want)
+        assert res.latents.shape == (1, 3, 8, 8, 8) and (res.occupancy is None) == (fusion is None)
+        if fusion is None:  # the latents are those reconstruct decoded through the VQ-VAE
+            with torch.no_grad():
+                np.testing.assert_array_equal(decode_with(pipe.vqvae, res.latents).numpy()[0], want)
+    other = pipe(charts=g["charts"][obj:obj + 1], actions=acts, steps=3, seed=seed, decode=False)
+    assert other.sdf is None and not torch.equal(other.latents, res.latents)
+
+
 def test_reconstruct_refine_steps_fit_the_touch_points(env, diff_run, tmp_path):
     """--refine-steps: the decoded T-SDF is nearer zero at the grasps' touch points; 0 grasps are left alone."""
     import zarr
 
-    from t2s_train.recipes.fusion import touch_points
-    from t2s_train.reconstruct import ReconstructConfig, run, sample_sdf
+    from t2s_train.data import touch_points
+    from t2s_train.inference import sample_sdf
+    from t2s_train.reconstruct import ReconstructConfig, run
 
     def recon(name, touches, steps):
         run(ReconstructConfig(env["store"], diff_run, tmp_path / name, touches=touches, split="all", steps=3,
