@@ -14,7 +14,7 @@ from t2s_data.runfolder import CKPT_RE, checkpoint_name, latest_checkpoint, list
 from .errors import CheckpointError, ConfigError
 
 __all__ = ["CKPT_RE", "checkpoint_name", "latest_checkpoint", "list_checkpoints", "sha256_file", "resolve_checkpoint",
-           "save_checkpoint", "load_checkpoint", "load_vqvae", "resolve_device", "metrics_io", "open_run_folder"]
+           "save_checkpoint", "load_checkpoint", "resolve_device", "metrics_io", "open_run_folder"]
 
 
 def resolve_checkpoint(path: Path) -> Path:
@@ -48,19 +48,6 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     if not isinstance(payload, dict) or "model" not in payload or "model_config" not in payload:
         raise CheckpointError(f"{path} is not a t2s checkpoint (no model / model_config)")
     return payload
-
-
-def load_vqvae(path: Path, device: str | torch.device = "cpu"):
-    """(model in eval mode on device, checkpoint payload, resolved path) of a VQ-VAE checkpoint."""
-    from .models.vqvae import VQVAE, VQVAEConfig
-
-    path = resolve_checkpoint(path)
-    payload = load_checkpoint(path, map_location="cpu")
-    if payload.get("model_name", "vqvae") != "vqvae":
-        raise CheckpointError(f"{path} holds a {payload.get('model_name')!r} model, not a VQ-VAE")
-    model = VQVAE(VQVAEConfig.from_dict(payload["model_config"]))
-    model.load_state_dict(payload["model"])
-    return model.to(device).eval(), payload, path
 
 
 def resolve_device(device: str) -> torch.device:

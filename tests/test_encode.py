@@ -24,7 +24,8 @@ def store(store32, tmp_path) -> Path:
 
 def test_encode_writes_latents_and_codes(store, micro_run):
     from t2s_train.stages.encode import EncodeConfig, run
-    from t2s_train.checkpoint import latest_checkpoint, load_vqvae, sha256_file
+    from t2s_train.checkpoint import latest_checkpoint, sha256_file
+    from t2s_train.runs import load_run
     from t2s_train.decode import decode_codes, decode_latent, latent_to_mesh
 
     res = run(EncodeConfig(store=store, checkpoint=micro_run, batch_size=5, device="cpu"), LOCAL)
@@ -39,7 +40,7 @@ def test_encode_writes_latents_and_codes(store, micro_run):
     assert lat.attrs["model_config"]["ch"] == 4 and codes.attrs["n_embed"] == 64
     assert g.attrs["stages"]["encode"]["config"]["checkpoint_sha256"] == sha
     # the stored latent is the model's un-quantised encoder output, the codes its nearest codebook entries
-    model, _, _ = load_vqvae(micro_run, "cpu")
+    model = load_run(micro_run, "cpu", kind="vqvae").model
     x = torch.from_numpy(g["sdf"][3])[None, None]
     with torch.no_grad():
         z = model.encode(x)

@@ -14,8 +14,7 @@ needing the other's body. Concretely: edges whose target is a package (``__init_
 ancestor of the importing module are dropped; all other edges — including ``from pkg import name``
 of a name defined in ``pkg/__init__.py`` by a module outside ``pkg`` — are kept.
 
-Currently asserted: no cycle that involves a t2s_train module (t2s_data is being split in parallel;
-``test_t2s_data_cycles_are_reported`` lists its remaining ones without failing).
+Asserted: no cycle at all, in either package.
 """
 
 from __future__ import annotations
@@ -151,12 +150,5 @@ def test_cycle_finder_finds_a_cycle():
 
 
 def test_no_import_cycle():
-    found = [c for c in cycles(import_graph()) if any(m.startswith("t2s_train") for m in c)]
+    found = cycles(import_graph())
     assert not found, "import cycles:\n" + "\n".join(" → ".join(c) for c in found)
-
-
-def test_t2s_data_cycles_are_reported():
-    """t2s_data's own cycles (being removed in parallel, issue 17): listed, not yet asserted."""
-    found = [c for c in cycles(import_graph()) if not any(m.startswith("t2s_train") for m in c)]
-    for c in found:
-        print("t2s_data import cycle:", " → ".join(c))

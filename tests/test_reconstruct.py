@@ -56,9 +56,9 @@ def _make_store(path: Path, vq_dir: Path, charts: bool = True, fingers: int = FI
         torch.manual_seed(0)
         cfg = get_preset("tiny", resolution=R, ch_mult=(1, 2), n_embed=64)
         save_checkpoint(ck, {"model_name": "vqvae", "model_config": cfg.to_dict(), "model": VQVAE(cfg).state_dict()})
-    from t2s_train.checkpoint import load_vqvae
+    from t2s_train.runs import load_run
 
-    vq = load_vqvae(ck)[0]
+    vq = load_run(ck, kind="vqvae").model
     with torch.no_grad():
         lat = vq.encode(torch.from_numpy(sdf)[:, None]).numpy()
     la = g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])
@@ -276,7 +276,7 @@ def test_fusion_weighting_and_voxelisation():
 
 
 def test_fusion_training_reduces_loss(env, tmp_path):
-    from t2s_train.checkpoint import load_vqvae
+    from t2s_train.runs import load_run
     from t2s_train.data import FusionDataset
     from t2s_train.recipes.fusion import FusionTrainConfig, evaluate, run
     from t2s_train.runs import load_run
@@ -287,7 +287,7 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     assert res.step == 12 and (tmp_path / "fu" / "step-000000006.ckpt").is_file()
     run_ = load_run(tmp_path / "fu")
     model, payload = run_.model, run_.payload
-    vq = load_vqvae(env["vq"])[0]
+    vq = load_run(env["vq"], kind="vqvae").model
     ds = FusionDataset(env["store"], "train")
     m = evaluate(model, vq, ds, 3, "cpu")
     after, before = m["val_l1"], m["val_l1_vqvae"]

@@ -24,7 +24,8 @@ def world(tmp_path_factory):
     from t2s_data.stages.sdf import SdfConfig, run as run_sdf
     from t2s_data.stages.touch import TouchConfig, run as run_touch
     from t2s_data.store import OK, ensure_stage_arrays, open_store
-    from t2s_train.checkpoint import load_vqvae, save_checkpoint, sha256_file
+    from t2s_train.checkpoint import save_checkpoint, sha256_file
+    from t2s_train.runs import load_run
     from t2s_train.models.vqvae import VQVAE, get_preset
     from t2s_train.recipes.diffusion import DiffusionTrainConfig, run as run_diff
     from t2s_train.recipes.touchcnn import TouchTrainConfig, run as run_tcnn
@@ -44,7 +45,7 @@ def world(tmp_path_factory):
     cfg = get_preset("tiny", resolution=R, ch_mult=(1, 2), n_embed=64)
     save_checkpoint(ck, {"model_name": "vqvae", "model_config": cfg.to_dict(), "model": VQVAE(cfg).state_dict()})
     with torch.no_grad():
-        lat = load_vqvae(ck)[0].encode(torch.from_numpy(np.asarray(g["sdf"][:], np.float32))[:, None]).numpy()
+        lat = load_run(ck, kind="vqvae").model.encode(torch.from_numpy(np.asarray(g["sdf"][:], np.float32))[:, None]).numpy()
     la = g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])
     la[:] = lat
     la.attrs.update({"checkpoint_sha256": sha256_file(ck), "checkpoint": str(ck)})

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from t2s_train.errors import CheckpointError, ConfigError
+from t2s_train.errors import ConfigError
 from t2s_train.trainer import EMA, VOLATILE, Recipe, Trainer, TrainingOptions, lr_at, split_batch
 
 pytestmark = pytest.mark.usefixtures("one_thread")

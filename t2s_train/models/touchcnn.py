@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import torch
+from t2s_data.charts import chart_info
 from torch import nn
 
 from ..errors import CheckpointError, ConfigError
@@ -105,13 +106,6 @@ class TouchCNN(nn.Module):
                               f"got {tuple(image.shape)}")
         y = self.out(self.head(self.encoder(image)))
         return y.view(-1, self.config.n_verts, 3) * self.config.offset_unit_m
-
-
-def chart_info() -> dict[str, Any]:
-    """What a checkpoint records about the chart it predicts (checked by `t2s-data charts`)."""
-    from ..charts import GRID, N_VERTS, SPACING_M
-
-    return {"grid": GRID, "n_verts": N_VERTS, "spacing_m": SPACING_M}
 
 
 def check_payload(payload: dict[str, Any], path) -> None:

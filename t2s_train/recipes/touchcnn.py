@@ -31,11 +31,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from t2s_data.charts import chart_info
 from t2s_data.tactile import object_scale, require_touches, tactile_images
 
 from ..errors import CheckpointError, ConfigError, StoreError
-from ..models.touchcnn import MODEL_NAME, chart_info, check_payload  # noqa: F401  (t2s-data charts uses them from here)
+from ..models.touchcnn import MODEL_NAME, chart_info
 
 log = logging.getLogger(__name__)
 
@@ -402,12 +401,3 @@ def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) ->
     return TouchTrainResult(out, step, resumed_from, ck_path,
                             {k: v for k, v in last.items() if isinstance(v, (int, float))}, preview,
                             time.perf_counter() - t_start)
-
-
-def load_touchcnn(path: Path, device="cpu"):
-    """(model in eval mode, payload, resolved path) of a TouchCNN checkpoint (``t2s_train.runs.load_run``);
-    CheckpointError for another architecture or chart size. Kept for the `t2s-data charts` stage."""
-    from ..runs import load_run
-
-    r = load_run(path, device, kind="touchcnn")
-    return r.model, r.payload, r.path

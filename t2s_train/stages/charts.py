@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from t2s_data.charts import SOURCES, array_name, assemble, chart_info, stage_name
+from t2s_data.charts import SOURCES, array_name, assemble, chart_info, stage_name  # noqa: F401
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
@@ -73,12 +73,12 @@ def _model(ckpt: str, sha: str, device: str):
     key = (ckpt, sha, device)
     if key not in _MODELS:
         from ..errors import CheckpointError
-        from ..recipes.touchcnn import load_touchcnn
+        from ..runs import load_run
 
         if sha256_file(Path(ckpt)) != sha:
             raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
         _MODELS.clear()
-        _MODELS[key] = load_touchcnn(Path(ckpt), device)[0]
+        _MODELS[key] = load_run(Path(ckpt), device, kind="touchcnn").model
     return _MODELS[key]
 
 
@@ -205,7 +205,7 @@ def _process(store_path: str, indices: list[int], cfg_d: dict[str, Any], ckpt: s
 
 def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any], dict[str, Any]]:
     from ..checkpoint import load_checkpoint, resolve_checkpoint
-    from ..recipes.touchcnn import check_payload
+    from ..models.touchcnn import check_payload
 
     p = resolve_checkpoint(path).absolute()
     payload = load_checkpoint(p)

@@ -89,13 +89,13 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
 def _model(ckpt: str, sha: str, device: str):
     key = (ckpt, sha, device)
     if key not in _MODELS:
-        from ..checkpoint import load_vqvae
+        from ..runs import load_run
         from ..errors import CheckpointError
 
         if sha256_file(Path(ckpt)) != sha:
             raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
         _MODELS.clear()
-        _MODELS[key] = load_vqvae(Path(ckpt), device)[0]
+        _MODELS[key] = load_run(Path(ckpt), device, kind="vqvae").model
     return _MODELS[key]
 
 
