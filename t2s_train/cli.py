@@ -55,7 +55,7 @@ def vqvae(
     model = {k: v for k, v in {"ch": ch, "n_embed": n_embed}.items() if v is not None}
     cfg = TrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(), steps=steps,
                                  batch_size=batch_size, lr=lr, seed=seed, device=device, ckpt_every=ckpt_every,
-                                 val_every=val_every, warmup=warmup, schedule=schedule, surface_weight=surface_weight,
+                                 val_every=val_every, warmup_steps=warmup, lr_decay=schedule, surface_weight=surface_weight,
                                  surface_band=surface_band, sign_weight=sign_weight, sign_scale=sign_scale,
                                  augment=augment, model=model)
     res = run(cfg, progress=functools.partial(progress_bar, f"vqvae ({config})"))

@@ -12,7 +12,7 @@ state its checkpoints carry. The ``Trainer`` owns everything else, once:
   recipe's validation metric), validation (``val_every``), metrics rows (``log_every``);
 - the optimiser step (``update``): autocast in ``precision`` (fp32 | bf16 | fp16, the latter with a
   gradient scaler), ``grad_accum`` micro-batches per step, global-norm clipping (``grad_clip``),
-  the learning rate per step (``warmup_steps``, then ``lr_decay`` constant | cosine | linear), an
+  the learning rate per step (``warmup_steps``, then ``lr_decay`` constant | cosine | linear: ``scheduled_lr``), an
   exponential moving average of the weights (``ema``), used by sampling and evaluation when present;
 - data-parallel training under ``torchrun`` (``t2s_train.distributed``), device and threads, and the
   progress bar, which counts steps.
@@ -67,6 +67,10 @@ class TrainingOptions:
     loader_workers: int = 0  # DataLoader worker processes (pinned memory on CUDA)
     tensorboard: bool = True  # TensorBoard event files under <out>/tb (scalars, previews)
 
+    def lr_at(self, step: int) -> float:
+        """Learning rate of optimiser step ``step`` (0-based) of this config's ``lr`` and ``steps``."""
+        return scheduled_lr(self.lr, step, self.steps, self.warmup_steps, self.lr_decay, self.lr_min_ratio)
+
     def validate_training(self) -> None:
         if self.precision not in PRECISIONS:
             raise ConfigError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
@@ -86,7 +90,17 @@ def training_fields() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(TrainingOptions))
 
 
-def lr_at(base: float, step: int, steps: int, warmup: int = 0, decay: str = "constant", min_ratio: float = 0.0) -> float:
+def identity_of(cfg: Any, drop: Iterable[str] = ()) -> dict[str, Any]:
+    """A recipe config's identity: ``to_dict()`` without the volatile options (``VOLATILE``) and ``drop``
+    (the options a resumed run may change: steps, paths checked elsewhere)."""
+    d = cfg.to_dict()
+    for k in (*VOLATILE, *drop):
+        d.pop(k, None)
+    return d
+
+
+def scheduled_lr(base: float, step: int, steps: int, warmup: int = 0, decay: str = "constant",
+                 min_ratio: float = 0.0) -> float:
     """Learning rate of optimiser step ``step`` (0-based) of ``steps``: linear warm-up over ``warmup``
     steps, then ``decay`` from ``base`` to ``min_ratio · base`` at the last step."""
     if step < warmup:
@@ -94,8 +108,9 @@ def lr_at(base: float, step: int, steps: int, warmup: int = 0, decay: str = "con
     if decay == "constant":
         return base
     t = min(1.0, (step - warmup) / max(1, steps - warmup))
-    f = 0.5 * (1 + math.cos(math.pi * t)) if decay == "cosine" else 1.0 - t
-    return base * (min_ratio + (1 - min_ratio) * f)
+    if decay == "cosine":
+        return base * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * t)))
+    return base * (min_ratio + (1 - min_ratio) * (1 - t))
 
 
 class EMA:
@@ -331,22 +346,21 @@ class Trainer:
             opt.step()
         if self.ema is not None:
             self.ema.update(self.model)
-        metrics.setdefault("loss", total / parts)
+        metrics.setdefault("loss", float(total / parts))
         if lr is not None:
             metrics.setdefault("lr", lr)
         return metrics
 
     def lr(self, step: int) -> float | None:
-        """The learning rate of ``step``, or None when the recipe sets it itself (``lr_at`` of its config)."""
+        """The learning rate of ``step`` (``lr_at``), or None (the optimiser's own, untouched) for a
+        constant rate without warm-up."""
         cfg = self.cfg
-        if hasattr(cfg, "lr_at"):
-            return cfg.lr_at(step)
         if not hasattr(cfg, "lr"):
             return None
         warm, decay = int(self.opt("warmup_steps", 0) or 0), self.opt("lr_decay", "constant")
         if warm == 0 and decay == "constant":
             return None  # the optimiser's own lr, untouched
-        return lr_at(float(cfg.lr), step, self.total, warm, decay, float(self.opt("lr_min_ratio", 0.0)))
+        return scheduled_lr(float(cfg.lr), step, self.total, warm, decay, float(self.opt("lr_min_ratio", 0.0)))
 
     # --- checkpoints -----------------------------------------------------------------------------------
     def _payload(self, step: int) -> dict[str, Any]:

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from t2s_train.errors import ConfigError
-from t2s_train.trainer import EMA, VOLATILE, Recipe, Trainer, TrainingOptions, lr_at, split_batch
+from t2s_train.trainer import EMA, VOLATILE, Recipe, Trainer, TrainingOptions, scheduled_lr, split_batch
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -200,8 +200,8 @@ def test_clipping_bounds_the_gradient_norm(tmp_path):
 
 
 def test_lr_schedule():
-    assert [lr_at(1.0, s, 10, warmup=2) for s in (0, 1, 2, 9)] == [0.5, 1.0, 1.0, 1.0]
-    assert lr_at(1.0, 2, 10, 2, "cosine") == pytest.approx(1.0) and lr_at(1.0, 10, 10, 2, "cosine") == pytest.approx(0)
-    assert lr_at(2.0, 6, 10, 2, "linear", 0.5) == pytest.approx(2.0 * (0.5 + 0.5 * 0.5))
+    assert [scheduled_lr(1.0, s, 10, warmup=2) for s in (0, 1, 2, 9)] == [0.5, 1.0, 1.0, 1.0]
+    assert scheduled_lr(1.0, 2, 10, 2, "cosine") == pytest.approx(1.0) and scheduled_lr(1.0, 10, 10, 2, "cosine") == pytest.approx(0)
+    assert scheduled_lr(2.0, 6, 10, 2, "linear", 0.5) == pytest.approx(2.0 * (0.5 + 0.5 * 0.5))
     with pytest.raises(ConfigError, match="--precision"):
         ToyConfig(out=Path("x"), precision="fp8").validate_training()

@@ -234,9 +234,9 @@ def test_schedule_augmentation_and_crops():
 
     cfg = TrainConfig.for_preset("tiny", Path("s.zarr"), Path("o"), steps=120)
     lr = [cfg.lr_at(s) for s in range(cfg.steps)]
-    assert lr[0] == pytest.approx(cfg.lr / cfg.warmup) and lr[cfg.warmup - 1] == pytest.approx(cfg.lr)
-    assert all(a >= b for a, b in zip(lr[cfg.warmup:], lr[cfg.warmup + 1:]))  # cosine decays monotonically
-    assert cfg.lr * cfg.lr_final <= lr[-1] < 0.1 * cfg.lr
+    assert lr[0] == pytest.approx(cfg.lr / cfg.warmup_steps) and lr[cfg.warmup_steps - 1] == pytest.approx(cfg.lr)
+    assert all(a >= b for a, b in zip(lr[cfg.warmup_steps:], lr[cfg.warmup_steps + 1:]))  # cosine decays monotonically
+    assert cfg.lr * cfg.lr_min_ratio <= lr[-1] < 0.1 * cfg.lr
     x = torch.from_numpy(_analytic_tsdfs(32))[:, None]
     a, b, c = (train_batch(x, cfg, s, 2 / 31, 4) for s in (7, 7, 8))
     assert torch.equal(a, b) and not torch.equal(a, c)
@@ -271,8 +271,8 @@ def test_schedule_augmentation_and_crops():
         replace(cfg, sign_weight=-1.0).validate()
     with pytest.raises(ConfigError, match="crop"):
         replace(cfg, crop=30).validate()
-    with pytest.raises(ConfigError, match="schedule"):
-        replace(cfg, schedule="linear").validate()
+    with pytest.raises(ConfigError, match="lr-decay"):
+        replace(cfg, lr_decay="step").validate()
 
 
 runner = CliRunner()
@@ -328,7 +328,7 @@ def test_cli_recipe_flags_reach_the_config(store64, tmp_path):
         torch.set_num_threads(threads)
     cfg = json.loads((out / "config.json").read_text())
     assert (cfg["lr"], cfg["batch_size"], cfg["surface_weight"], cfg["surface_band"], cfg["sign_weight"],
-            cfg["sign_scale"], cfg["warmup"], cfg["schedule"], cfg["augment"]) == (1e-3, 1, 2.0, 3.0, 0.2, 2.0, 0,
+            cfg["sign_scale"], cfg["warmup_steps"], cfg["lr_decay"], cfg["augment"]) == (1e-3, 1, 2.0, 3.0, 0.2, 2.0, 0,
                                                                                   "constant", False)
     assert cfg["model"]["ch"] == 4 and cfg["model"]["n_embed"] == 64 and (out / "step-000000001.ckpt").is_file()
     r = runner.invoke(train_app, ["--help"])

@@ -8,7 +8,7 @@ Steps of one iteration (PROTOCOLS.md, "Touch charts and TouchCNN"):
 2. offsets = TouchCNN(image); chart = template + offsets (sensor frame, metres);
 3. ``chart_samples`` points drawn by area on the chart's triangles (generator seeded by (seed, step));
 4. L = 9000 × squared Chamfer (both directions summed, metres²) against the GT patch, one Adam step
-   (learning rate decayed cosine-wise from ``lr`` to ``lr × lr_final`` over ``steps``).
+   (learning rate decayed cosine-wise from ``lr`` to ``lr × lr_min_ratio`` over ``steps``).
 
 Validation: the same Chamfer (reported in mm², sensor frame) on every valid touch of the val split,
 with samples drawn from a fixed generator, next to the flat template placed at the sensor pose
@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -35,6 +33,7 @@ from t2s_data.tactile import object_scale, require_touches, tactile_images
 
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.touchcnn import MODEL_NAME, chart_info
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
 
 log = logging.getLogger(__name__)
 
@@ -44,15 +43,18 @@ METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "chamfer_mm2", "val_chamfer_mm2
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     # PROTOCOLS.md: Adam lr 1e-4, 4,000 points sampled on the chart.
-    "paper": {"lr": 1e-4, "batch_size": 32, "steps": 20_000, "chart_samples": 4000},
+    "paper": {"lr": 1e-4, "batch_size": 32, "steps": 20_000, "chart_samples": 4000, "lr_decay": "cosine",
+              "lr_min_ratio": 0.1},
     # tiny: 10× the learning rate and 1,000 samples so a few minutes of 2 CPU cores beat the template
-    "tiny": {"lr": 3e-3, "batch_size": 16, "steps": 150, "chart_samples": 1000, "val_every": 50, "ckpt_every": 50},
+    "tiny": {"lr": 3e-3, "batch_size": 16, "steps": 150, "chart_samples": 1000, "val_every": 50, "ckpt_every": 50,
+             "lr_decay": "cosine", "lr_min_ratio": 0.1},
 }
 
 
 @dataclass(frozen=True)
-class TouchTrainConfig:
-    """Everything that determines a TouchCNN training run (written to config.json)."""
+class TouchTrainConfig(TrainingOptions):
+    """Everything that determines a TouchCNN training run (written to config.json); the learning-rate
+    schedule (the presets: cosine to 0.1 × lr), precision, EMA … are the Trainer's (``TrainingOptions``)."""
 
     store: Path
     out: Path
@@ -70,15 +72,8 @@ class TouchTrainConfig:
     val_every: int = 50
     preview_touches: int = 6
     deterministic: bool = True
-    lr_final: float = 0.1
     threads: int = 0  # torch CPU threads (0 = torch's default); 1 is 3× faster on a shared, busy machine
-
-    def lr_at(self, step: int) -> float:
-        """Learning rate of optimiser step ``step`` (0-based): cosine from lr to lr × lr_final."""
-        import math
-
-        t = min(1.0, step / max(1, self.steps))
-        return self.lr * (self.lr_final + (1 - self.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
+    cache_objects: int = 64  # objects' touches held in memory at once (the data streams from the store)
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, **overrides) -> "TouchTrainConfig":
@@ -87,7 +82,7 @@ class TouchTrainConfig:
         if preset not in DEFAULTS:
             raise ConfigError(f"unknown --config {preset!r}; available: {', '.join(sorted(DEFAULTS))}")
         model_over = overrides.pop("model", None) or {}
-        kw = {**DEFAULTS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+        kw = {**DEFAULTS[preset], **{_RENAMED.get(k, k): v for k, v in overrides.items() if v is not None}}
         return cls(store=Path(store), out=Path(out), preset=preset, model=get_preset(preset, **model_over).to_dict(), **kw)
 
     def model_config(self):
@@ -102,8 +97,11 @@ class TouchTrainConfig:
         for name in ("steps", "batch_size", "chart_samples", "ckpt_every", "log_every", "val_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(self, name)}")
-        if not 0 < self.lr < 1 or not 0 < self.lr_final <= 1:
-            raise ConfigError(f"lr in (0, 1) and lr_final in (0, 1] expected, got {self.lr}, {self.lr_final}")
+        if not 0 < self.lr < 1:
+            raise ConfigError(f"lr in (0, 1) expected, got {self.lr}")
+        if self.cache_objects < 1:
+            raise ConfigError(f"cache_objects ≥ 1 expected, got {self.cache_objects}")
+        self.validate_training()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -114,7 +112,9 @@ class TouchTrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TouchTrainConfig":
         known = {f.name for f in fields(cls)}
-        kw = {k: v for k, v in d.items() if k in known}
+        if "lr_final" in d and "lr_decay" not in d:  # a run from before the Trainer: cosine to lr_final
+            d = {**d, "lr_decay": "cosine"}
+        kw = {_RENAMED.get(k, k): v for k, v in d.items() if _RENAMED.get(k, k) in known}
         kw["store"], kw["out"] = Path(kw["store"]), Path(kw["out"])
         return cls(**kw)
 
@@ -125,11 +125,12 @@ class TouchTrainConfig:
         return cls.from_dict(json.loads(p.read_text()))
 
     def identity(self) -> dict[str, Any]:
-        """What a resumed run must share with the stored one (steps may grow, the device may change)."""
-        d = self.to_dict()
-        for k in ("steps", "device", "out", "store", "preview_touches", "threads"):
-            d.pop(k)
-        return d
+        """What a resumed run must share with the stored one (steps may grow; device, threads, cadences,
+        retention and the cache may change; the store is checked by the Trainer's run.json)."""
+        return identity_of(self, ("steps", "out", "store", "threads", "cache_objects"))
+
+
+_RENAMED = {"lr_final": "lr_min_ratio"}
 
 
 @dataclass(frozen=True)
@@ -145,27 +146,78 @@ class TouchTrainResult:
 
 # --- data ------------------------------------------------------------------------------------------
 
-@dataclass
 class TouchSet:
-    """Valid touches (status 2) of some objects, in memory.
+    """The valid touches (status 2) of some objects, streamed from the store.
 
-    images (n, 3, S, S) uint8; points (n, K, 3) float32 GT patch, sensor frame, sim metres;
-    where (n, 3) int64 (object, action, finger).
+    ``images[k]`` (…, 3, S, S) uint8 and ``points[k]`` (…, K, 3) float32 (GT patch, sensor frame, sim
+    metres) take an int, a slice or an index array; ``where`` (n, 3) int64 is (object, action,
+    finger) of each touch, in object then (action, finger) order. Only the index is held in memory;
+    the touches of the ``cache_objects`` objects used last are kept (memory does not grow with the store).
     """
 
-    images: np.ndarray
-    points: np.ndarray
-    where: np.ndarray
+    def __init__(self, g, mode: str, where: np.ndarray, cache_objects: int = 64):
+        self.g, self.mode, self.where, self.cache_objects = g, mode, where, max(1, int(cache_objects))
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._first: dict[int, int] = {}  # object → its first row in ``where``
+        for k, o in enumerate(where[:, 0].tolist()):
+            self._first.setdefault(o, k)
+        self.images, self.points = _Rows(self, 0), _Rows(self, 1)
 
     def __len__(self) -> int:
-        return len(self.images)
+        return len(self.where)
+
+    def _object(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(images, points) of object i's valid touches (computed once while it stays in the cache)."""
+        from ..charts import world_to_sensor
+
+        if i in self._cache:
+            self._cache[i] = self._cache.pop(i)  # most recently used last
+            return self._cache[i]
+        g, grp = self.g, self.g[f"touch/{self.mode}"]
+        m = np.asarray(grp["status"][i]) == 2
+        images = tactile_images(g, self.mode, i, m)
+        pts = np.asarray(grp["points"][i])[m]
+        loc = world_to_sensor(pts, np.asarray(grp["sensor_pos"][i])[m], np.asarray(grp["sensor_rot"][i])[m],
+                              object_scale(g, i)).astype(np.float32)
+        while len(self._cache) >= self.cache_objects:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[i] = (images, loc)
+        return images, loc
+
+    def rows(self, which: int, idx) -> np.ndarray:
+        ks = np.arange(len(self))[idx]
+        single = np.ndim(ks) == 0
+        ks = np.atleast_1d(ks)
+        parts = [self._object(int(self.where[k, 0]))[which][k - self._first[int(self.where[k, 0])]] for k in ks]
+        if not parts:
+            shape = (0, 3, 121, 121) if which == 0 else (0, 1, 3)
+            return np.zeros(shape, np.uint8 if which == 0 else np.float32)
+        out = np.stack(parts)
+        return out[0] if single else out
 
 
-def load_touches(store: Path, split: str, mode: str = "grasp") -> TouchSet:
-    """Every valid touch of the objects of ``split`` (train / val / test / all) with an ok touch stage."""
+class _Rows:
+    """``TouchSet.images`` / ``.points``: rows fetched on indexing."""
+
+    def __init__(self, ts: TouchSet, which: int):
+        self.ts, self.which = ts, which
+
+    def __getitem__(self, idx) -> np.ndarray:
+        return self.ts.rows(self.which, idx)
+
+    def __len__(self) -> int:
+        return len(self.ts)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.ts), *np.shape(self.ts.rows(self.which, 0))) if len(self.ts) else (0,)
+
+
+def load_touches(store: Path, split: str, mode: str = "grasp", cache_objects: int = 64) -> TouchSet:
+    """Every valid touch of the objects of ``split`` (train / val / test / all) with an ok touch stage,
+    streamed (``TouchSet``): only the statuses are read here."""
     from t2s_data.store import OK, open_store
 
-    from ..charts import world_to_sensor
     from ..data import SPLITS
 
     g = open_store(Path(store), "r")
@@ -179,23 +231,15 @@ def load_touches(store: Path, split: str, mode: str = "grasp") -> TouchSet:
         if split not in SPLITS:
             raise StoreError(f"unknown split {split!r}; available: {', '.join([*SPLITS, 'all'])}")
         ok &= np.isin(np.asarray([str(s) for s in g["split"][:]]), SPLITS[split])
-    images, points, where = [], [], []
-    grp = g[f"touch/{mode}"]
+    where = []
+    status = g[f"touch/{mode}/status"]
     for i in np.flatnonzero(ok):
-        i = int(i)
-        m = np.asarray(grp["status"][i]) == 2
-        if not m.any():
-            continue
-        images.append(tactile_images(g, mode, i, m))
-        pts = np.asarray(grp["points"][i])[m]
-        loc = world_to_sensor(pts, np.asarray(grp["sensor_pos"][i])[m], np.asarray(grp["sensor_rot"][i])[m],
-                              object_scale(g, i))
-        points.append(loc.astype(np.float32))
+        m = np.asarray(status[int(i)]) == 2
         a, f = np.nonzero(m)
-        where.append(np.stack([np.full(len(a), i), a, f], 1))
-    if not images:
-        return TouchSet(np.zeros((0, 3, 121, 121), np.uint8), np.zeros((0, 1, 3), np.float32), np.zeros((0, 3), np.int64))
-    return TouchSet(np.concatenate(images), np.concatenate(points), np.concatenate(where).astype(np.int64))
+        if len(a):
+            where.append(np.stack([np.full(len(a), int(i)), a, f], 1))
+    where = np.concatenate(where).astype(np.int64) if where else np.zeros((0, 3), np.int64)
+    return TouchSet(g, mode, where, cache_objects)
 
 
 # --- loss and validation ---------------------------------------------------------------------------
@@ -287,117 +331,103 @@ def save_preview(model, touches: TouchSet, device, path: Path, n: int, title: st
 
 # --- the loop --------------------------------------------------------------------------------------
 
+class TouchCNNRecipe(Recipe):
+    """TouchCNN's part of a Trainer run: batches of valid touches, the Chamfer loss of step 4."""
+
+    name = MODEL_NAME
+    columns = METRIC_COLUMNS
+    reads = ("touch-grasp", "touch-poke", "import-activevt", "sdf")
+    best = ("val_chamfer_mm2", "min")
+
+    def prepare(self, t: Trainer) -> None:
+        cfg = self.cfg
+        self.mcfg = cfg.model_config()
+        self.train = load_touches(cfg.store, "train", cfg.mode, cfg.cache_objects)
+        self.val = load_touches(cfg.store, "val", cfg.mode, cfg.cache_objects)
+        if len(self.train) == 0:
+            raise ConfigError(f"store {cfg.store} has no valid touch (status 2) in the train split; "
+                              "see `t2s-data info` and `t2s-data render-touch`")
+        if self.train.images.shape[-1] != self.mcfg.image_size:
+            raise ConfigError(f"store {cfg.store} holds {self.train.images.shape[-1]}² tactile images, the model "
+                              f"expects {self.mcfg.image_size}²")
+
+    def build(self, t: Trainer, ck) -> None:
+        import torch
+
+        from .. import distributed as ddp
+        from ..models.touchcnn import TouchCNN
+
+        cfg = self.cfg
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed % 2**32)
+        if cfg.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        t.model = TouchCNN(self.mcfg).to(t.device)
+        t.optimizer = torch.optim.Adam(t.model.parameters(), lr=cfg.lr)
+        self.net = ddp.wrap(t.model, t.dist, t.device)
+
+    def model_config(self, t: Trainer) -> dict[str, Any]:
+        return self.mcfg.to_dict()
+
+    def check_resume(self, t: Trainer, ck, path: Path) -> None:
+        if ck.get("model_name") != MODEL_NAME or ck.get("model_config") != self.mcfg.to_dict():
+            raise CheckpointError(f"{path} holds another model than --out's config.json; choose a new --out")
+
+    def restore(self, t: Trainer, ck) -> None:
+        import torch
+
+        torch.set_rng_state(ck["torch_rng"])
+
+    def payload(self, t: Trainer) -> dict[str, Any]:
+        import torch
+
+        return {"chart": chart_info(), "torch_rng": torch.get_rng_state()}
+
+    def batches(self, t: Trainer, start_step: int):
+        from .. import distributed as ddp
+        from ..data import StepBatchSampler
+
+        cfg = self.cfg
+        self.sampler = StepBatchSampler(len(self.train), cfg.batch_size * t.dist.world_size, cfg.seed, cfg.steps,
+                                        start_step=start_step)
+        for idx in ddp.ShardedBatches(self.sampler, t.dist):
+            yield np.asarray(idx, np.int64)
+
+    def loss(self, t: Trainer, idx, step: int):
+        import torch
+
+        from .. import distributed as ddp
+
+        img = to_input(self.train.images[idx], t.device)
+        gt = torch.as_tensor(self.train.points[idx], device=t.device)
+        gen = torch.Generator().manual_seed(ddp.rank_seed(self.cfg.seed, t.dist) * 1_000_003 + step + 7)
+        cd = chart_chamfer_mm2(self.net(img), gt, self.cfg.chart_samples, gen)
+        loss = CD_SCALE * 1e-6 * cd.mean()  # 9000 × Chamfer in metres²
+        return loss, {"loss": ddp.mean(float(loss.detach()), t.dist, t.device),
+                      "chamfer_mm2": ddp.mean(float(cd.detach().mean()), t.dist, t.device)}
+
+    def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
+        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m}
+
+    def validate(self, t: Trainer, step: int) -> dict[str, Any]:
+        return evaluate(t.model, self.val, t.device, self.cfg.chart_samples) if t.dist.is_main else {}
+
+    def preview(self, t: Trainer, step: int) -> Path | None:
+        shown, which = (self.val, "val") if len(self.val) else (self.train, "train (no val touches)")
+        return save_preview(t.model, shown, t.device, t.out / f"preview-step-{step:09d}.png", self.cfg.preview_touches,
+                            title=f"TouchCNN ({self.cfg.preset}) step {step}: GT patch (black), predicted chart "
+                                  f"(orange), flat template (grey); {which} split, sensor frame (mm)")
+
+
 def run(cfg: TouchTrainConfig, progress: Callable[[int], Any] | None = None) -> TouchTrainResult:
     """Train (or resume) TouchCNN as described by ``cfg``; returns the final step's metrics.
 
     Under ``torchrun`` the run is data-parallel (t2s_train/distributed.py): each rank takes its share
     of a global batch of world_size × batch_size touches, rank 0 validates and writes the run folder.
     """
-    from .. import distributed as ddp
-    from ..checkpoint import resolve_device
-
     cfg.validate()
-    t_start = time.perf_counter()
-    return ddp.launch(resolve_device(cfg.device), lambda dist_ctx, device: _train(cfg, progress, dist_ctx, device, t_start))
-
-
-def _train(cfg: TouchTrainConfig, progress, dist_ctx, device, t_start: float) -> TouchTrainResult:
-    import torch
-
-    from .. import distributed as ddp
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
-                              save_checkpoint)
-    from ..data import StepBatchSampler
-    from ..models.touchcnn import TouchCNN
-
-    mcfg = cfg.model_config()
-    train = load_touches(cfg.store, "train", cfg.mode)
-    val = load_touches(cfg.store, "val", cfg.mode)
-    if len(train) == 0:
-        raise ConfigError(f"store {cfg.store} has no valid touch (status 2) in the train split; "
-                          "see `t2s-data info` and `t2s-data render-touch`")
-    if train.images.shape[-1] != mcfg.image_size:
-        raise ConfigError(f"store {cfg.store} holds {train.images.shape[-1]}² tactile images, the model expects "
-                          f"{mcfg.image_size}²")
-    out = open_run_folder(cfg, write=dist_ctx.is_main)
-
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % 2**32)
-    if cfg.deterministic:
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    model = TouchCNN(mcfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step = 0
-    latest = latest_checkpoint(out)
-    if latest is not None:
-        ck = load_checkpoint(latest)
-        if ck.get("model_name") != MODEL_NAME or ck.get("model_config") != mcfg.to_dict():
-            raise CheckpointError(f"{latest} holds another model than --out's config.json; choose a new --out")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        torch.set_rng_state(ck["torch_rng"])
-        step = int(ck["step"])
-        log.info("resuming from %s (step %d)", latest, step)
-    resumed_from = step
-    rows: list[dict[str, Any]] = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
-    sampler = StepBatchSampler(len(train), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
-    net = ddp.wrap(model, dist_ctx, device)
-    ck_path = latest
-    last: dict[str, float] = {}
-
-    def checkpoint(s: int) -> Path:
-        p = out / checkpoint_name(s)
-        save_checkpoint(p, {"model_name": MODEL_NAME, "model_config": mcfg.to_dict(), "chart": chart_info(),
-                            "model": model.state_dict(), "optimizer": opt.state_dict(),
-                            "torch_rng": torch.get_rng_state(), "step": s, "train_config": cfg.to_dict()})
-        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
-        return p
-
-    model.train()
-    with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        for idx in ddp.ShardedBatches(sampler, dist_ctx):
-            idx = np.asarray(idx, np.int64)
-            img = to_input(train.images[idx], device)
-            gt = torch.as_tensor(train.points[idx], device=device)
-            lr = cfg.lr_at(step)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            gen = torch.Generator().manual_seed(ddp.rank_seed(cfg.seed, dist_ctx) * 1_000_003 + step + 7)
-            cd = chart_chamfer_mm2(net(img), gt, cfg.chart_samples, gen)
-            loss = CD_SCALE * 1e-6 * cd.mean()  # 9000 × Chamfer in metres²
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": lr,
-                    "loss": ddp.mean(float(loss.detach()), dist_ctx, device),
-                    "chamfer_mm2": ddp.mean(float(cd.detach().mean()), dist_ctx, device)}
-            is_val = step % cfg.val_every == 0 or step == cfg.steps
-            if is_val and dist_ctx.is_main:
-                last.update(evaluate(model, val, device, cfg.chart_samples))
-            if step % cfg.log_every == 0 or is_val:
-                row = {k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()}
-                row["seconds"] = f"{time.perf_counter() - t_start:.2f}"
-                rows.append(row)
-            if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                if dist_ctx.is_main:
-                    checkpoint(step)
-                ddp.barrier(dist_ctx)
-                ck_path = out / checkpoint_name(step)
-            advance(1)
-    ddp.check_in_sync(model, dist_ctx, device)
-    if ck_path is None:
-        raise CheckpointError(f"no checkpoint was written to {out}")
-    if step == resumed_from and rows:
-        last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
-    preview = None
-    if step > resumed_from and dist_ctx.is_main:  # validation touches (train ones when the val split has none)
-        shown, which = (val, "val") if len(val) else (train, "train (no val touches)")
-        preview = save_preview(model, shown, device, out / f"preview-step-{step:09d}.png", cfg.preview_touches,
-                               title=f"TouchCNN ({cfg.preset}) step {step}: GT patch (black), predicted chart "
-                                     f"(orange), flat template (grey); {which} split, sensor frame (mm)")
-    return TouchTrainResult(out, step, resumed_from, ck_path,
-                            {k: v for k, v in last.items() if isinstance(v, (int, float))}, preview,
-                            time.perf_counter() - t_start)
+    res = Trainer(cfg, TouchCNNRecipe(cfg), progress).fit()
+    return TouchTrainResult(res.out, res.step, res.resumed_from, res.checkpoint, res.metrics, res.preview,
+                            res.seconds)

@@ -18,19 +18,16 @@ from __future__ import annotations
 
 import json
 import logging
-import math
-import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from ..errors import CheckpointError, ConfigError
+from ..errors import ConfigError
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
 
 log = logging.getLogger(__name__)
-
-SCHEDULES = ("constant", "cosine")
 
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "rec_loss", "codebook_loss", "commitment_loss", "perplexity",
                   "dead_codes", "restarted_codes", "val_rec_loss", "val_iou", "seconds"]
@@ -43,14 +40,16 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # book trained this briefly otherwise leaves most codes unused; an occupancy (sign) term, since
     # the L1 of the truncated field is flat far from the surface.
     "tiny": {"lr": 2e-3, "betas": (0.5, 0.9), "batch_size": 2, "steps": 250, "restart_dead": True,
-             "dead_window": 10, "warmup": 20, "schedule": "cosine", "surface_weight": 4.0, "surface_band": 2.0,
+             "dead_window": 10, "warmup_steps": 20, "lr_decay": "cosine", "lr_min_ratio": 0.05,
+             "surface_weight": 4.0, "surface_band": 2.0,
              "augment": True, "sign_weight": 0.1, "sign_scale": 1.0},
 }
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Everything that determines a training run (written to config.json)."""
+class TrainConfig(TrainingOptions):
+    """Everything that determines a training run (written to config.json); the learning-rate
+    schedule, precision, EMA, … are the Trainer's options (``TrainingOptions``)."""
 
     store: Path
     out: Path
@@ -69,10 +68,6 @@ class TrainConfig:
     restart_dead: bool = True
     preview_objects: int = 4
     deterministic: bool = True
-    # learning-rate schedule: linear warm-up over `warmup` steps, then constant or cosine to lr × lr_final
-    warmup: int = 0
-    schedule: str = "constant"
-    lr_final: float = 0.05
     # reconstruction loss: L1 with voxels where |sdf| < surface_band voxels weighted (1 + surface_weight)
     surface_weight: float = 0.0
     surface_band: float = 2.0
@@ -93,7 +88,7 @@ class TrainConfig:
         if preset not in DEFAULTS:
             raise ConfigError(f"unknown --config {preset!r}; available: {', '.join(sorted(DEFAULTS))}")
         model_over = overrides.pop("model", None) or {}
-        kw = {**DEFAULTS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+        kw = {**DEFAULTS[preset], **{_RENAMED.get(k, k): v for k, v in overrides.items() if v is not None}}
         return cls(store=Path(store), out=Path(out), preset=preset, model=get_preset(preset, **model_over).to_dict(), **kw)
 
     def model_config(self):
@@ -108,28 +103,18 @@ class TrainConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(self, name)}")
         if not 0 < self.lr < 1:
             raise ConfigError(f"lr must be in (0, 1), got {self.lr}")
-        if self.schedule not in SCHEDULES:
-            raise ConfigError(f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        self.validate_training()
         if self.sign_weight < 0 or self.sign_scale <= 0:
             raise ConfigError(f"sign_weight ≥ 0 and sign_scale > 0 expected, got {self.sign_weight}, {self.sign_scale}")
-        if self.warmup < 0 or not 0 < self.lr_final <= 1 or self.surface_weight < 0 or self.surface_band <= 0:
-            raise ConfigError(f"warmup ≥ 0, lr_final in (0, 1], surface_weight ≥ 0, surface_band > 0 expected, got "
-                              f"{self.warmup}, {self.lr_final}, {self.surface_weight}, {self.surface_band}")
+        if self.surface_weight < 0 or self.surface_band <= 0:
+            raise ConfigError(f"surface_weight ≥ 0, surface_band > 0 expected, got "
+                              f"{self.surface_weight}, {self.surface_band}")
         mc = self.model_config()
         if self.crop and (self.crop % mc.downsample or not mc.downsample <= self.crop <= mc.resolution):
             raise ConfigError(f"crop must be 0 or a multiple of {mc.downsample} in [{mc.downsample}, {mc.resolution}], "
                               f"got {self.crop}")
         if self.crop and mc.mid_attention:
             raise ConfigError("crop training needs a model without mid attention (attention sees the whole grid)")
-
-    def lr_at(self, step: int) -> float:
-        """Learning rate of optimiser step ``step`` (0-based): linear warm-up, then constant or cosine."""
-        if step < self.warmup:
-            return self.lr * (step + 1) / self.warmup
-        if self.schedule == "constant":
-            return self.lr
-        t = (step - self.warmup) / max(1, self.steps - self.warmup)
-        return self.lr * (self.lr_final + (1 - self.lr_final) * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -140,6 +125,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
         known = {f.name for f in fields(cls)}
+        d = {_RENAMED.get(k, k): v for k, v in d.items()}  # config.json of runs before the Trainer
         kw = {k: v for k, v in d.items() if k in known}
         kw["store"], kw["out"] = Path(kw["store"]), Path(kw["out"])
         if "betas" in kw:
@@ -154,11 +140,12 @@ class TrainConfig:
         return cls.from_dict(json.loads(p.read_text()))
 
     def identity(self) -> dict[str, Any]:
-        """What a resumed run must share with the stored one (steps may grow, the device may change)."""
-        d = self.to_dict()
-        for k in ("steps", "device", "out", "store", "preview_objects"):
-            d.pop(k)
-        return d
+        """What a resumed run must share with the stored one (steps may grow, the device, cadences and the
+        retention may change; the store is checked by the Trainer's run.json)."""
+        return identity_of(self, ("steps", "out", "store"))
+
+
+_RENAMED = {"warmup": "warmup_steps", "schedule": "lr_decay", "lr_final": "lr_min_ratio"}
 
 
 @dataclass(frozen=True)
@@ -319,118 +306,103 @@ def save_preview(model, dataset, device, path: Path, n: int, title: str = "") ->
     return path
 
 
+class VQVAERecipe(Recipe):
+    """The VQ-VAE's part of a Trainer run: T-SDF batches, the loss of step 3, code usage and restarts."""
+
+    name = "vqvae"
+    columns = METRIC_COLUMNS
+    reads = ("sdf",)
+    best = ("val_rec_loss", "min")
+
+    def prepare(self, t: Trainer) -> None:
+        self.mcfg = self.cfg.model_config()
+        self.train_ds, self.val_ds = _check_store(self.cfg, self.mcfg)
+
+    def build(self, t: Trainer, ck) -> None:
+        import torch
+
+        from ..models.vqvae import VQVAE
+
+        cfg, mcfg = self.cfg, self.mcfg
+        _set_determinism(cfg.seed, cfg.deterministic)
+        self.fmt = torch.channels_last_3d  # 2-3× faster conv backward on CPU (oneDNN); also fine on GPU
+        t.model = VQVAE(mcfg).to(t.device).to(memory_format=self.fmt)
+        t.optimizer = torch.optim.Adam(t.model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1)  # dead-code restarts
+        self.usage = torch.zeros(mcfg.n_embed, dtype=torch.int64)
+        self.last_dead = 0
+        self.voxel = float(self.train_ds.attrs.get("voxel_size", 2 / (self.train_ds.resolution - 1)))
+
+    def model_config(self, t: Trainer) -> dict[str, Any]:
+        return self.mcfg.to_dict()
+
+    def restore(self, t: Trainer, ck) -> None:
+        import torch
+
+        self.gen.set_state(ck["generator"])
+        self.usage = ck["usage"].clone()
+        torch.set_rng_state(ck["torch_rng"])
+
+    def payload(self, t: Trainer) -> dict[str, Any]:
+        import torch
+
+        return {"generator": self.gen.get_state(), "usage": self.usage.clone(), "torch_rng": torch.get_rng_state()}
+
+    def batches(self, t: Trainer, start_step: int):
+        from ..data import StepBatchSampler
+
+        self.sampler = StepBatchSampler(len(self.train_ds), self.cfg.batch_size, self.cfg.seed, self.cfg.steps,
+                                        start_step=start_step)
+        for x, _idx in t.loader(self.train_ds, self.sampler):
+            yield x
+
+    def loss(self, t: Trainer, x, step: int):
+        cfg = self.cfg
+        x = train_batch(x, cfg, step, self.voxel, self.mcfg.downsample).to(t.device).contiguous(memory_format=self.fmt)
+        o = self.out = t.model(x)
+        rec_loss = reconstruction_loss(o["rec"], x, cfg, self.voxel)
+        return rec_loss + o["codebook_loss"] + self.mcfg.beta * o["commitment_loss"], {}
+
+    def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
+        import torch
+
+        o, mcfg, cfg = self.out, self.mcfg, self.cfg
+        codes = o["codes"].detach().flatten().cpu()
+        self.usage += torch.bincount(codes, minlength=mcfg.n_embed)
+        counts = torch.bincount(codes, minlength=mcfg.n_embed).double()
+        p = counts / counts.sum()
+        perplexity = float(torch.exp(-(p[p > 0] * p[p > 0].log()).sum()))
+        restarted = 0
+        if step % cfg.dead_window == 0:
+            dead = self.usage == 0
+            self.last_dead = int(dead.sum())
+            if cfg.restart_dead and self.last_dead:
+                restarted = t.model.quantize.restart(dead, o["z"], self.gen)
+            self.usage.zero_()
+        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", cfg.lr),
+                "loss": m["loss"], "rec_loss": float(o["rec_loss"].detach()),
+                "codebook_loss": float(o["codebook_loss"].detach()),
+                "commitment_loss": float(o["commitment_loss"].detach()), "perplexity": perplexity,
+                "dead_codes": self.last_dead, "restarted_codes": restarted, **m, "_log": bool(restarted)}
+
+    def validate(self, t: Trainer, step: int) -> dict[str, Any]:
+        return validate_model(t.model, self.val_ds, t.device)
+
+    def preview(self, t: Trainer, step: int) -> Path | None:
+        return save_preview(t.model, self.val_ds, t.device, t.out / f"preview-step-{step:09d}.png",
+                            self.cfg.preview_objects, title=f"VQ-VAE ({self.cfg.preset}) step {step}: stored (top) "
+                                                            "vs decoded (bottom), val split")
+
+
 def run(cfg: TrainConfig, progress: Callable[[int], Any] | None = None) -> TrainResult:
     """Train (or resume) the VQ-VAE described by ``cfg``; returns the final step's metrics.
 
     ``progress(total)``, if given, returns a context manager yielding ``advance(n)`` (as for stages).
     """
-    from ..distributed import require_single_process
-
-    require_single_process("t2s-train vqvae", "its dead-code restarts draw from each rank's batch")
-    import torch
-
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
-                              resolve_device, save_checkpoint)
-    from ..data import StepBatchSampler
-    from ..models.vqvae import VQVAE
-
     cfg.validate()
-    t_start = time.perf_counter()
-    device = resolve_device(cfg.device)
-    mcfg = cfg.model_config()
-    train_ds, val_ds = _check_store(cfg, mcfg)
-    out = open_run_folder(cfg)
-
-    _set_determinism(cfg.seed, cfg.deterministic)
-    model = VQVAE(mcfg).to(device)
-    fmt = torch.channels_last_3d  # 2-3× faster conv backward on CPU (oneDNN); also fine on GPU
-    model = model.to(memory_format=fmt)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
-    gen = torch.Generator().manual_seed(cfg.seed + 1)  # dead-code restarts
-    usage = torch.zeros(mcfg.n_embed, dtype=torch.int64)
-    step = 0
-    latest = latest_checkpoint(out)
-    if latest is not None:
-        ck = load_checkpoint(latest)
-        if ck.get("model_config") != mcfg.to_dict():
-            raise CheckpointError(f"{latest} holds another model config than --out's config.json; choose a new --out")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["generator"])
-        usage = ck["usage"].clone()
-        torch.set_rng_state(ck["torch_rng"])
-        step = int(ck["step"])
-        log.info("resuming from %s (step %d)", latest, step)
-    resumed_from = step
-    rows: list[dict[str, Any]] = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
-
-    sampler = StepBatchSampler(len(train_ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
-    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, num_workers=0)
-    last: dict[str, float] = {}
-    ck_path = latest
-    last_dead, restarted = 0, 0
-
-    def checkpoint(s: int) -> Path:
-        p = out / checkpoint_name(s)
-        save_checkpoint(p, {"model_name": "vqvae", "model_config": mcfg.to_dict(), "model": model.state_dict(),
-                            "optimizer": opt.state_dict(), "generator": gen.get_state(), "usage": usage.clone(),
-                            "torch_rng": torch.get_rng_state(), "step": s, "train_config": cfg.to_dict()})
-        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
-        return p
-
-    from contextlib import nullcontext
-
-    voxel = float(train_ds.attrs.get("voxel_size", 2 / (train_ds.resolution - 1)))
-    model.train()
-    with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        for x, _idx in loader:
-            x = train_batch(x, cfg, step, voxel, mcfg.downsample).to(device).contiguous(memory_format=fmt)
-            lr = cfg.lr_at(step)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            o = model(x)
-            rec_loss = reconstruction_loss(o["rec"], x, cfg, voxel)
-            loss = rec_loss + o["codebook_loss"] + mcfg.beta * o["commitment_loss"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            codes = o["codes"].detach().flatten().cpu()
-            usage += torch.bincount(codes, minlength=mcfg.n_embed)
-            counts = torch.bincount(codes, minlength=mcfg.n_embed).double()
-            p = counts / counts.sum()
-            perplexity = float(torch.exp(-(p[p > 0] * p[p > 0].log()).sum()))
-            restarted = 0
-            if step % cfg.dead_window == 0:
-                dead = usage == 0
-                last_dead = int(dead.sum())
-                if cfg.restart_dead and last_dead:
-                    restarted = model.quantize.restart(dead, o["z"], gen)
-                usage.zero_()
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": lr, "loss": float(loss.detach()),
-                    "rec_loss": float(o["rec_loss"].detach()), "codebook_loss": float(o["codebook_loss"].detach()),
-                    "commitment_loss": float(o["commitment_loss"].detach()), "perplexity": perplexity,
-                    "dead_codes": last_dead, "restarted_codes": restarted}
-            is_val = step % cfg.val_every == 0 or step == cfg.steps
-            if is_val:
-                last.update(validate_model(model, val_ds, device))
-            if step % cfg.log_every == 0 or is_val or restarted:
-                row = {k: (_fmt(v) if isinstance(v, float) else v) for k, v in last.items()}
-                row["seconds"] = f"{time.perf_counter() - t_start:.2f}"
-                rows.append(row)
-            if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                ck_path = checkpoint(step)
-            advance(1)
-    if ck_path is None:  # nothing to do and no checkpoint yet cannot happen (steps ≥ 1), but be explicit
-        raise CheckpointError(f"no checkpoint was written to {out}")
-    if step == resumed_from and step > 0:  # already finished: report the stored validation
-        last = {**{k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}} if rows else {}
-    preview = None
-    if step > resumed_from:
-        preview = save_preview(model, val_ds, device, out / f"preview-step-{step:09d}.png", cfg.preview_objects,
-                               title=f"VQ-VAE ({cfg.preset}) step {step}: stored (top) vs decoded (bottom), val split")
-    return TrainResult(out, step, resumed_from, ck_path, {k: v for k, v in last.items() if isinstance(v, (int, float))},
-                       preview, time.perf_counter() - t_start)
+    res = Trainer(cfg, VQVAERecipe(cfg), progress,
+                  single_process="its dead-code restarts draw from each rank's batch").fit()
+    return TrainResult(res.out, res.step, res.resumed_from, res.checkpoint, res.metrics, res.preview, res.seconds)
 
 
 def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:
