@@ -157,7 +157,7 @@ def _build(kind: str, payload: dict[str, Any]) -> tuple[torch.nn.Module, dict[st
         model = QNetwork.from_config(payload["model_config"])
     else:  # pragma: no cover - RUN_TYPES and this table are kept together
         raise CheckpointError(f"no loader for model_name {kind!r}")
-    model.load_state_dict(payload["model"])
+    model.load_state_dict(payload.get("ema") or payload["model"])  # the EMA weights when the run kept them
     return model, extra
 
 

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -40,6 +38,7 @@ from torch import nn
 from ..data import LatentDataset
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.latent_diffusion import CONDITIONING, MODES, TOKEN_PRESETS, LatentDiffusion, build_model
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +56,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 # Config
 # ---------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class DiffusionTrainConfig:
-    """Everything that determines a diffusion training run (written to config.json)."""
+class DiffusionTrainConfig(TrainingOptions):
+    """Everything that determines a diffusion training run (written to config.json); precision, EMA,
+    the learning-rate schedule, … are the Trainer's options (``TrainingOptions``)."""
 
     store: Path
     out: Path
@@ -85,6 +85,7 @@ class DiffusionTrainConfig:
     touch_encoder: Path | None = None  # `t2s-train contrastive` run whose touch encoder initialises the touch tokens
     conditioning: str = "crossattn"  # CONDITIONING: "hybrid" adds the spatial touch grid to the UNet input
     view_encoder: Path | None = None  # `t2s-train contrastive --modality view` run: initialises the view tokens
+    preview_objects: int = 2  # train objects sampled (DDIM from noise) and decoded into the run's preview PNG
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, mode: str = "T",
@@ -121,6 +122,7 @@ class DiffusionTrainConfig:
             raise ConfigError(f"--touch-encoder needs a touch condition (--mode T or TV), got --mode {self.mode}")
         if self.view_encoder is not None and "view" not in MODES.get(self.mode, ()):
             raise ConfigError(f"--view-encoder needs a view condition (--mode V or TV), got --mode {self.mode}")
+        self.validate_training()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -147,11 +149,9 @@ class DiffusionTrainConfig:
         return cls.from_dict(json.loads((p / "config.json" if p.is_dir() else p).read_text()))
 
     def identity(self) -> dict[str, Any]:
-        """What a resumed run must share with the stored one (steps may grow, the device may change)."""
-        d = self.to_dict()
-        for k in ("steps", "device", "out", "store", "vqvae", "ckpt_every", "log_every"):
-            d.pop(k)
-        return d
+        """What a resumed run must share with the stored one (steps may grow; device, cadences and the
+        retention may change; the store is checked by the Trainer's run.json)."""
+        return identity_of(self, ("steps", "out", "store", "vqvae"))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -200,110 +200,149 @@ class _LossModule(nn.Module):
         return diffusion_loss(self.model, self.scheduler, batch, generator, self.p_uncond, self.p_modality, self.device)
 
 
+class DiffusionRecipe(Recipe):
+    """The diffusion's part of a Trainer run: latent batches and the loss of Eq. 2 (steps 2–4)."""
+
+    name = "diffusion"
+    columns = METRIC_COLUMNS
+    validates = False
+
+    def __init__(self, cfg: DiffusionTrainConfig):
+        super().__init__(cfg)
+        self.reads = ("encode", *(["charts"] if "touch" in MODES[cfg.mode] else []),
+                      *(["view"] if "view" in MODES[cfg.mode] else []))
+
+    def prepare(self, t: Trainer) -> None:
+        from ..runs import vqvae_for_latents
+
+        cfg = self.cfg
+        ds = self.ds = LatentDataset(cfg.store, "train", MODES[cfg.mode])
+        if len(ds) == 0:
+            raise StoreError(f"store {cfg.store} has no object in the train split with an ok latent"
+                             f"{' and ' + ', '.join(MODES[cfg.mode]) + ' condition' if MODES[cfg.mode] else ''}; "
+                             "see `t2s-data info`")
+        self.vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
+        if "touch" in MODES[cfg.mode] and cfg.max_grasps > ds.info["actions"]:
+            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
+        if len(ds) < t.dist.world_size:
+            raise ConfigError(f"{len(ds)} training objects cannot be shared by {t.dist.world_size} data-parallel "
+                              "ranks")
+
+    def build(self, t: Trainer, ck) -> None:
+        from .. import distributed as ddp
+        from ..diffusion import DDIMScheduler, ScheduleConfig
+
+        cfg, ds = self.cfg, self.ds
+        torch.manual_seed(cfg.seed)
+        if cfg.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        scale = float(ck["model"]["latent_scale"]) if ck else 1.0 / max(ds.latent_std(), 1e-8)
+        t.model = build_model(cfg, ds.info, ds.latent_shape, scale).to(t.device)
+        self.scheduler = DDIMScheduler(ScheduleConfig.from_dict(cfg.schedule))
+        t.optimizer = torch.optim.Adam(t.model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
+        if ck is None:  # a new run: touch / view tokens start from the contrastive encoders (Eq. 3)
+            from ..encoders import init_touch_encoder, init_view_encoder
+
+            if cfg.touch_encoder is not None:
+                init_touch_encoder(t.model, cfg.touch_encoder, ds.latent_shape, ds.info["fingers"],
+                                   ds.latent_attrs.get("checkpoint_sha256"))
+            if cfg.view_encoder is not None:
+                init_view_encoder(t.model, cfg.view_encoder, ds.latent_shape, ds.latent_attrs.get("checkpoint_sha256"))
+        self.model = t.model
+        self.loss_fn = ddp.wrap(_LossModule(t.model, self.scheduler, cfg.p_uncond, cfg.p_modality, t.device), t.dist,
+                                t.device)
+
+    def check_resume(self, t: Trainer, ck, path: Path) -> None:
+        if ck.get("model_config") != t.model.model_config():
+            raise CheckpointError(f"{path} holds another model config than --out's config.json (e.g. another "
+                                  "store's chart count); choose a new --out")
+
+    def payload(self, t: Trainer) -> dict[str, Any]:
+        d = self.cfg.to_dict()
+        return {"schedule": self.scheduler.config.to_dict(), "vqvae_checkpoint": str(self.vq_ckpt),
+                "latent_sha256": self.ds.latent_attrs.get("checkpoint_sha256"),
+                "latent_shape": list(self.ds.latent_shape), "touch_encoder": d["touch_encoder"],
+                "view_encoder": d["view_encoder"]}
+
+    def batches(self, t: Trainer, start_step: int):
+        from .. import distributed as ddp
+        from ..data import StepBatchSampler
+
+        cfg = self.cfg
+        self.sampler = StepBatchSampler(len(self.ds), cfg.batch_size * t.dist.world_size, cfg.seed, cfg.steps,
+                                        start_step=start_step)
+        yield from t.loader(self.ds, ddp.ShardedBatches(self.sampler, t.dist))
+
+    def loss(self, t: Trainer, batch, step: int):
+        from .. import distributed as ddp
+
+        loss = self.loss_fn(batch, step_generator(ddp.rank_seed(self.cfg.seed, t.dist), step))
+        return loss, {"loss": ddp.mean(float(loss.detach()), t.dist, t.device)}
+
+    def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
+        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m}
+
+    def preview(self, t: Trainer, step: int) -> Path | None:
+        return save_preview(t, self.ds, self.vq_ckpt, self.cfg.preview_objects,
+                            t.out / f"preview-step-{step:09d}.png",
+                            title=f"diffusion ({self.cfg.preset}, mode {self.cfg.mode}) step {step}")
+
+
+def save_preview(t: Trainer, ds: LatentDataset, vq_ckpt: Path, n: int, path: Path, title: str = "") -> Path | None:
+    """PNG: for the first ``n`` train objects, the shape decoded from a DDIM sample (25 steps, from noise,
+    under the object's own condition: its first 3 grasps / its view) above the one decoded from its
+    stored latent (with the run's EMA weights when it keeps them)."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from t2s_data.preview import marching_cubes_mesh, render_mesh
+
+    from ..inference import Touch2ShapePipeline
+
+    n = min(n, len(ds))
+    if n <= 0:
+        return None
+    try:
+        pipe = Touch2ShapePipeline.from_runs(t.out, vqvae=vq_ckpt, device=t.device)
+    except CheckpointError as exc:  # a preview must not fail the run it illustrates
+        log.warning("no preview for %s: %s", t.out, exc)
+        return None
+    fig = Figure(figsize=(3.2 * n, 6.4), dpi=90)
+    FigureCanvasAgg(fig)
+    grasps = list(range(min(3, pipe.max_grasps))) if "touch" in pipe.sources else None
+    for j in range(n):
+        item = ds[j]
+        charts = item["touch"][None].numpy() if "touch" in pipe.sources else None
+        view = item["view"][None].numpy() if "view" in pipe.sources else None
+        sampled = pipe(charts=charts, view=view, actions=grasps, steps=25, seed=j).sdf[0]
+        stored = pipe.decode(item["latent"][None])[0]
+        for row, (sdf, label) in enumerate(((sampled, "sampled"), (stored, "stored latent"))):
+            ax = fig.add_subplot(2, n, row * n + j + 1, projection="3d")
+            try:
+                v, f = marching_cubes_mesh(sdf, (-1.0, -1.0, -1.0), 2 / (sdf.shape[0] - 1))
+                render_mesh(ax, v, f, color=(0.9, 0.65, 0.5) if row == 0 else (0.6, 0.7, 0.9))
+            except ValueError:  # no zero crossing
+                render_mesh(ax, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+            what = f", {len(grasps)} grasps" if grasps and row == 0 else ""
+            ax.set_title(f"object {int(item['index'])}: {label}{what}", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
 def run(cfg: DiffusionTrainConfig, progress: Callable[[int], Any] | None = None) -> DiffusionResult:
     """Train (or resume) the diffusion model of ``cfg``; returns the last step's metrics.
 
     Under ``torchrun`` the run is data-parallel (t2s_train/distributed.py): each rank takes its share
     of a global batch of world_size × batch_size, gradients are averaged, rank 0 writes the run folder.
     """
-    from .. import distributed as ddp
-    from ..checkpoint import resolve_device
+    from ..models.unet3d import parameter_count
 
     cfg.validate()
-    t_start = time.perf_counter()
-    return ddp.launch(resolve_device(cfg.device), lambda dist_ctx, device: _train(cfg, progress, dist_ctx, device, t_start))
-
-
-def _train(cfg: DiffusionTrainConfig, progress, dist_ctx, device: torch.device, t_start: float) -> DiffusionResult:
-    from .. import distributed as ddp
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
-                              save_checkpoint)
-    from ..data import StepBatchSampler
-    from ..diffusion import DDIMScheduler, ScheduleConfig
-    from ..models.unet3d import parameter_count
-    from ..runs import vqvae_for_latents
-
-    ds = LatentDataset(cfg.store, "train", MODES[cfg.mode])
-    if len(ds) == 0:
-        raise StoreError(f"store {cfg.store} has no object in the train split with an ok latent"
-                         f"{' and ' + ', '.join(MODES[cfg.mode]) + ' condition' if MODES[cfg.mode] else ''}; "
-                         "see `t2s-data info`")
-    vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
-    if "touch" in MODES[cfg.mode] and cfg.max_grasps > ds.info["actions"]:
-        raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
-    out = open_run_folder(cfg, write=dist_ctx.is_main)
-    if len(ds) < dist_ctx.world_size:
-        raise ConfigError(f"{len(ds)} training objects cannot be shared by {dist_ctx.world_size} data-parallel ranks")
-
-    torch.manual_seed(cfg.seed)
-    if cfg.deterministic:
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    latest = latest_checkpoint(out)
-    ck = load_checkpoint(latest) if latest is not None else None
-    scale = float(ck["model"]["latent_scale"]) if ck else 1.0 / max(ds.latent_std(), 1e-8)
-    model = build_model(cfg, ds.info, ds.latent_shape, scale).to(device)
-    scheduler = DDIMScheduler(ScheduleConfig.from_dict(cfg.schedule))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
-    step = 0
-    if ck is not None:
-        if ck.get("model_config") != model.model_config():
-            raise CheckpointError(f"{latest} holds another model config than --out's config.json (e.g. another "
-                                  "store's chart count); choose a new --out")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step = int(ck["step"])
-        log.info("resuming from %s (step %d)", latest, step)
-    else:  # a new run: touch / view tokens start from the contrastive encoders (Eq. 3)
-        from ..encoders import init_touch_encoder, init_view_encoder
-
-        if cfg.touch_encoder is not None:
-            init_touch_encoder(model, cfg.touch_encoder, ds.latent_shape, ds.info["fingers"],
-                               ds.latent_attrs.get("checkpoint_sha256"))
-        if cfg.view_encoder is not None:
-            init_view_encoder(model, cfg.view_encoder, ds.latent_shape, ds.latent_attrs.get("checkpoint_sha256"))
-    resumed_from = step
-    rows: list[dict[str, Any]] = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
-    sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
-    loader = torch.utils.data.DataLoader(ds, batch_sampler=ddp.ShardedBatches(sampler, dist_ctx), num_workers=0)
-    loss_fn = ddp.wrap(_LossModule(model, scheduler, cfg.p_uncond, cfg.p_modality, device), dist_ctx, device)
-    ck_path, last = latest, {}
-
-    def checkpoint(s: int) -> Path:
-        p = out / checkpoint_name(s)
-        save_checkpoint(p, {"model_name": "diffusion", "model_config": model.model_config(),
-                            "model": model.state_dict(), "optimizer": opt.state_dict(), "step": s,
-                            "schedule": scheduler.config.to_dict(), "train_config": cfg.to_dict(),
-                            "vqvae_checkpoint": str(vq_ckpt),
-                            "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
-                            "latent_shape": list(ds.latent_shape), "touch_encoder": cfg.to_dict()["touch_encoder"],
-                            "view_encoder": cfg.to_dict()["view_encoder"]})
-        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
-        return p
-
-    model.train()
-    with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        for batch in loader:
-            gen = step_generator(ddp.rank_seed(cfg.seed, dist_ctx), step)
-            loss = loss_fn(batch, gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr,
-                    "loss": ddp.mean(float(loss.detach()), dist_ctx, device)}
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
-                             "seconds": f"{time.perf_counter() - t_start:.2f}"})
-            if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                if dist_ctx.is_main:
-                    ck_path = checkpoint(step)
-                ddp.barrier(dist_ctx)
-                ck_path = out / checkpoint_name(step)
-            advance(1)
-    ddp.check_in_sync(model, dist_ctx, device)
-    if ck_path is None:
-        raise CheckpointError(f"no checkpoint was written to {out}")
-    if step == resumed_from and rows:
-        last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
-    return DiffusionResult(out, step, resumed_from, ck_path, last, time.perf_counter() - t_start,
-                           parameter_count(model))
+    recipe = DiffusionRecipe(cfg)
+    res = Trainer(cfg, recipe, progress).fit()
+    return DiffusionResult(res.out, res.step, res.resumed_from, res.checkpoint, res.metrics, res.seconds,
+                           parameter_count(recipe.model))
