@@ -24,14 +24,19 @@ def load_split_npy(path: Path, error: type[Exception] = ConfigError) -> dict[str
     The file is a pickled dict saved with ``np.save`` (ActiveVT's
     ``pterotactyl/utility/data_making.py:make_data_split``), loaded as
     ``np.load(path, allow_pickle=True).item()``: keys ``recon_train``, ``auto_train``,
-    ``RL_train``, ``valid``, ``test``, each a list of object ids (mesh file stems). Only
-    open files you trust: loading it runs pickle.
+    ``RL_train``, ``valid``, ``test``, each a list of object ids (mesh file stems). It is read
+    with a restricted unpickler (``t2s_data.safeload``): plain containers only, no code runs.
     """
     path = Path(path)
     if not path.is_file():
         raise error(f"split file {path} does not exist; pass ActiveVT's objects/data_split.npy or a JSON file")
+    from ..safeload import UnsafePickleError, load_npy
+
     try:
-        arr = np.load(path, allow_pickle=True)
+        arr = load_npy(path)
+    except UnsafePickleError as exc:
+        raise error(f"split file {path} was not loaded: its pickle could run code ({exc}); "
+                    "expected a pickled dict {split_name: [ids]} as ActiveVT saves it") from None
     except Exception as exc:  # numpy raises ValueError, OSError, UnpicklingError, EOFError ...
         raise error(
             f"split file {path} is not a readable .npy ({type(exc).__name__}: {exc}); "

@@ -128,9 +128,13 @@ class ActiveVTObject:
 
 
 def _load(path: Path, root: Path, pickled: bool = False):
+    from ..safeload import UnsafePickleError, load_npy
+
     rel = path.relative_to(root)
     try:
-        data = np.load(path, allow_pickle=pickled)
+        data = load_npy(path) if pickled else np.load(path, allow_pickle=False)
+    except UnsafePickleError as exc:
+        raise ActiveVTDataError(f"{rel} was not loaded: its pickle could run code ({exc})") from None
     except Exception as exc:  # numpy raises ValueError, OSError, EOFError, UnpicklingError ...
         raise ActiveVTDataError(f"{rel} is not a readable .npy ({type(exc).__name__}: {exc})") from exc
     if pickled:
