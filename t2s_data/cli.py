@@ -223,18 +223,25 @@ def info(
     if as_json:
         sys.stdout.write(json.dumps(data, indent=2) + "\n")
         return
+    from rich.markup import escape
+
     ds = data["dataset"]
-    console.print(f"[bold]{store}[/]  data set [cyan]{ds.get('name')}[/]  {data['objects']} objects  "
-                  f"splits {data['splits']}")
+    console.print(f"[bold]{escape(str(store))}[/]  data set [cyan]{escape(str(ds.get('name')))}[/]  "
+                  f"{data['objects']} objects  splits {escape(str(data['splits']))}")
     t = Table()
-    for col in ("stage", "ok", "failed", "pending"):
+    for col in ("stage", "ok", "failed", "pending", "stale"):
         t.add_column(col, justify="right" if col != "stage" else "left")
     for name, s in data["stages"].items():
-        t.add_row(name, str(s["ok"]), f"[red]{s['failed']}[/]" if s["failed"] else "0", str(s["pending"]))
+        t.add_row(escape(name), str(s["ok"]), f"[red]{s['failed']}[/]" if s["failed"] else "0", str(s["pending"]),
+                  f"[yellow]{s.get('stale', 0)}[/]" if s.get("stale") else "0")
     console.print(t)
     for name, s in data["stages"].items():
         for f in s["failures"]:
-            console.print(f"  [red]{name}[/] {f['id']}: {f['error']}")
+            console.print(f"  [red]{escape(name)}[/] {escape(f['id'])}: {escape(f['error'])}")
+        if s.get("stale"):
+            ids = ", ".join(s["stale_ids"][:5]) + (" …" if len(s["stale_ids"]) > 5 else "")
+            console.print(f"  [yellow]{escape(name)}[/] {s['stale']} objects are stale (computed from inputs that "
+                          f"changed since: {escape(ids)}); rerun the stage to recompute them")
 
 
 @app.command()

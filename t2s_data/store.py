@@ -263,24 +263,32 @@ def begin_stage(g, stage: str, config: dict[str, Any], force: bool) -> None:
     if force and n:
         status_array(g, stage)[:] = np.zeros(n, np.uint8)
         g[f"errors/{stage}"][:] = np.full(n, "", dtype=object)
-    stages[stage] = {"config": config, "package_versions": package_versions()}
+    stages[stage] = {**(old or {}), "config": config, "package_versions": package_versions()}
     g.attrs["stages"] = stages
 
 
 def stage_summary(g, stage: str) -> dict[str, Any]:
+    """ok / failed / pending counts, failure reasons, and ``stale``: objects ok once but computed from
+    inputs that changed since (t2s_data.lineage; not counted as ok; ``stale_ids`` lists them)."""
+    from .lineage import stale_mask
+
     n = int(g.attrs["objects"])
     if f"status/{stage}" not in g:
-        return {"ok": 0, "failed": 0, "pending": n, "failures": []}
+        return {"ok": 0, "failed": 0, "pending": n, "stale": 0, "failures": [], "stale_ids": []}
     st = status_array(g, stage)[:] if n else np.zeros(0, np.uint8)
     failed = np.flatnonzero(st == FAILED)
     ids = g["ids"][:] if n else []
     errs = g[f"errors/{stage}"]
     failures = [{"id": str(ids[i]), "error": str(errs[int(i)])} for i in failed]
+    stale = stale_mask(g, stage)
+    stale = np.zeros(n, bool) if stale is None else stale
     return {
-        "ok": int((st == OK).sum()),
+        "ok": int(((st == OK) & ~stale).sum()),
         "failed": int(len(failed)),
         "pending": int((st == PENDING).sum()),
+        "stale": int(stale.sum()),
         "failures": failures,
+        "stale_ids": [str(ids[i]) for i in np.flatnonzero(stale)],
     }
 
 

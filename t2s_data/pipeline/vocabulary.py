@@ -118,6 +118,11 @@ def data_stage_state(store: Path, stage: str, identity: dict[str, Any] | None) -
     n = int(g.attrs["objects"])
     st = g[f"status/{stage}"][:] if (n and f"status/{stage}" in g) else np.zeros(n, np.uint8)
     ok, failed, pending = int((st == OK).sum()), int((st == FAILED).sum()), int((st == PENDING).sum())
+    from ..lineage import stale_mask
+
+    stale = stale_mask(g, stage)
+    if stale is not None and stale.any():  # computed from inputs that changed since: to be redone
+        ok, pending = ok - int(stale.sum()), pending + int(stale.sum())
     return StepState("done" if pending == 0 else ("partial" if ok + failed else "pending"), ok, failed, pending)
 
 

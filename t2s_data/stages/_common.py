@@ -31,7 +31,11 @@ def record_failure(g, stage: str, index: int, exc: Exception, t0: float, log: lo
 
 def objects_to_do(g, stage: str, sdf_status: np.ndarray) -> list[int]:
     """Indices with an ok T-SDF that the stage has not finished; objects without a T-SDF are
-    recorded as failed with the T-SDF stage's reason ("skipped: no T-SDF (…)")."""
+    recorded as failed with the T-SDF stage's reason ("skipped: no T-SDF (…)"). Objects computed
+    from another T-SDF than the current one (stale, t2s_data.lineage) are redone."""
+    from ..lineage import sync_inputs
+
+    sync_inputs(g, stage, ["sdf"])
     n = len(sdf_status)
     status = g[f"status/{stage}"][:] if n else np.zeros(0, np.uint8)
     for i in np.flatnonzero((sdf_status != OK) & (status != OK)):

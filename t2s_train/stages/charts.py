@@ -263,10 +263,19 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     tname = f"status/touch-{cfg.mode}"
     if tname in g:
         touch_ok = g[tname][:] == OK
+        upstream = [f"touch-{cfg.mode}"]
     elif "status/import-activevt" in g:
         touch_ok = g["status/import-activevt"][:] == OK
+        upstream = ["import-activevt"]
     else:
         touch_ok = np.ones(n, bool)
+        upstream = []
+    from t2s_data.lineage import stale_mask, sync_inputs
+
+    stale_touch = stale_mask(g, upstream[0]) if upstream else None
+    if stale_touch is not None:
+        touch_ok &= ~stale_touch  # touches computed from an older T-SDF are no input: rerun render-touch
+    sync_inputs(g, cfg.stage, upstream)  # charts of changed touches are stale: redone below
     status = g[f"status/{cfg.stage}"][:] if n else np.zeros(0, np.uint8)
     skipped = int(((status == OK) & touch_ok).sum())
     for i in np.flatnonzero(~touch_ok):

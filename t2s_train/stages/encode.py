@@ -184,6 +184,9 @@ def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     identity = {"checkpoint_sha256": sha, "model_config": model_config, "latent_shape": list(latent_shape)}
     _ensure_arrays(g, n, latent_shape, sha, model_config, ckpt, execution.force)
     begin_stage(g, STAGE, identity, execution.force)
+    from t2s_data.lineage import sync_inputs
+
+    sync_inputs(g, STAGE, ["sdf"])  # latents of a changed T-SDF are stale: reset to pending, redone below
     sdf_status = g["status/sdf"][:] if n else np.zeros(0, np.uint8)
     status = g[f"status/{STAGE}"][:] if n else np.zeros(0, np.uint8)
     skipped = int(((status == OK) & (sdf_status == OK)).sum())
