@@ -229,12 +229,21 @@ def info(
     console.print(f"[bold]{escape(str(store))}[/]  data set [cyan]{escape(str(ds.get('name')))}[/]  "
                   f"{data['objects']} objects  splits {escape(str(data['splits']))}")
     t = Table()
-    for col in ("stage", "ok", "failed", "pending", "stale"):
+    for col in ("stage", "ok", "failed", "pending", "stale", "damaged"):
         t.add_column(col, justify="right" if col != "stage" else "left")
     for name, s in data["stages"].items():
         t.add_row(escape(name), str(s["ok"]), f"[red]{s['failed']}[/]" if s["failed"] else "0", str(s["pending"]),
-                  f"[yellow]{s.get('stale', 0)}[/]" if s.get("stale") else "0")
+                  f"[yellow]{s.get('stale', 0)}[/]" if s.get("stale") else "0",
+                  f"[bold red]{s['damaged']}[/]" if s.get("damaged") else "0")
     console.print(t)
+    for name, s in data["stages"].items():
+        for d in s.get("damaged_objects", [])[:20]:
+            console.print(f"  [bold red]damaged[/] {escape(name)} {escape(d['id'])}: {escape(d['array'])}: "
+                          f"{escape(d['reason'])}")
+    if any(s.get("damaged") for s in data["stages"].values()):
+        console.print(f"[bold red]error:[/] the store is damaged; `t2s-data verify {escape(str(store))}` reads every "
+                      "chunk and marks the damaged objects, which the stages' next runs recompute")
+        raise typer.Exit(1)
     for name, s in data["stages"].items():
         for f in s["failures"]:
             console.print(f"  [red]{escape(name)}[/] {escape(f['id'])}: {escape(f['error'])}")
@@ -242,6 +251,43 @@ def info(
             ids = ", ".join(s["stale_ids"][:5]) + (" …" if len(s["stale_ids"]) > 5 else "")
             console.print(f"  [yellow]{escape(name)}[/] {s['stale']} objects are stale (computed from inputs that "
                           f"changed since: {escape(ids)}); rerun the stage to recompute them")
+
+
+@app.command()
+@cli_boundary("chunks already checked are not checked again (rerun to check all)")
+def verify(
+    store: str = typer.Argument(..., help=STORE_HELP),
+    check_only: bool = typer.Option(False, "--check-only", help="only list the damage; change nothing"),
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+) -> None:
+    """Read every chunk of a store (checksums) and list the damaged objects; they are marked failed
+    ("damaged: …") so that their stage's next run recomputes them. Exit 1 if anything is damaged."""
+    from rich.markup import escape
+
+    from .integrity import verify_store
+
+    rep = verify_store(store_location(store), mark=not check_only)
+    if as_json:
+        sys.stdout.write(json.dumps(rep, indent=2) + "\n")
+        raise typer.Exit(0 if rep["ok"] else 1)
+    if rep["ok"]:
+        console.print(f"[green]ok[/]: {escape(str(rep['store']))}: every chunk of {rep['objects']} objects reads "
+                      "and matches its checksum")
+        return
+    for m in rep["metadata"]:
+        what = "removed" if m["node"] in rep["removed"] else "found"
+        console.print(f"[red]damaged[/] node {escape(m['node'])}: {escape(m['reason'])} ({what})")
+    for stage, items in rep["damaged"].items():
+        console.print(f"[red]{escape(stage)}[/]: {len({it['index'] for it in items})} damaged objects")
+        for it in items[:20]:
+            console.print(f"  {escape(it['id'])}: {escape(it['array'])}: {escape(it['reason'])}")
+        if len(items) > 20:
+            console.print(f"  … {len(items) - 20} more (--json lists all)")
+    if check_only:
+        console.print("nothing was changed (--check-only); run without it to mark them for recomputation")
+    else:
+        console.print(f"{rep['marked']} objects marked failed (\"damaged: …\"); rerun their stages to recompute them")
+    raise typer.Exit(1)
 
 
 @app.command()

@@ -84,8 +84,10 @@ def sync_inputs(g, stage: str, upstream: list[str]) -> int:
     conf = dict(stages.get(stage, {}))
     legacy = f"inputs/{stage}" not in g
     if legacy:
+        from .integrity import checksummed
+
         g.create_array(f"inputs/{stage}", shape=(n,), dtype=str, chunks=(1,), fill_value="",
-                       dimension_names=["object"])
+                       dimension_names=["object"], compressors=checksummed())
     if conf.get("upstream") != list(upstream):
         conf["upstream"] = list(upstream)
         stages[stage] = conf

@@ -31,8 +31,10 @@ def show_object(store: Path, object_id: str | None, out: Path) -> Path:
     if status[index] != OK:
         err = str(g["errors/sdf"][index])
         raise StoreError(f"object {oid!r} has no T-SDF (status {int(status[index])}{': ' + err if err else ''})")
+    from .integrity import read_object
+
     arr = g["sdf"]
-    sdf = np.asarray(arr[index], dtype=np.float32)
+    sdf = np.asarray(read_object(g, "sdf", index), dtype=np.float32)
     mesh = _normalised_input(g, index)
     return render_sdf_preview(sdf, np.asarray(arr.attrs["grid_origin"]), float(arr.attrs["voxel_size"]),
                               float(arr.attrs["truncation"]), Path(out), title=oid, mesh=mesh)
@@ -83,7 +85,11 @@ def show_touch(store: Path, object_id: str | None, out: Path, mode: str | None =
     if st[index] != OK:
         err = str(g[f"errors/{stage_name(mode)}"][index])
         raise StoreError(f"object {oid!r} has no {mode} touches{': ' + err if err else ''}")
+    from .integrity import read_object
+
     base = f"touch/{mode}"
+    for name in ("status", "points", "points_count", "sensor_pos", "sensor_rot", "rgb" if f"{base}/rgb" in g else "depth"):
+        read_object(g, f"{base}/{name}", index)  # a clear error for a missing or damaged chunk
     status = g[f"{base}/status"][index]
     valid = np.argwhere(status == TOUCH)
     sensor = SensorConfig(**{k: v for k, v in g[base].attrs["sensor"].items()
@@ -106,7 +112,7 @@ def show_touch(store: Path, object_id: str | None, out: Path, mode: str | None =
 
         try:
             arr = g["sdf"]
-            mesh = marching_cubes_mesh(np.asarray(arr[index], np.float32), arr.attrs["grid_origin"],
+            mesh = marching_cubes_mesh(np.asarray(read_object(g, "sdf", index), np.float32), arr.attrs["grid_origin"],
                                        float(arr.attrs["voxel_size"]))
         except ValueError as exc:
             log.warning("object surface not shown: %s", exc)

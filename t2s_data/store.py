@@ -35,6 +35,9 @@ StoreLocation = Union[Path, str]
 def _zarr():
     import zarr
 
+    # every chunk is written, also one equal to the fill value: a missing chunk of a finished object
+    # is then damage, never "all zeros" (t2s_data.integrity, docs/stores.md "Checksums, damage and verify")
+    zarr.config.set({"array.write_empty_chunks": True})
     return zarr
 
 
@@ -160,8 +163,9 @@ def _check_writable(location: StoreLocation) -> None:
         ) from None
 
 
-def open_store(path: StoreLocation, mode: str = "r"):
-    """Open an existing store group (mode 'r' or 'r+'); StoreError if it is not a t2s store."""
+def open_store(path: StoreLocation, mode: str = "r", check: bool = True):
+    """Open an existing store group (mode 'r' or 'r+'); StoreError if it is not a t2s store, or (``check``)
+    if the metadata of one of its groups or arrays does not parse (`t2s-data verify` repairs that)."""
     path = as_location(path)
     if not has_store(path):
         hint = " (a memory:// store lives only in the process that created it)" if in_process_only(path) else ""
@@ -175,6 +179,14 @@ def open_store(path: StoreLocation, mode: str = "r"):
         raise StoreError(f"cannot open store {path}: {exc}") from exc
     if g.attrs.get("t2s_schema_version") is None:
         raise StoreError(f"{path} is a Zarr group but not a t2s store (no t2s_schema_version attribute)")
+    if check:
+        from .integrity import metadata_damage
+
+        bad = metadata_damage(path)
+        if bad:
+            where = ", ".join(f"{rel} ({why})" for rel, why in bad[:5])
+            raise StoreError(f"store {path} is damaged: {where}; run `t2s-data verify {path}` to list the damaged "
+                             "objects and remove the broken nodes, then rerun their stages")
     return g
 
 
@@ -216,6 +228,8 @@ def create_or_check_objects(path: StoreLocation, dataset: dict[str, Any], table:
                 f"this run lists {len(table.ids)} different ones; use a new --store, or --force to rebuild it"
             )
         log.warning("rebuilding store %s: object list changed (--force)", path)
+    from .integrity import checksummed
+
     n = len(table.ids)
     g = open_group(path, mode="w")
     g.attrs.update({
@@ -228,7 +242,7 @@ def create_or_check_objects(path: StoreLocation, dataset: dict[str, Any], table:
     for name, values in (("ids", table.ids), ("split", table.split), ("category", table.category),
                          ("source", table.source)):
         a = g.create_array(name, shape=(n,), dtype=str, chunks=(max(n, 1),), dimension_names=["object"],
-                           fill_value="")
+                           fill_value="", compressors=checksummed())
         if n:
             a[:] = np.asarray(values, dtype=object)
     return g
@@ -240,11 +254,15 @@ def status_array(g, stage: str):
 
 def ensure_stage_arrays(g, stage: str, n: int) -> None:
     """Status (uint8) and error (str) arrays of a stage, one object per chunk."""
+    from .integrity import checksummed
+
     if f"status/{stage}" not in g:
         g.create_array(f"status/{stage}", shape=(n,), dtype="uint8", chunks=(1,), fill_value=PENDING,
-                       dimension_names=["object"], attributes={"codes": {str(k): v for k, v in STATUS_NAMES.items()}})
+                       dimension_names=["object"], attributes={"codes": {str(k): v for k, v in STATUS_NAMES.items()}},
+                       compressors=checksummed())
+    if f"errors/{stage}" not in g:
         g.create_array(f"errors/{stage}", shape=(n,), dtype=str, chunks=(1,), fill_value="",
-                       dimension_names=["object"])
+                       dimension_names=["object"], compressors=checksummed())
 
 
 def begin_stage(g, stage: str, config: dict[str, Any], force: bool) -> None:
@@ -275,11 +293,20 @@ def stage_summary(g, stage: str) -> dict[str, Any]:
     n = int(g.attrs["objects"])
     if f"status/{stage}" not in g:
         return {"ok": 0, "failed": 0, "pending": n, "stale": 0, "failures": [], "stale_ids": []}
-    st = status_array(g, stage)[:] if n else np.zeros(0, np.uint8)
+    from .integrity import _status
+
+    st = _status(g, stage, n)[0] if n else np.zeros(0, np.uint8)
     failed = np.flatnonzero(st == FAILED)
     ids = g["ids"][:] if n else []
     errs = g[f"errors/{stage}"]
-    failures = [{"id": str(ids[i]), "error": str(errs[int(i)])} for i in failed]
+
+    def reason(i: int) -> str:
+        try:
+            return str(errs[i])
+        except Exception as exc:  # a damaged chunk of the errors array
+            return f"(reason unreadable: {type(exc).__name__}; run `t2s-data verify`)"
+
+    failures = [{"id": str(ids[i]), "error": reason(int(i))} for i in failed]
     stale = stale_mask(g, stage)
     stale = np.zeros(n, bool) if stale is None else stale
     return {
@@ -294,8 +321,21 @@ def stage_summary(g, stage: str) -> dict[str, Any]:
 
 def store_info(path: StoreLocation) -> dict[str, Any]:
     """The machine-readable summary of `t2s-data info --json`."""
+    from .integrity import damaged_objects
+
     g = open_store(path, "r")
     stages = {name: stage_summary(g, name) for name in g.attrs.get("stages", {})}
+    ids = g["ids"][:] if int(g.attrs["objects"]) else []
+    for d in damaged_objects(g, read=False):  # missing chunks of finished objects, unreadable status chunks
+        s = stages.get(d.stage)
+        if s is None:
+            continue
+        if not any(x["index"] == d.index for x in s.setdefault("damaged_objects", [])):
+            s["damaged_objects"].append({"index": d.index, "id": str(ids[d.index]), "array": d.array,
+                                         "reason": d.reason})
+    for s in stages.values():
+        s["damaged"] = len(s.setdefault("damaged_objects", []))
+        s["ok"] -= s["damaged"]
     return {
         "store": str(path),
         "schema_version": g.attrs["t2s_schema_version"],

@@ -76,3 +76,83 @@ def test_sdf_force_with_new_normalisation_makes_touch_and_view_stale(tmp_path: P
 
     st = data_stage_state(store, "touch-poke", None)
     assert st.state != "done" and st.pending == 2
+
+
+# --- item 5: checksums, missing chunks, verify ------------------------------------------------------
+
+def _chunk(store: Path, array: str, i: int) -> Path:
+    g = zarr.open_group(str(store), mode="r")
+    a = g[array]
+    return store / array / a.metadata.encode_chunk_key((i,) + (0,) * (a.ndim - 1))
+
+
+@pytest.fixture(scope="module")
+def small_store(tmp_path_factory):
+    store = tmp_path_factory.mktemp("rel") / "s.zarr"
+    assert run_sdf(SdfConfig(dataset="demo", store=store, data=DatasetConfig(limit=3), resolution=16), LOCAL).ok == 3
+    assert run_touch(TouchConfig(store=store, **POKE), LOCAL).ok == 3
+    return store
+
+
+def test_data_arrays_are_checksummed(small_store: Path):
+    g = zarr.open_group(str(small_store), mode="r")
+    for name in ("sdf", "norm_scale", "source_sha256", "status/sdf", "errors/sdf", "touch/poke/points",
+                 "touch/poke/depth", "inputs/touch-poke", "ids"):
+        assert "crc32c" in json.dumps(g[name].metadata.to_dict()["codecs"]), name
+
+
+def test_deleted_truncated_and_flipped_chunks_are_found_and_recomputed(small_store: Path, tmp_path: Path):
+    store = tmp_path / "d.zarr"
+    shutil.copytree(small_store, store)
+    ref = open_store(small_store)
+    _chunk(store, "sdf", 0).unlink()  # deleted
+    p = _chunk(store, "sdf", 1)
+    p.write_bytes(p.read_bytes()[:20])  # truncated
+    q = _chunk(store, "touch/poke/points", 2)
+    b = bytearray(q.read_bytes())
+    b[len(b) // 2] ^= 0x40
+    q.write_bytes(bytes(b))  # one bit flipped
+
+    info = store_info(store)["stages"]
+    assert info["sdf"]["damaged"] == 1 and info["sdf"]["ok"] == 2  # the missing chunk, found by listing
+    out = _cli("info", store)
+    assert out.exit_code == 1 and "damaged" in out.output and "t2s-data verify" in out.output
+    out = _cli("show", store, "--id", str(ref["ids"][0]), "--out", tmp_path / "x.png")
+    assert out.exit_code == 2 and "chunk is missing" in out.output and "Traceback" not in out.output
+
+    out = _cli("verify", store, "--check-only", "--json")
+    rep = json.loads(out.stdout if hasattr(out, "stdout") else out.output)
+    assert out.exit_code == 1 and rep["marked"] == 0
+    assert sorted(d["index"] for d in rep["damaged"]["sdf"]) == [0, 1]
+    assert [d["index"] for d in rep["damaged"]["touch-poke"]] == [2]
+    assert "checksum" in rep["damaged"]["touch-poke"][0]["reason"]
+    out = _cli("verify", store)
+    assert out.exit_code == 1 and "3 objects marked failed" in out.output
+    st = store_info(store)["stages"]
+    assert st["sdf"]["failed"] == 2 and all(f["error"].startswith("damaged: sdf") for f in st["sdf"]["failures"])
+
+    res = run_sdf(SdfConfig(dataset="demo", store=store, data=DatasetConfig(limit=3), resolution=16), LOCAL)
+    assert (res.ok, res.failed, res.skipped) == (2, 0, 1)
+    res = run_touch(TouchConfig(store=store, **POKE), LOCAL)
+    assert (res.ok, res.failed) == (1, 0)  # object 2's damaged touch; objects 0 and 1 have the same T-SDF again
+    assert _cli("verify", store).exit_code == 0
+    g = open_store(store)
+    for name in ("sdf", "touch/poke/points", "touch/poke/depth"):
+        np.testing.assert_array_equal(g[name][:], ref[name][:], err_msg=name)
+
+
+def test_corrupt_metadata_is_a_clear_error_and_verify_repairs_it(small_store: Path, tmp_path: Path):
+    store = tmp_path / "m.zarr"
+    shutil.copytree(small_store, store)
+    (store / "touch" / "poke" / "depth" / "zarr.json").write_text("{not json")
+    for args in (("info", store), ("render-touch", "--store", store, "--mode", "poke", "--pokes", 3)):
+        out = _cli(*args)
+        assert out.exit_code == 2 and "damaged" in out.output and "verify" in out.output, out.output
+    out = _cli("verify", store)
+    assert out.exit_code == 1 and "removed" in out.output
+    res = run_touch(TouchConfig(store=store, **POKE), LOCAL)
+    assert (res.ok, res.failed) == (3, 0)
+    np.testing.assert_array_equal(open_store(store)["touch/poke/depth"][:], open_store(small_store)["touch/poke/depth"][:])
+    (store / "zarr.json").write_text("garbage")
+    out = _cli("info", store)
+    assert out.exit_code == 2 and "cannot open store" in out.output

@@ -33,8 +33,10 @@ def objects_to_do(g, stage: str, sdf_status: np.ndarray) -> list[int]:
     """Indices with an ok T-SDF that the stage has not finished; objects without a T-SDF are
     recorded as failed with the T-SDF stage's reason ("skipped: no T-SDF (…)"). Objects computed
     from another T-SDF than the current one (stale, t2s_data.lineage) are redone."""
+    from ..integrity import reset_damaged
     from ..lineage import sync_inputs
 
+    reset_damaged(g, stage)  # finished objects whose chunks were lost are redone
     sync_inputs(g, stage, ["sdf"])
     n = len(sdf_status)
     status = g[f"status/{stage}"][:] if n else np.zeros(0, np.uint8)

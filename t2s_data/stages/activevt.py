@@ -264,14 +264,14 @@ def _check_no_other_source(g, store: Path) -> None:
 
 
 def _ensure_arrays(g, cfg: ImportConfig, n: int) -> None:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     for path, (shape, dtype, dims, attrs) in _array_specs(cfg, n).items():
         if path in g and (tuple(g[path].shape) != shape or str(g[path].dtype) != dtype):
             del g[path]  # only reached under --force (begin_stage refuses another config otherwise)
         if path not in g:
             g.create_array(path, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
         g[path].attrs.update({**attrs, "source": SOURCE})
     g[f"touch/{MODE}"].attrs.update({
         "mode": MODE, "source": SOURCE, "sensor": cfg.sensor.as_dict(), "frame": "canonical",

@@ -94,11 +94,15 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
         "mesh_faces": ((n,), "int64", (1,), ["object"]),
         "mesh_boundary_edges": ((n,), "int64", (1,), ["object"]),
     }
+    from ..integrity import checksummed, reset_damaged
+
     for name, (shape, dtype, chunks, dims) in specs.items():
         if name not in g:
-            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims)
+            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims,
+                           compressors=checksummed())
     if "source_sha256" not in g:
-        g.create_array("source_sha256", shape=(n,), dtype=str, chunks=(1,), fill_value="", dimension_names=["object"])
+        g.create_array("source_sha256", shape=(n,), dtype=str, chunks=(1,), fill_value="", dimension_names=["object"],
+                       compressors=checksummed())
     want = {
         "grid_origin": origin.tolist(),
         "voxel_size": h,
@@ -111,13 +115,14 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
     if "sdf" in g and (g["sdf"].shape != (n, R, R, R) or str(g["sdf"].dtype) != cfg.dtype):
         del g["sdf"]  # only reached under --force (begin_stage refuses otherwise)
     if "sdf" not in g:
-        from zarr.codecs import BloscCodec
+        from zarr.codecs import BloscCodec, Crc32cCodec
 
         g.create_array(
             "sdf", shape=(n, R, R, R), dtype=cfg.dtype, chunks=(1, R, R, R), fill_value=0,
-            dimension_names=["object", "x", "y", "z"], compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")],
+            dimension_names=["object", "x", "y", "z"], compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()],
         )
     g["sdf"].attrs.update(want)
+    reset_damaged(g, STAGE)  # finished objects whose chunks were lost are redone
 
 
 def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:

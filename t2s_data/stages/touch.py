@@ -226,7 +226,7 @@ def _arrays(cfg: TouchConfig, n: int) -> dict[str, tuple]:
 
 
 def _ensure_arrays(g, cfg: TouchConfig, n: int, force: bool) -> None:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     base = f"touch/{cfg.mode}"
     if base in g and g[base].attrs.get("source") == "activevt" and not force:
@@ -239,7 +239,7 @@ def _ensure_arrays(g, cfg: TouchConfig, n: int, force: bool) -> None:
         if path not in g:
             g.create_array(path, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], fill_value=0, dimension_names=dims,
                            compressors=[BloscCodec(cname="zstd", clevel=5,
-                                                   shuffle="bitshuffle" if dtype == "uint16" else "shuffle")])
+                                                   shuffle="bitshuffle" if dtype == "uint16" else "shuffle"), Crc32cCodec()])
         g[path].attrs.update(attrs)
     g[base].attrs.update({"source": "render-touch", "mode": cfg.mode, "sensor": cfg.sensor.as_dict(), "frame": "canonical",
                           "depth_frame": "sensor camera, metres x 1e6 stored as uint16",

@@ -100,7 +100,7 @@ def process_object(store_path: str, index: int, cfg: ViewConfig) -> dict[str, An
 
 
 def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     cfg.validate()
     t0 = time.perf_counter()
@@ -121,7 +121,7 @@ def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) ->
     if "view/rgb" not in g:
         g.create_array("view/rgb", shape=shape, dtype="uint8", chunks=(1,) + shape[1:], fill_value=0,
                        dimension_names=["object", "v", "u", "rgb"],
-                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
     g["view/rgb"].attrs.update({"source": "render-view", "frame": "simulator", **cfg.identity(),
                                 "camera": "pybullet computeViewMatrix(eye, target, up) + computeProjectionMatrixFOV"})
     todo = objects_to_do(g, STAGE, sdf_status)

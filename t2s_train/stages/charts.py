@@ -215,7 +215,7 @@ def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any], dict[str, A
 
 def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Write the charts of every object whose touch stage is ok and whose charts stage is not yet ok."""
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     from ..checkpoint import resolve_device
 
@@ -228,7 +228,7 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
         raise StoreError(f"store {store} has no touches (`touch/{cfg.mode}`); run "
                          f"`t2s-data render-touch --store {store} --mode {cfg.mode}` first")
     device = str(resolve_device(cfg.device))
-    attrs: dict[str, Any] = {"source": cfg.source, "mode": cfg.mode, "frame": "canonical",
+    attrs: dict[str, Any] = {"stage": cfg.stage, "source": cfg.source, "mode": cfg.mode, "frame": "canonical",
                              "channels": ["x", "y", "z", "status"],
                              "status_codes": {"2": "touch", "1": "no touch (vertices at the sensor position)",
                                               "0": "no intersection (zeros)"},
@@ -257,7 +257,7 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     if cfg.array not in g:
         g.create_array(cfg.array, shape=shape, dtype="float32", chunks=(1, A, F, 25, 4), fill_value=0,
                        dimension_names=["object", "action", "finger", "vertex", "channel"],
-                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
     g[cfg.array].attrs.update(attrs)
     begin_stage(g, cfg.stage, identity, execution.force)
     tname = f"status/touch-{cfg.mode}"
@@ -270,7 +270,10 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     else:
         touch_ok = np.ones(n, bool)
         upstream = []
+    from t2s_data.integrity import reset_damaged
     from t2s_data.lineage import stale_mask, sync_inputs
+
+    reset_damaged(g, cfg.stage)  # finished objects whose chunks were lost are redone
 
     stale_touch = stale_mask(g, upstream[0]) if upstream else None
     if stale_touch is not None:

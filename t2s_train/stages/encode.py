@@ -61,7 +61,7 @@ def check_compatible(model_config: dict[str, Any], sdf_shape: tuple[int, ...], c
 
 
 def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict, ckpt: Path, force: bool) -> None:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     c, r = latent_shape[0], latent_shape[1]
     want = {"latent": ((n, *latent_shape), "float32", (1, *latent_shape), ["object", "channel", "x", "y", "z"]),
@@ -82,7 +82,7 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
                                  f"{sha[:12]}… ({ckpt}); use --force to re-encode every object with the new one")
         if name not in g:
             g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
         g[name].attrs.update({**attrs, **({"n_embed": model_config.get("n_embed")} if name == "latent_codes" else {})})
 
 
@@ -184,8 +184,10 @@ def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     identity = {"checkpoint_sha256": sha, "model_config": model_config, "latent_shape": list(latent_shape)}
     _ensure_arrays(g, n, latent_shape, sha, model_config, ckpt, execution.force)
     begin_stage(g, STAGE, identity, execution.force)
+    from t2s_data.integrity import reset_damaged
     from t2s_data.lineage import sync_inputs
 
+    reset_damaged(g, STAGE)  # finished objects whose chunks were lost are redone
     sync_inputs(g, STAGE, ["sdf"])  # latents of a changed T-SDF are stale: reset to pending, redone below
     sdf_status = g["status/sdf"][:] if n else np.zeros(0, np.uint8)
     status = g[f"status/{STAGE}"][:] if n else np.zeros(0, np.uint8)

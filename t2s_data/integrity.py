@@ -1,0 +1,280 @@
+"""Store damage: checksummed chunks, missing chunks of finished objects, `t2s-data verify`.
+
+Every data array is written with a Zarr v3 ``crc32c`` codec after its compressor (``checksummed``),
+so a flipped or truncated chunk fails to decode instead of reading as other numbers; and every
+chunk is written even when it equals the fill value (``array.write_empty_chunks``, set when
+``t2s_data.store`` opens a store), so a finished object whose chunk is missing was damaged, not
+"all zeros". ``damaged_objects`` finds, per stage, the objects that are ok but whose chunks are
+missing or do not decode; ``verify_store`` is `t2s-data verify`; ``reset_damaged`` (called by every
+stage before it picks its work) turns a stage's damaged ok objects back to pending, so the stage's
+next run recomputes them. docs/stores.md, "Checksums, damage and verify".
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+import numpy as np
+
+from .store import OK, PENDING
+
+log = logging.getLogger(__name__)
+
+_SDF_ARRAYS = ("sdf", "norm_center", "norm_scale", "sim_center", "sim_scale", "mesh_faces", "mesh_boundary_edges",
+               "source_sha256")
+_BOOKKEEPING = ("status", "errors", "inputs")
+
+
+def checksummed(shuffle: str = "shuffle") -> list:
+    """The compressors of a data array: Blosc zstd, then a crc32c checksum of the compressed chunk."""
+    from zarr.codecs import BloscCodec, Crc32cCodec
+
+    return [BloscCodec(cname="zstd", clevel=5, shuffle=shuffle), Crc32cCodec()]
+
+
+def _walk(g, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    for name, node in g.members():
+        path = f"{prefix}{name}"
+        if hasattr(node, "members"):
+            yield from _walk(node, path + "/")
+        else:
+            yield path, node
+
+
+def array_stage(g, path: str, node) -> str | None:
+    """The stage that writes a per-object array (None: not per-object data, e.g. ``ids``)."""
+    parts = path.split("/")
+    if parts[0] in _BOOKKEEPING and len(parts) == 2:
+        return parts[1]
+    if parts[0] in _SDF_ARRAYS:
+        return "sdf"
+    stage = node.attrs.get("stage")
+    if stage:
+        return str(stage)
+    if node.attrs.get("source") == "activevt" or path == "gt_points":
+        return "import-activevt"
+    if parts[0] == "touch" and len(parts) == 3:
+        return f"touch-{parts[1]}"
+    if path == "view/rgb":
+        return "view"
+    if parts[0] in ("latent", "latent_codes"):
+        return "encode"
+    return None
+
+
+def _per_object(node, n: int) -> bool:
+    shape, chunks = tuple(node.shape), tuple(node.chunks)
+    return len(shape) >= 1 and shape[0] == n and chunks[0] == 1 and chunks[1:] == shape[1:]
+
+
+@dataclass(frozen=True)
+class Damage:
+    stage: str
+    index: int
+    array: str
+    reason: str
+
+
+def _status(g, stage: str, n: int) -> tuple[np.ndarray, list[Damage]]:
+    """The stage's status, object by object where the array does not read whole (a damaged chunk: pending)."""
+    name = f"status/{stage}"
+    try:
+        return np.asarray(g[name][:]), []
+    except Exception:
+        pass
+    st, bad = np.zeros(n, np.uint8), []
+    arr = g[name]
+    for i in range(n):
+        try:
+            st[i] = arr[i]
+        except Exception as exc:
+            bad.append(Damage(stage, i, name, _reason(exc)))
+    return st, bad
+
+
+def _reason(exc: Exception) -> str:
+    msg = " ".join(str(exc).split())[:200]
+    if "checksum" in msg.lower():
+        return "checksum mismatch (the chunk's bytes changed)"
+    return f"unreadable chunk ({type(exc).__name__}: {msg})"
+
+
+def damaged_objects(g, stages: list[str] | None = None, read: bool = True) -> list[Damage]:
+    """Ok objects whose chunks are missing, or (``read``) do not decode; arrays whose metadata is
+    unreadable damage every ok object of their stage."""
+    from zarr.core.sync import sync
+
+    n = int(g.attrs["objects"])
+    known = list(dict(g.attrs.get("stages", {})))
+    stages = known if stages is None else [s for s in stages if s in known]
+    out: list[Damage] = []
+    status: dict[str, np.ndarray] = {}
+    for s in stages:
+        if f"status/{s}" in g:
+            status[s], bad = _status(g, s, n)
+            out += bad
+    try:
+        members = list(_walk(g))
+    except Exception as exc:  # a group's metadata does not parse
+        return out + [Damage(s, int(i), "?", _reason(exc)) for s in status for i in np.flatnonzero(status[s] == OK)]
+    for path, node in members:
+        s = array_stage(g, path, node)
+        if s not in status or path.startswith("status/") or not _per_object(node, n):
+            continue
+        if path.startswith("errors/") or path.startswith("inputs/"):
+            continue  # bookkeeping: an empty reason is its fill value; a lost input digest makes the object stale
+        ok = np.flatnonzero(status[s] == OK)
+        for i in ok:
+            key = f"{node.path}/{node.metadata.encode_chunk_key((int(i),) + (0,) * (node.ndim - 1))}"
+            try:
+                if not sync(g.store.exists(key)):
+                    out.append(Damage(s, int(i), path, "chunk missing"))
+                    continue
+                if read:
+                    node[int(i)]
+            except Exception as exc:
+                out.append(Damage(s, int(i), path, _reason(exc)))
+    return out
+
+
+def metadata_damage(location) -> list[tuple[str, str]]:
+    """(node path, reason) of every group or array whose zarr.json does not parse. Walks the group
+    folders only (never the chunk folders), so it is cheap; URL stores are not checked (empty list)."""
+    import json
+    from pathlib import Path
+
+    from .store import is_url
+
+    if is_url(location):
+        return []
+    root = Path(location)
+    bad: list[tuple[str, str]] = []
+    todo = [root]
+    while todo:
+        d = todo.pop()
+        for child in sorted(p for p in d.iterdir() if p.is_dir()) if d.is_dir() else []:
+            meta = child / "zarr.json"
+            if not meta.exists():
+                continue
+            rel = child.relative_to(root).as_posix()
+            try:
+                node = json.loads(meta.read_bytes())
+                kind = node["node_type"]
+            except Exception as exc:
+                bad.append((rel, f"zarr.json unreadable ({type(exc).__name__})"))
+                continue
+            if kind == "group":
+                todo.append(child)
+    return bad
+
+
+def _path_stage(path: str) -> str | None:
+    parts = path.split("/")
+    if parts[0] in _BOOKKEEPING and len(parts) == 2:
+        return parts[1]
+    if parts[0] in _SDF_ARRAYS:
+        return "sdf"
+    if parts[0] == "touch" and len(parts) >= 2:
+        return f"touch-{parts[1]}"
+    if path == "view/rgb":
+        return "view"
+    if parts[0] in ("latent", "latent_codes"):
+        return "encode"
+    return None
+
+
+def reset_damaged(g, stage: str) -> int:
+    """Turn the stage's ok objects with missing chunks back to pending (checked by listing, no reads)."""
+    try:
+        bad = damaged_objects(g, [stage], read=False)
+    except Exception as exc:  # pragma: no cover - a store this damaged fails in the stage itself
+        log.warning("%s: cannot check the store for damage: %s", stage, exc)
+        return 0
+    idx = sorted({d.index for d in bad if d.stage == stage})
+    for i in idx:
+        g[f"status/{stage}"][i] = PENDING
+        g[f"errors/{stage}"][i] = ""
+    if idx:
+        log.warning("%s: %d finished objects have missing chunks and are recomputed", stage, len(idx))
+    return len(idx)
+
+
+def verify_store(location, mark: bool = True) -> dict[str, Any]:
+    """Read every chunk of a store (`t2s-data verify`): the damaged objects per stage. With ``mark``,
+    a damaged object's status becomes failed with the reason ("damaged: …"), and a node whose
+    zarr.json does not parse is removed (local stores), so the stage's next run recomputes them."""
+    import shutil
+    from pathlib import Path
+
+    from .errors import StoreError
+    from .store import FAILED, as_location, is_url, open_store
+
+    location = as_location(location)
+    meta = metadata_damage(location)
+    removed: list[str] = []
+    if meta and mark and not is_url(location):
+        for rel, _ in meta:
+            shutil.rmtree(Path(location) / rel)
+            removed.append(rel)
+    if meta and not removed:
+        where = ", ".join(f"{rel} ({why})" for rel, why in meta)
+        raise StoreError(f"store {location} has unreadable metadata: {where}; run `t2s-data verify {location}` "
+                         "(without --check-only) to remove those nodes, then rerun their stages")
+    g = open_store(location, "r+" if mark else "r", check=False)
+    n = int(g.attrs["objects"])
+    ids = [str(x) for x in g["ids"][:]] if n else []
+    try:
+        dmg = damaged_objects(g, read=True)
+    except Exception as exc:
+        raise StoreError(f"store {location} is damaged beyond per-object repair ({type(exc).__name__}: {exc}); "
+                         "rebuild it with --force") from None
+    stages = dict(g.attrs.get("stages", {}))
+    for rel, why in meta:  # the node is gone: every object its stage had finished must be redone
+        s = _path_stage(rel)
+        if s in stages:
+            if f"status/{s}" in g:
+                st, _ = _status(g, s, n)
+                dmg += [Damage(s, int(i), rel, why) for i in np.flatnonzero(st == OK)]
+            else:
+                dmg += [Damage(s, i, rel, why) for i in range(n)]
+    objects: dict[str, list[dict[str, Any]]] = {}
+    for d in dmg:
+        objects.setdefault(d.stage, []).append({"id": ids[d.index] if d.index < len(ids) else str(d.index),
+                                                "index": d.index, "array": d.array, "reason": d.reason})
+    marked = 0
+    if mark:
+        from .store import ensure_stage_arrays
+
+        for s, items in objects.items():
+            ensure_stage_arrays(g, s, n)
+            for i in sorted({it["index"] for it in items}):
+                why = next(it for it in items if it["index"] == i)
+                g[f"errors/{s}"][i] = f"damaged: {why['array']}: {why['reason']}; rerun the stage to recompute it"
+                g[f"status/{s}"][i] = FAILED
+                marked += 1
+    return {"store": str(location), "objects": n, "damaged": objects,
+            "metadata": [{"node": rel, "reason": why} for rel, why in meta], "removed": removed, "marked": marked,
+            "ok": not objects and not meta}
+
+
+def read_object(g, path: str, index: int):
+    """One object's chunk of an array; StoreError (naming `t2s-data verify`) if it is missing or damaged."""
+    from zarr.core.sync import sync
+
+    from .errors import StoreError
+
+    node = g[path]
+    key = f"{node.path}/{node.metadata.encode_chunk_key((int(index),) + (0,) * (node.ndim - 1))}"
+    try:
+        present = sync(g.store.exists(key))
+        value = node[int(index)] if present else None
+    except Exception as exc:
+        present, value = True, exc
+    if not present or isinstance(value, Exception):
+        why = "its chunk is missing" if not present else _reason(value)
+        oid = str(g["ids"][int(index)])
+        raise StoreError(f"object {oid!r}: {path} is damaged ({why}); run `t2s-data verify` on the store to mark "
+                         "the damaged objects, then rerun the stage that writes it")
+    return value
