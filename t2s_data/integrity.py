@@ -35,7 +35,12 @@ def checksummed(shuffle: str = "shuffle") -> list:
 
 
 def _walk(g, prefix: str = "") -> Iterator[tuple[str, Any]]:
-    for name, node in g.members():
+    import warnings
+
+    with warnings.catch_warnings():  # the lock records of a running stage (.t2s-locks/) are no Zarr nodes
+        warnings.filterwarnings("ignore", message=".*not recognized as a component of a Zarr hierarchy")
+        members = list(g.members())
+    for name, node in members:
         path = f"{prefix}{name}"
         if hasattr(node, "members"):
             yield from _walk(node, path + "/")

@@ -156,3 +156,39 @@ def test_corrupt_metadata_is_a_clear_error_and_verify_repairs_it(small_store: Pa
     (store / "zarr.json").write_text("garbage")
     out = _cli("info", store)
     assert out.exit_code == 2 and "cannot open store" in out.output
+
+
+# --- item 6: a second run with another config is refused ---------------------------------------------
+
+def test_concurrent_run_with_another_config_is_refused(small_store: Path, tmp_path: Path):
+    import subprocess
+    import sys
+
+    from t2s_data.errors import StoreError
+    from t2s_data.locking import LOCK_DIR, config_identity, stage_lock
+
+    store = tmp_path / "l.zarr"
+    shutil.copytree(small_store, store)
+    running = TouchConfig(store=store, **POKE)
+    with stage_lock(store, "touch-poke", config_identity(running), False):  # a run in progress
+        with pytest.raises(StoreError, match=r"in use by `touch-poke`.*another config .*patch_points"):
+            run_touch(TouchConfig(store=store, mode="poke", pokes=3, patch_points=64), LOCAL)
+        with pytest.raises(StoreError, match="--force resets"):
+            run_touch(TouchConfig(store=store, **POKE), FORCE)
+        with pytest.raises(StoreError, match="sdf --force"):
+            run_sdf(SdfConfig(dataset="demo", store=store, data=DatasetConfig(limit=3), resolution=16), FORCE)
+        res = run_touch(TouchConfig(store=store, **POKE), LOCAL)  # the same config may share the store
+        assert (res.ok, res.skipped) == (0, 3)
+        assert run_view(ViewConfig(store=store, size=16), LOCAL).ok == 3  # another stage is fine
+        out = _cli("render-touch", "--store", store, "--mode", "poke", "--pokes", 4)
+        assert out.exit_code == 2 and "in use by" in out.output and "Traceback" not in out.output
+    assert not list((store / LOCK_DIR).iterdir())  # every record released
+    # a record of a process that is gone is stale: removed, the run goes ahead
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    rec = {"stage": "touch-poke", "config": {"x": 1}, "force": False, "host": __import__("socket").gethostname(),
+           "pid": dead.pid, "started": 0}
+    (store / LOCK_DIR / f"touch-poke@x-{dead.pid}.json").write_text(json.dumps(rec))
+    res = run_touch(TouchConfig(store=store, mode="poke", pokes=4), FORCE)
+    assert res.ok == 3 and not list((store / LOCK_DIR).iterdir())
+    assert store_info(store)["stages"]["sdf"]["damaged"] == 0  # the lock folder is no part of the data

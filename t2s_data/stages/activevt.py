@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, MeshError, StoreError
+from ..locking import holds_store_lock
 from ..runner import ExecConfig
 from ..sensor import SensorConfig
 from ..store import OK, begin_stage, check_workers, has_store, open_group, open_store, stage_summary, store_location
@@ -337,6 +338,7 @@ def process_object(store_path: str, index: int, cfg: ImportConfig) -> dict[str, 
         return {**record_failure(g, STAGE, index, exc, t0, log), "touches": 0}
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: ImportConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Import every object of the store that has an ok T-SDF; the others fail with the reason."""
     t0 = time.perf_counter()

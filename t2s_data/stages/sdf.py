@@ -13,6 +13,7 @@ import numpy as np
 
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
+from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_stage, check_workers,
                      create_or_check_objects, open_group, stage_summary)
@@ -164,6 +165,7 @@ def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads:
         return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0}
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Run the stage.
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import ConfigError, MeshError, StoreError
 from ..hand import FINGERS, HandConfig
+from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for
 from ..sensor import SensorConfig, quantise_depth
 from ..sim import GraspConfig
@@ -303,6 +304,7 @@ def require_sdf(g, store) -> np.ndarray:
     return g["status/sdf"][:] if n else np.zeros(0, np.uint8)
 
 
+@holds_store_lock(lambda cfg: stage_name(cfg.mode))
 def run(cfg: TouchConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Run the stage on every object with an ok T-SDF; objects without one fail with the reason."""
     cfg.validate()

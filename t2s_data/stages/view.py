@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, MeshError
+from ..locking import holds_store_lock
 from ..runner import ExecConfig
 from ..store import OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 from ._common import objects_to_do, record_failure, run_objects
@@ -99,6 +100,7 @@ def process_object(store_path: str, index: int, cfg: ViewConfig) -> dict[str, An
         return record_failure(g, STAGE, index, exc, t0, log)
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     from zarr.codecs import BloscCodec, Crc32cCodec
 

@@ -26,6 +26,7 @@ import numpy as np
 from t2s_data.charts import SOURCES, array_name, assemble, chart_info, stage_name
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
+from t2s_data.locking import holds_store_lock
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
 from t2s_data.stages.sdf import StageResult
 from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
@@ -213,6 +214,7 @@ def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any], dict[str, A
     return p, sha256_file(p), dict(payload["model_config"]), dict(payload["chart"])
 
 
+@holds_store_lock(lambda cfg: cfg.stage)
 def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Write the charts of every object whose touch stage is ok and whose charts stage is not yet ok."""
     from zarr.codecs import BloscCodec, Crc32cCodec

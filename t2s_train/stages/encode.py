@@ -17,6 +17,7 @@ import numpy as np
 
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
+from t2s_data.locking import holds_store_lock
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
 from t2s_data.stages.sdf import StageResult
 from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
@@ -160,6 +161,7 @@ def process_batch(store_path: str, indices: list[int], ckpt: str, sha: str, devi
             "seconds": time.perf_counter() - t0}
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Encode every object with an ok T-SDF whose `encode` status is not ok; record the rest as failed."""
     from ..checkpoint import resolve_device
