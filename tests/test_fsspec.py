@@ -69,7 +69,9 @@ def test_file_url_store_is_byte_identical_to_a_plain_path(plain, tmp_path):
     for k in TOUCH:
         assert np.array_equal(g[f"touch/grasp/{k}"][:], h[f"touch/grasp/{k}"][:]), k
     assert int((g["touch/grasp/status"][:] == 2).sum()) > 100  # real touches, not an empty array
-    assert store_info(url)["stages"]["touch-grasp"] == {"ok": N, "failed": 0, "pending": 0, "failures": []}
+    assert store_info(url)["stages"]["touch-grasp"] == {"ok": N, "failed": 0, "pending": 0, "failures": [],
+                                                        "stale": 0, "stale_ids": [], "damaged": 0,
+                                                        "damaged_objects": []}
 
 
 def test_file_url_store_on_two_dask_workers(plain, tmp_path):
