@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from .cli_common import STORE_HELP, interruptible, local_out, print_summary, setup_logging, store_location
@@ -165,7 +166,8 @@ def pipeline_run(
 
     setup_logging(verbose)
     pipe = _load_pipeline(file, sets)
-    console.print(f"[bold]{pipe.path}[/]: {len(pipe.steps)} steps, paths relative to {pipe.base}")
+    console.print(f"[bold]{escape(str(pipe.path))}[/]: {len(pipe.steps)} steps, paths relative to "
+                  f"{escape(str(pipe.base))}")
 
     def summary(outcome) -> None:
         if hasattr(outcome.result, "total") and hasattr(outcome.result, "skipped"):
@@ -177,7 +179,7 @@ def pipeline_run(
         from rich.markup import escape
 
         console.print(f"[bold red]error:[/] {escape(res.failed.error)}")
-        console.print(f"fix it and rerun `t2s-data pipeline run {file}`: finished steps are skipped")
+        console.print(f"fix it and rerun `t2s-data pipeline run {escape(str(file))}`: finished steps are skipped")
         raise typer.Exit(1)
     console.print(f"[green]pipeline done[/]: {sum(o.action == 'ran' for o in res.outcomes)} steps ran, "
                   f"{sum(o.action == 'skipped' for o in res.outcomes)} were done before")
@@ -195,7 +197,7 @@ def pipeline_status(
     from .pipeline import status
 
     pipe = _load_pipeline(file, sets, check_conflicts=False)
-    t = Table(title=f"pipeline {pipe.path}")
+    t = Table(title=escape(f"pipeline {pipe.path}"))
     for col in ("step", "stage", "state", "ok", "failed", "pending", "detail"):
         t.add_column(col, justify="right" if col in ("ok", "failed", "pending") else "left")
     colour = {"done": "green", "failed": "red", "conflict": "red", "running": "yellow", "running?": "yellow"}
@@ -310,7 +312,7 @@ def show(
         path = charts_figure(store, object_id, out)
     else:
         path = show_touch(store, object_id, out, mode) if touch else show_object(store, object_id, out)
-    console.print(f"wrote [green]{path}[/]")
+    console.print(f"wrote [green]{escape(str(path))}[/]")
 
 
 def _unavailable(name: str, value: str, exc: Exception):

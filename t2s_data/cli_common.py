@@ -68,7 +68,17 @@ def local_out(out: str) -> Path:
     from .errors import ConfigError
     from .store import is_url
 
+    import os
+
     if is_url(out):
         raise ConfigError(f"--out {out}: previews are written to a local file; give a path such as preview.png "
                           "(the store itself may be a URL)")
-    return Path(out)
+    path = Path(out).expanduser()
+    if path.is_dir():
+        raise ConfigError(f"--out {path} is a folder; give a file name such as {path / 'preview.png'}")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"--out {path}: folder {parent} does not exist; create it or choose another --out")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ConfigError(f"--out {path} is not writable; choose another --out")
+    return path

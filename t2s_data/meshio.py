@@ -28,7 +28,14 @@ def load_mesh(path: Path, max_faces: int = 5_000_000) -> tuple[np.ndarray, np.nd
     if path.stat().st_size == 0:
         raise MeshError("empty file (0 bytes)")
     try:
-        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+        try:
+            str(path).encode("utf-8")
+            loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+        except UnicodeEncodeError:  # a file name that is not UTF-8: read it through an open file
+            import io  # (bytes, not the file object: trimesh names the geometry after the file and hashes the name)
+
+            loaded = trimesh.load(io.BytesIO(path.read_bytes()), file_type=path.suffix.lstrip(".").lower(),
+                                  force="mesh", process=False, skip_materials=True)
     except Exception as exc:  # trimesh raises many types for unreadable files
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise MeshError(f"not a readable mesh ({type(exc).__name__}: {msg[:200]})") from exc

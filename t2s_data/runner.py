@@ -25,6 +25,12 @@ class ExecConfig:
     force: bool = False
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        if self.workers is not None and self.workers < 1:
+            from .errors import ConfigError
+
+            raise ConfigError(f"--workers must be at least 1 (or left out: all cores), got {self.workers}")
+
     def n_workers(self) -> int:
         return max(1, self.workers if self.workers is not None else (os.cpu_count() or 1))
 

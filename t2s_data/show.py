@@ -45,10 +45,11 @@ def _normalised_input(g, index: int):
     from .datasets.base import MeshRecord
     from .errors import MeshError
     from .meshio import load_record
+    from .store import decode_source
 
     source = str(g["source"][index])
     rec = (MeshRecord(id="", path=None, procedural=source.split(":", 1)[1]) if source.startswith("procedural:")
-           else MeshRecord(id="", path=Path(source)))
+           else MeshRecord(id="", path=decode_source(source)))
     try:
         v, f, _ = load_record(rec)
     except MeshError as exc:
@@ -64,6 +65,10 @@ def show_touch(store: Path, object_id: str | None, out: Path, mode: str | None =
     from .stages.touch import MODES, TOUCH, stage_name
     from .touch_preview import render_touch_preview
 
+    if mode is not None and mode not in MODES:
+        from .errors import ConfigError
+
+        raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
     g = open_store(store, "r")
     modes = [m for m in MODES if f"touch/{m}/status" in g]
     if mode is None:

@@ -61,6 +61,39 @@ class ObjectTable:
     source: list[str]
 
 
+# --- text that may not be UTF-8 (file names) ------------------------------------------------------
+
+_FSB64 = "fsbytes:"
+
+
+def safe_text(text: str) -> str:
+    """A str that encodes as UTF-8: a file name's undecodable bytes (surrogate escapes) become ``\\xff``."""
+    return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+def encode_source(path) -> str:
+    """The ``source`` of a mesh file as stored: its path, or where that is not UTF-8 the base64 of its
+    bytes behind ``fsbytes:`` (``decode_source`` gives the same path back)."""
+    import base64
+    import os
+
+    text = str(path)
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        return _FSB64 + base64.b64encode(os.fsencode(text)).decode("ascii")
+
+
+def decode_source(text: str) -> Path:
+    import base64
+    import os
+
+    if text.startswith(_FSB64):
+        return Path(os.fsdecode(base64.b64decode(text[len(_FSB64):])))
+    return Path(text)
+
+
 # --- locations: local folders and fsspec URLs ------------------------------------------------------
 
 def is_url(location: StoreLocation) -> bool:

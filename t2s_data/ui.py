@@ -8,6 +8,7 @@ from contextlib import contextmanager
 from typing import Callable, Iterator
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
                            TimeRemainingColumn)
 
@@ -66,8 +67,17 @@ def cli_boundary(kept: str) -> Callable:
                 console.print(f"[yellow]interrupted[/]: {kept}; rerun the same command to resume")
                 raise typer.Exit(130)
             except T2SError as exc:
-                console.print(f"[bold red]error:[/] {exc}")
+                console.print(f"[bold red]error:[/] {escape(str(exc))}")
                 raise typer.Exit(2)
+            except (typer.Exit, typer.Abort, SystemExit):
+                raise
+            except Exception as exc:  # a bug or an unforeseen fault: one line for the user, the traceback in the log
+                import logging
+
+                logging.getLogger("t2s").debug("unexpected error", exc_info=True)
+                console.print(f"[bold red]internal error:[/] {escape(f'{type(exc).__name__}: {exc}')} "
+                              "(rerun with --verbose for the traceback; please report it)")
+                raise typer.Exit(3)
 
         return wrapper
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 
 from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, guarded, simulate_config
 
@@ -59,7 +60,7 @@ def vqvae(
                                  surface_band=surface_band, sign_weight=sign_weight, sign_scale=sign_scale,
                                  augment=augment, model=model)
     res = run(cfg, progress=functools.partial(progress_bar, f"vqvae ({config})"))
-    t = Table(title=f"vqvae ({config}): {res.out}")
+    t = Table(title=escape(f"vqvae ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "rec L1", "dead codes", "val L1", "val IoU", "time"):
         t.add_column(col, justify="right")
     m = res.metrics
@@ -67,7 +68,7 @@ def vqvae(
     t.add_row(str(res.step), str(res.resumed_from), f("loss"), f("rec_loss"), f("dead_codes", "{:.0f}"),
               f("val_rec_loss"), f("val_iou", "{:.3f}"), f"{res.seconds:.1f} s")
     console.print(t)
-    console.print(f"checkpoint [green]{res.checkpoint}[/]" + (f"  preview [green]{res.preview}[/]" if res.preview else ""))
+    console.print(f"checkpoint [green]{escape(str(res.checkpoint))}[/]" + (f"  preview [green]{escape(str(res.preview))}[/]" if res.preview else ""))
 
 
 @app.command()
@@ -115,14 +116,14 @@ def diffusion(
 
         torch.set_num_threads(threads)
     res = run(cfg, progress=functools.partial(progress_bar, f"diffusion ({config}, {mode})"))
-    t = Table(title=f"diffusion ({config}, mode {mode}): {res.out}")
+    t = Table(title=escape(f"diffusion ({config}, mode {mode}): {res.out}"))
     for col in ("step", "resumed from", "loss", "parameters", "time"):
         t.add_column(col, justify="right")
     loss = res.metrics.get("loss")
     t.add_row(str(res.step), str(res.resumed_from), "—" if loss is None else f"{loss:.4g}", f"{res.parameters:,}",
               f"{res.seconds:.1f} s")
     console.print(t)
-    console.print(f"checkpoint [green]{res.checkpoint}[/]")
+    console.print(f"checkpoint [green]{escape(str(res.checkpoint))}[/]")
 
 
 @app.command("touch-cnn")
@@ -152,7 +153,7 @@ def touch_cnn(
                                       steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
                                       ckpt_every=ckpt_every, val_every=val_every, threads=threads)
     res = run(cfg, progress=functools.partial(progress_bar, f"touch-cnn ({config})"))
-    t = Table(title=f"touch-cnn ({config}): {res.out}")
+    t = Table(title=escape(f"touch-cnn ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "val CD mm²", "flat template CD mm²", "improvement", "time"):
         t.add_column(col, justify="right")
     m = res.metrics
@@ -160,7 +161,7 @@ def touch_cnn(
     t.add_row(str(res.step), str(res.resumed_from), f("loss"), f("val_chamfer_mm2"), f("val_flat_chamfer_mm2"),
               f("val_improvement", "{:.1%}"), f"{res.seconds:.1f} s")
     console.print(t)
-    console.print(f"checkpoint [green]{res.checkpoint}[/]" + (f"  preview [green]{res.preview}[/]" if res.preview else ""))
+    console.print(f"checkpoint [green]{escape(str(res.checkpoint))}[/]" + (f"  preview [green]{escape(str(res.preview))}[/]" if res.preview else ""))
 
 
 @app.command()
@@ -199,7 +200,7 @@ def contrastive(
                                             lr=lr, seed=seed, device=device, ckpt_every=ckpt_every, moco=moco,
                                             modality=modality)
     res = run(cfg, progress=functools.partial(progress_bar, f"contrastive {modality} ({config})"))
-    t = Table(title=f"contrastive {modality} ({config}): {res.out}")
+    t = Table(title=escape(f"contrastive {modality} ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "train acc", "val top-1", "chance", "time"):
         t.add_column(col, justify="right")
     m = res.metrics
@@ -207,7 +208,7 @@ def contrastive(
     t.add_row(str(res.step), str(res.resumed_from), f("loss"), f("acc", "{:.2f}"), f("val_top1", "{:.2f}"),
               f("val_chance", "{:.2f}"), f"{res.seconds:.1f} s")
     console.print(t)
-    console.print(f"checkpoint [green]{res.checkpoint}[/]")
+    console.print(f"checkpoint [green]{escape(str(res.checkpoint))}[/]")
 
 
 @app.command()
@@ -245,7 +246,7 @@ def fusion(
                                        lambda_lr=lambda_lr, latent_mix=latent_mix, seed=seed, device=device,
                                        ckpt_every=ckpt_every)
     res = run(cfg, progress=functools.partial(progress_bar, f"fusion ({config})"))
-    t = Table(title=f"fusion ({config}): {res.out}")
+    t = Table(title=escape(f"fusion ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "mean λ", "val L1", "val L1 VQ-VAE", "val L1 near touches "
                 "(other latent): with / without them", "time"):
         t.add_column(col, justify="right")
@@ -254,7 +255,7 @@ def fusion(
     t.add_row(str(res.step), str(res.resumed_from), f("loss"), f("lambda"), f("val_l1"), f("val_l1_vqvae"),
               f"{f('val_near_touch')} / {f('val_near_none')}", f"{res.seconds:.1f} s")
     console.print(t)
-    console.print(f"checkpoint [green]{res.checkpoint}[/]")
+    console.print(f"checkpoint [green]{escape(str(res.checkpoint))}[/]")
 
 
 @app.command()
@@ -307,7 +308,7 @@ def policy(
                                        fusion=fusion.expanduser().absolute() if fusion else None,
                                        simulate=simulate_config(simulate_missing, touch_cnn, ground_truth_charts))
     res = run(cfg, progress=functools.partial(progress_bar, f"policy ({config}) rounds"))
-    t = Table(title=f"policy ({config}): {res.out}")
+    t = Table(title=escape(f"policy ({config}): {res.out}"))
     for col in ("round", "resumed from", "episodes", "ε", "DQN loss", "mean reward", "time"):
         t.add_column(col, justify="right")
     m = res.metrics
@@ -315,7 +316,7 @@ def policy(
     t.add_row(str(res.step), str(res.resumed_from), str(res.episodes), f("epsilon", "{:.2f}"), f("loss"),
               f("reward", "{:.2f}"), f"{res.seconds:.1f} s")
     console.print(t)
-    console.print(f"checkpoint [green]{res.checkpoint}[/]")
+    console.print(f"checkpoint [green]{escape(str(res.checkpoint))}[/]")
 
 
 def main() -> None:

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 
 from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, guarded, simulate_config
 
@@ -33,7 +34,7 @@ def root(
         if metric is not None:
             from t2s_data.ui import console
 
-            console.print(f"[bold red]error:[/] --metric goes alone, not with the subcommand {ctx.invoked_subcommand!r}")
+            console.print(f"[bold red]error:[/] --metric goes alone, not with the subcommand {escape(repr(ctx.invoked_subcommand))}")
             raise typer.Exit(2)
         return
     _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out)
@@ -66,11 +67,11 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
         if "cm" in state:
             state["cm"].__exit__(None, None, None)
     s = res.summary
-    t = Table(title=f"{metric.upper()}: {cfg.pred.name} vs {cfg.gt.name}")
+    t = Table(title=escape(f"{metric.upper()}: {cfg.pred.name} vs {cfg.gt.name}"))
     for col in ("category", "objects", "mean", "median"):
         t.add_column(col, justify="left" if col == "category" else "right")
     for c, st in s["per_category"].items():
-        t.add_row(c, str(st["count"]), f"{st['mean']:.5g}" if st["count"] else "-", f"{st['median']:.5g}" if st["count"] else "-")
+        t.add_row(escape(str(c)), str(st["count"]), f"{st['mean']:.5g}" if st["count"] else "-", f"{st['median']:.5g}" if st["count"] else "-")
     a = s["all"]
     t.add_row("[bold]all[/]", f"[bold]{a['count']}[/]", f"[bold]{a['mean']:.5g}[/]" if a["count"] else "-",
               f"[bold]{a['median']:.5g}[/]" if a["count"] else "-")
@@ -86,10 +87,10 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
                       ("missing_in_gt", "predicted ids without a ground truth"),
                       ("gt_error", "ground truths that could not be used (not scored)")):
         if s[key]:
-            console.print(f"[yellow]{len(s[key])} {what}[/]: {', '.join(s[key][:10])}" + (" …" if len(s[key]) > 10 else ""))
+            console.print(f"[yellow]{len(s[key])} {what}[/]: {escape(', '.join(s[key][:10]))}" + (" …" if len(s[key]) > 10 else ""))
     if out is not None:
         for p in write(res, out):
-            console.print(f"wrote [green]{p}[/]")
+            console.print(f"wrote [green]{escape(str(p))}[/]")
 
 
 @app.command()
@@ -113,11 +114,11 @@ def vqvae(
 
     res = run(EvalConfig(store=store.expanduser().absolute(), checkpoint=checkpoint.expanduser(), split=split,
                          device=device, points=points, draws=draws, limit=limit))
-    t = Table(title=f"VQ-VAE reconstruction, split {split}: {res.summary['checkpoint']}")
+    t = Table(title=escape(f"VQ-VAE reconstruction, split {split}: {res.summary['checkpoint']}"))
     for col in ("object", "IoU (sdf ≤ 0)", "Chamfer", "L1 (canonical)"):
         t.add_column(col, justify="right" if col != "object" else "left")
     for r in res.rows:
-        t.add_row(r["id"], f"{r['iou']:.3f}", f"{r['chamfer']:.3f}", f"{r['l1']:.4f}")
+        t.add_row(escape(str(r["id"])), f"{r['iou']:.3f}", f"{r['chamfer']:.3f}", f"{r['l1']:.4f}")
     s = res.summary
     t.add_row("[bold]mean[/]", f"[bold]{s['iou_mean']:.3f}[/]", f"[bold]{s['chamfer_mean']:.3f}[/]", f"{s['l1_mean']:.4f}")
     console.print(t)
@@ -125,7 +126,7 @@ def vqvae(
                   + (f"; {s['no_surface']} decoded shapes without a surface" if s["no_surface"] else ""))
     if out is not None:
         for p in write(res, out):
-            console.print(f"wrote [green]{p}[/]")
+            console.print(f"wrote [green]{escape(str(p))}[/]")
 
 
 @app.command()
@@ -156,15 +157,15 @@ def ablation(
     rows = run(AblationConfig(store.expanduser().absolute(), vqvae.expanduser().absolute(),
                               out.expanduser().absolute(), touches, split, diffusion_steps, cl_steps, fusion_steps,
                               sample_steps, device), log=lambda s: console.print(f"[dim]{s}[/]"))
-    t = Table(title=f"ablation ({touches} grasps, {split}): {out}")
+    t = Table(title=escape(f"ablation ({touches} grasps, {split}): {out}"))
     for col in ("row", "objects", "empty", "CD mean", "CD median", "paper (ABC)", "note"):
         t.add_column(col, justify="right")
     f = lambda v: "—" if v in (None, "") else f"{v:.4g}"  # noqa: E731
     for r in rows:
-        t.add_row(r["row"], str(r.get("objects", "—")), str(r.get("empty", "—")), f(r.get("cd_mean")),
-                  f(r.get("cd_median")), f(r.get("paper_cd")), "" if r["status"] == "ok" else r["status"])
+        t.add_row(escape(str(r["row"])), str(r.get("objects", "—")), str(r.get("empty", "—")), f(r.get("cd_mean")),
+                  f(r.get("cd_median")), f(r.get("paper_cd")), "" if r["status"] == "ok" else escape(str(r["status"])))
     console.print(t)
-    console.print(f"table [green]{out / 'ablation.csv'}[/]")
+    console.print(f"table [green]{escape(str(out / 'ablation.csv'))}[/]")
 
 
 @app.command()
@@ -220,7 +221,7 @@ def policy(
                            fusion.expanduser().absolute() if fusion else None)
     res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))
     modes = res.summary["modes"]
-    t = Table(title=f"CD after {budget} grasps / CD with none × 100 %: {res.summary['objects']} objects ({split})")
+    t = Table(title=escape(f"CD after {budget} grasps / CD with none × 100 %: {res.summary['objects']} objects ({split})"))
     t.add_column("policy")
     for m in modes:
         t.add_column(f"{m} ratio %", justify="right")
@@ -231,11 +232,11 @@ def policy(
         cells = []
         for m in modes:
             cells += [f"{r[f'{m}_ratio_pct']:.2f}", f"{r[f'{m}_cd_0']:.4g}", f"{r[f'{m}_cd_{budget}']:.4g}"]
-        t.add_row(r["policy"], *cells, "—" if r["paper_T_abc"] is None else f"{r['paper_T_abc']:.2f}")
+        t.add_row(escape(str(r["policy"])), *cells, "—" if r["paper_T_abc"] is None else f"{r['paper_T_abc']:.2f}")
     console.print(t)
     console.print(f"unit: {escape(res.summary['unit'])}; " + ", ".join(
         f"{k}: {'yes' if v else 'no'}" for k, v in res.summary["checks"].items()))
-    console.print(f"report [green]{res.out / 'index.md'}[/] ({res.seconds:.1f} s)")
+    console.print(f"report [green]{escape(str(res.out / 'index.md'))}[/] ({res.seconds:.1f} s)")
 
 
 def main() -> None:

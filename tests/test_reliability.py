@@ -192,3 +192,74 @@ def test_concurrent_run_with_another_config_is_refused(small_store: Path, tmp_pa
     res = run_touch(TouchConfig(store=store, mode="poke", pokes=4), FORCE)
     assert res.ok == 3 and not list((store / LOCK_DIR).iterdir())
     assert store_info(store)["stages"]["sdf"]["damaged"] == 0  # the lock folder is no part of the data
+
+
+# --- items 4, 8, 9: odd file names, square brackets, small CLI faults --------------------------------
+
+def test_non_utf8_and_bracketed_file_names(tmp_path: Path):
+    root = tmp_path / "m"
+    root.mkdir()
+    trimesh.creation.box().export(root / "ok.obj")
+    trimesh.creation.icosphere(subdivisions=1).export(os.fsdecode(bytes(root) + b"/bad\xff\xfe.obj"))
+    trimesh.creation.box(extents=(1, 2, 1)).export(root / "box[v2].obj")
+    (root / "x[red]y.obj").write_text("not [bold]a mesh[/bold]\n")
+    store = tmp_path / "s.zarr"
+    out = _cli("sdf", "--dataset", "folder", "--root", root, "--store", store, "--resolution", 16, "-j", 1)
+    assert out.exit_code == 1 and "Traceback" not in out.output
+    g = open_store(store)
+    ids = [str(x) for x in g["ids"][:]]
+    assert ids == ["bad\\xff\\xfe", "box[v2]", "ok", "x[red]y"]
+    assert g["status/sdf"][:].tolist() == [1, 1, 1, 2]  # the non-UTF-8 name is read, under a safe id
+    assert "│ x[red]y │" in out.output  # the failed id in the summary, not eaten as markup
+    res = run_touch(TouchConfig(store=store, **POKE), LOCAL)
+    assert (res.ok, res.failed, res.skipped) == (3, 1, 0)  # the object without a T-SDF: failed, not skipped too
+    info = _cli("info", store)
+    assert "sdf x[red]y: mesh has no faces" in info.output
+    res = run_touch(TouchConfig(store=store, **POKE), LOCAL)
+    assert (res.ok, res.failed, res.skipped) == (0, 1, 3)
+    png = tmp_path / "p.png"
+    assert _cli("show", store, "--id", "bad\\xff\\xfe", "--out", png).exit_code == 0 and png.stat().st_size > 1000
+
+
+def test_error_text_with_brackets_is_not_eaten(tmp_path: Path):
+    out = _cli("info", tmp_path / "no[such]store")
+    assert out.exit_code == 2 and "no[such]store" in out.output
+
+
+def test_symlinks_followed_loops_and_broken_links_reported(tmp_path: Path, caplog=None):
+    from t2s_data.datasets import get_reader
+
+    root = tmp_path / "m"
+    (root / "a").mkdir(parents=True)
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    trimesh.creation.box().export(root / "a" / "x.obj")
+    trimesh.creation.box().export(other / "y.obj")
+    (root / "linked").symlink_to(other, target_is_directory=True)  # a linked folder: followed
+    (root / "a" / "loop").symlink_to(root, target_is_directory=True)  # a loop: skipped, said
+    (root / "dead.obj").symlink_to(tmp_path / "gone.obj")  # broken: skipped, said
+    (root / "z.obj").symlink_to(other / "y.obj")  # a linked file: followed
+    import logging
+
+    seen = []
+    handler = logging.Handler()
+    handler.emit = lambda r: seen.append(r.getMessage())
+    logging.getLogger("t2s_data.datasets.folder").addHandler(handler)
+    try:
+        recs = get_reader("folder").list(DatasetConfig(root=root))
+    finally:
+        logging.getLogger("t2s_data.datasets.folder").removeHandler(handler)
+    assert [r.id for r in recs] == ["a/x", "linked/y", "z"]
+    assert any("a/loop" in m and "loop" in m for m in seen) and any("dead.obj" in m and "broken" in m for m in seen)
+
+
+def test_bad_cli_values_are_refused(small_store: Path, tmp_path: Path):
+    for w in ("0", "-3"):
+        out = _cli("render-view", "--store", small_store, "--workers", w)
+        assert out.exit_code == 2 and "--workers must be at least 1" in out.output, out.output
+    out = _cli("show", small_store, "--out", tmp_path)
+    assert out.exit_code == 2 and "is a folder" in out.output
+    out = _cli("show", small_store, "--out", tmp_path / "nope" / "x.png")
+    assert out.exit_code == 2 and "does not exist" in out.output
+    out = _cli("show", small_store, "--touch", "--mode", "foo", "--out", tmp_path / "x.png")
+    assert out.exit_code == 2 and "--mode must be one of grasp, poke" in out.output and "render-touch" not in out.output

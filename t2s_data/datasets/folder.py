@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..errors import ConfigError, DatasetError
 from ..meshio import MESH_SUFFIXES
+from ..store import safe_text
 from .base import DatasetConfig, MeshRecord, apply_limit, deterministic_split, read_split_json, require_root
 
 log = logging.getLogger(__name__)
@@ -16,15 +17,54 @@ _HOLDS = f"your mesh files ({' '.join(MESH_SUFFIXES)}), in subfolders or not"
 
 
 def _mesh_files(root: Path) -> list[Path]:
-    """Relative paths of the mesh files under ``root``; hidden files and folders are skipped."""
+    """Relative paths of the mesh files under ``root``; hidden files and folders are skipped.
+
+    Symbolic links are followed (to files and to folders); a link back into a folder already being
+    walked (a loop), a folder seen before through another link, and a broken link are skipped with
+    a warning that names them."""
+    import os
+
     suffixes = {s.lower() for s in MESH_SUFFIXES}
     out = []
-    for p in root.rglob("*"):
-        rel = p.relative_to(root)
-        if any(part.startswith(".") for part in rel.parts):
-            continue
-        if p.suffix.lower() in suffixes and p.is_file():
-            out.append(rel)
+    seen: set[tuple[int, int]] = set()
+    skipped: list[str] = []
+
+    def walk(folder: Path, rel: Path) -> None:
+        try:
+            st = folder.stat()
+        except OSError as exc:
+            skipped.append(f"{rel.as_posix() or '.'} ({exc.strerror or exc})")
+            return
+        key = (st.st_dev, st.st_ino)
+        if key in seen:
+            skipped.append(f"{safe_text(rel.as_posix())} (a link to a folder already listed: a loop or a duplicate)")
+            return
+        seen.add(key)
+        try:
+            entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        except OSError as exc:
+            skipped.append(f"{safe_text(rel.as_posix() or '.')} (unreadable: {exc.strerror or exc})")
+            return
+        for e in entries:
+            if e.name.startswith("."):
+                continue
+            p, r = folder / e.name, rel / e.name
+            try:
+                is_dir = e.is_dir(follow_symlinks=True)
+                is_file = e.is_file(follow_symlinks=True)
+            except OSError:
+                is_dir = is_file = False
+            if is_dir:
+                walk(p, r)
+            elif is_file:
+                if p.suffix.lower() in suffixes:
+                    out.append(r)
+            elif e.is_symlink():
+                skipped.append(f"{safe_text(r.as_posix())} (a broken symbolic link)")
+
+    walk(root, Path())
+    for s in skipped:
+        log.warning("folder: skipped %s", s)
     return out
 
 
@@ -34,14 +74,14 @@ def assign_ids(rels: list[Path]) -> dict[Path, str]:
     Files that differ only by suffix (``a/x.obj``, ``a/x.stl``) all keep their suffix, as
     does anything that would then still collide, so ids are unique.
     """
-    ids = {rel: rel.with_suffix("").as_posix() for rel in rels}
+    ids = {rel: safe_text(rel.with_suffix("").as_posix()) for rel in rels}
     while True:
         counts = Counter(ids.values())
-        clashing = [rel for rel, oid in ids.items() if counts[oid] > 1 and oid != rel.as_posix()]
+        clashing = [rel for rel, oid in ids.items() if counts[oid] > 1 and oid != safe_text(rel.as_posix())]
         if not clashing:
             return ids
         for rel in clashing:  # full relative paths are unique, so this terminates
-            ids[rel] = rel.as_posix()
+            ids[rel] = safe_text(rel.as_posix())
 
 
 class FolderReader:
@@ -65,7 +105,7 @@ class FolderReader:
                 f"pass the folder that holds {_HOLDS}"
             )
         ids = assign_ids(rels)
-        categories = {rel: (rel.parts[0] if len(rel.parts) > 1 else "") for rel in rels}
+        categories = {rel: (safe_text(rel.parts[0]) if len(rel.parts) > 1 else "") for rel in rels}
         if config.categories:
             present = sorted({c for c in categories.values() if c})
             unknown = [c for c in config.categories if c not in present]

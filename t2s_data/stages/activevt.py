@@ -357,7 +357,9 @@ def run(cfg: ImportConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     begin_stage(g, STAGE, cfg.identity(), execution.force)
     _ensure_arrays(g, cfg, n)
     todo = objects_to_do(g, STAGE, sdf_status)
-    skipped = n - len(todo)
+    # done before: ok already (objects without a T-SDF were just recorded failed; they are no skip)
+    done_before = int((g[f"status/{STAGE}"][:] == OK).sum()) if n else 0
+    skipped = done_before
     log.info("%s: %d objects, %d to import from %s", STAGE, n, len(todo), cfg.root)
     ok = run_objects(process_object, [(str(store), i, cfg) for i in todo], execution, progress)
     summary = stage_summary(g, STAGE)

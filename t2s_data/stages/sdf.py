@@ -16,7 +16,7 @@ from ..errors import ConfigError, MeshError
 from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_stage, check_workers,
-                     create_or_check_objects, open_group, stage_summary)
+                     create_or_check_objects, encode_source, open_group, stage_summary)
 
 log = logging.getLogger(__name__)
 
@@ -180,7 +180,7 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
         ids=[r.id for r in records],
         split=[r.split for r in records],
         category=[r.category for r in records],
-        source=[f"procedural:{r.procedural}" if r.procedural else str(r.path) for r in records],
+        source=[f"procedural:{r.procedural}" if r.procedural else encode_source(r.path) for r in records],
     )
     dataset = {"name": cfg.dataset, "root": str(cfg.data.root) if cfg.data.root else None,
                "categories": list(cfg.data.categories), "limit": cfg.data.limit,

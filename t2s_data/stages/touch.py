@@ -194,7 +194,9 @@ def _record(g, i: int):
     rid = str(g["ids"][i])
     if src.startswith("procedural:"):
         return MeshRecord(id=rid, path=None, procedural=src.split(":", 1)[1])
-    return MeshRecord(id=rid, path=Path(src))
+    from ..store import decode_source
+
+    return MeshRecord(id=rid, path=decode_source(src))
 
 
 def _arrays(cfg: TouchConfig, n: int) -> dict[str, tuple]:
@@ -318,7 +320,9 @@ def run(cfg: TouchConfig, execution: ExecConfig = ExecConfig(), progress=None) -
     begin_stage(g, stage, cfg.identity(), execution.force)
     _ensure_arrays(g, cfg, n, execution.force)
     todo = objects_to_do(g, stage, sdf_status)
-    skipped = n - len(todo)
+    # done before: ok already (objects without a T-SDF were just recorded failed; they are no skip)
+    done_before = int((g[f"status/{stage}"][:] == OK).sum()) if n else 0
+    skipped = done_before
     threads = kernel_threads_for(execution)
     log.info("%s: %d objects, %d to simulate", stage, n, len(todo))
     ok = run_objects(process_object, [(str(store), i, cfg, threads) for i in todo], execution, progress)

@@ -127,7 +127,9 @@ def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) ->
     g["view/rgb"].attrs.update({"source": "render-view", "frame": "simulator", **cfg.identity(),
                                 "camera": "pybullet computeViewMatrix(eye, target, up) + computeProjectionMatrixFOV"})
     todo = objects_to_do(g, STAGE, sdf_status)
+    # done before: ok already (objects without a T-SDF were just recorded failed; they are no skip)
+    done_before = int((g[f"status/{STAGE}"][:] == OK).sum()) if n else 0
     ok = run_objects(process_object, [(str(store), i, cfg) for i in todo], execution, progress)
     summary = stage_summary(g, STAGE)
-    return StageResult(STAGE, n, ok, summary["failed"], n - len(todo), time.perf_counter() - t0,
+    return StageResult(STAGE, n, ok, summary["failed"], done_before, time.perf_counter() - t0,
                        summary["failures"], store)

@@ -43,8 +43,21 @@ class EncodeConfig:
 def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any]]:
     from ..checkpoint import load_checkpoint, resolve_checkpoint
 
+    from ..errors import CheckpointError
+
     p = resolve_checkpoint(path).absolute()
     payload = load_checkpoint(p)
+    kind = payload.get("model_name", "vqvae")
+    if kind != "vqvae":  # refused before any object is touched (and before the store records it)
+        raise CheckpointError(f"checkpoint {p} holds a {kind!r} model, not a VQ-VAE; `t2s-data encode` needs a "
+                              "VQ-VAE run (`t2s-train vqvae --out RUN ...`, then --checkpoint RUN)")
+    try:
+        from ..models.vqvae import VQVAEConfig
+
+        VQVAEConfig.from_dict(dict(payload["model_config"]))
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {p} has no usable VQ-VAE model config ({type(exc).__name__}: {exc}); "
+                              "give the checkpoint of a `t2s-train vqvae` run") from None
     return p, sha256_file(p), dict(payload["model_config"])
 
 
