@@ -73,6 +73,9 @@ def clean_mesh(
     bad = ~np.isfinite(vertices[used]).all(axis=1)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} of {len(used)} used vertices have NaN or infinite coordinates")
+    span = float(np.ptp(vertices[used], axis=0).max())
+    if not 1e-100 <= span <= 1e100:  # areas and volumes of such a mesh under- or overflow float64
+        raise MeshError(f"mesh extent {span:.3g} (file units) is outside [1e-100, 1e100]; rescale the file")
     # merge exactly coincident vertices so that shared edges are shared by index
     uniq, inverse = np.unique(vertices[used], axis=0, return_inverse=True)
     remap = np.empty(len(vertices), dtype=np.int64)
