@@ -176,8 +176,6 @@ def pipeline_run(
     res = run(pipe, ExecConfig(workers=workers, scheduler=scheduler, progress=True),
               progress=lambda label: functools.partial(progress_bar, label), echo=console.print, on_step=summary)
     if res.failed:
-        from rich.markup import escape
-
         console.print(f"[bold red]error:[/] {escape(res.failed.error)}")
         console.print(f"fix it and rerun `t2s-data pipeline run {escape(str(file))}`: finished steps are skipped")
         raise typer.Exit(1)
@@ -192,8 +190,6 @@ def pipeline_status(
     sets: Optional[list[str]] = typer.Option(None, "--set", help="override a variable: NAME=VALUE (repeatable)"),
 ) -> None:
     """Each step's state (done, running, running?, pending, failed, conflict) with object counts."""
-    from rich.markup import escape
-
     from .pipeline import status
 
     pipe = _load_pipeline(file, sets, check_conflicts=False)
@@ -225,8 +221,6 @@ def info(
     if as_json:
         sys.stdout.write(json.dumps(data, indent=2) + "\n")
         return
-    from rich.markup import escape
-
     ds = data["dataset"]
     console.print(f"[bold]{escape(str(store))}[/]  data set [cyan]{escape(str(ds.get('name')))}[/]  "
                   f"{data['objects']} objects  splits {escape(str(data['splits']))}")
@@ -264,8 +258,6 @@ def verify(
 ) -> None:
     """Read every chunk of a store (checksums) and list the damaged objects; they are marked failed
     ("damaged: …") so that their stage's next run recomputes them. Exit 1 if anything is damaged."""
-    from rich.markup import escape
-
     from .integrity import verify_store
 
     rep = verify_store(store_location(store), mark=not check_only)

@@ -88,7 +88,9 @@ def stage_lock(location, stage: str, config: Any, force: bool) -> Iterator[None]
     location = as_location(location)
     try:
         exists = has_store(location)
-        if not exists and stage != "sdf":
+        from .store import in_process_only
+
+        if not exists and (stage != "sdf" or in_process_only(location)):  # nothing to protect yet / no other process
             yield  # no store: the stage itself says so
             return
         fs, root = _fs(location)
