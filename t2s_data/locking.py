@@ -86,26 +86,27 @@ def stage_lock(location, stage: str, config: Any, force: bool) -> Iterator[None]
     from .store import as_location, has_store
 
     location = as_location(location)
+    fs = mine = None
     try:
-        exists = has_store(location)
         from .store import in_process_only
 
-        if not exists and (stage != "sdf" or in_process_only(location)):  # nothing to protect yet / no other process
-            yield  # no store: the stage itself says so
-            return
-        fs, root = _fs(location)
-        ldir = f"{root}/{LOCK_DIR}"
-        me = {"stage": stage, "config": config, "force": bool(force), "host": socket.gethostname(),
-              "pid": os.getpid(), "started": time.time()}
-        import uuid
+        exists = has_store(location)
+        if exists or (stage == "sdf" and not in_process_only(location)):  # else nothing to protect yet
+            fs, root = _fs(location)
+            ldir = f"{root}/{LOCK_DIR}"
+            me = {"stage": stage, "config": config, "force": bool(force), "host": socket.gethostname(),
+                  "pid": os.getpid(), "started": time.time()}
+            import uuid
 
-        mine = f"{ldir}/{stage}@{me['host']}-{me['pid']}-{uuid.uuid4().hex[:8]}.json"
-        fs.makedirs(ldir, exist_ok=True)
-        fs.pipe_file(mine, json.dumps(me).encode())
+            mine = f"{ldir}/{stage}@{me['host']}-{me['pid']}-{uuid.uuid4().hex[:8]}.json"
+            fs.makedirs(ldir, exist_ok=True)
+            fs.pipe_file(mine, json.dumps(me).encode())
     except StoreError:
         raise
     except Exception as exc:  # an unwritable or odd location: the stage reports it with its own words
         log.debug("no lock taken on %s: %s", location, exc)
+        mine = None
+    if mine is None:
         yield
         return
     try:
