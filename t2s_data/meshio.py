@@ -28,7 +28,14 @@ def load_mesh(path: Path, max_faces: int = 5_000_000) -> tuple[np.ndarray, np.nd
     if path.stat().st_size == 0:
         raise MeshError("empty file (0 bytes)")
     try:
-        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+        try:
+            str(path).encode("utf-8")
+            loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+        except UnicodeEncodeError:  # a file name that is not UTF-8: read it through an open file
+            import io  # (bytes, not the file object: trimesh names the geometry after the file and hashes the name)
+
+            loaded = trimesh.load(io.BytesIO(path.read_bytes()), file_type=path.suffix.lstrip(".").lower(),
+                                  force="mesh", process=False, skip_materials=True)
     except Exception as exc:  # trimesh raises many types for unreadable files
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise MeshError(f"not a readable mesh ({type(exc).__name__}: {msg[:200]})") from exc
@@ -66,6 +73,9 @@ def clean_mesh(
     bad = ~np.isfinite(vertices[used]).all(axis=1)
     if bad.any():
         raise MeshError(f"{int(bad.sum())} of {len(used)} used vertices have NaN or infinite coordinates")
+    span = float(np.ptp(vertices[used], axis=0).max())
+    if not 1e-100 <= span <= 1e100:  # areas and volumes of such a mesh under- or overflow float64
+        raise MeshError(f"mesh extent {span:.3g} (file units) is outside [1e-100, 1e100]; rescale the file")
     # merge exactly coincident vertices so that shared edges are shared by index
     uniq, inverse = np.unique(vertices[used], axis=0, return_inverse=True)
     remap = np.empty(len(vertices), dtype=np.int64)

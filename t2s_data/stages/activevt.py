@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, MeshError, StoreError
+from ..locking import holds_store_lock
 from ..runner import ExecConfig
 from ..sensor import SensorConfig
 from ..store import OK, begin_stage, check_workers, has_store, open_group, open_store, stage_summary, store_location
@@ -128,9 +129,13 @@ class ActiveVTObject:
 
 
 def _load(path: Path, root: Path, pickled: bool = False):
+    from ..safeload import UnsafePickleError, load_npy
+
     rel = path.relative_to(root)
     try:
-        data = np.load(path, allow_pickle=pickled)
+        data = load_npy(path) if pickled else np.load(path, allow_pickle=False)
+    except UnsafePickleError as exc:
+        raise ActiveVTDataError(f"{rel} was not loaded: its pickle could run code ({exc})") from None
     except Exception as exc:  # numpy raises ValueError, OSError, EOFError, UnpicklingError ...
         raise ActiveVTDataError(f"{rel} is not a readable .npy ({type(exc).__name__}: {exc})") from exc
     if pickled:
@@ -260,14 +265,14 @@ def _check_no_other_source(g, store: Path) -> None:
 
 
 def _ensure_arrays(g, cfg: ImportConfig, n: int) -> None:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     for path, (shape, dtype, dims, attrs) in _array_specs(cfg, n).items():
         if path in g and (tuple(g[path].shape) != shape or str(g[path].dtype) != dtype):
             del g[path]  # only reached under --force (begin_stage refuses another config otherwise)
         if path not in g:
             g.create_array(path, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
         g[path].attrs.update({**attrs, "source": SOURCE})
     g[f"touch/{MODE}"].attrs.update({
         "mode": MODE, "source": SOURCE, "sensor": cfg.sensor.as_dict(), "frame": "canonical",
@@ -333,6 +338,7 @@ def process_object(store_path: str, index: int, cfg: ImportConfig) -> dict[str, 
         return {**record_failure(g, STAGE, index, exc, t0, log), "touches": 0}
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: ImportConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Import every object of the store that has an ok T-SDF; the others fail with the reason."""
     t0 = time.perf_counter()
@@ -351,7 +357,9 @@ def run(cfg: ImportConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     begin_stage(g, STAGE, cfg.identity(), execution.force)
     _ensure_arrays(g, cfg, n)
     todo = objects_to_do(g, STAGE, sdf_status)
-    skipped = n - len(todo)
+    # done before: ok already (objects without a T-SDF were just recorded failed; they are no skip)
+    done_before = int((g[f"status/{STAGE}"][:] == OK).sum()) if n else 0
+    skipped = done_before
     log.info("%s: %d objects, %d to import from %s", STAGE, n, len(todo), cfg.root)
     ok = run_objects(process_object, [(str(store), i, cfg) for i in todo], execution, progress)
     summary = stage_summary(g, STAGE)

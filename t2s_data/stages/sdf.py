@@ -13,9 +13,10 @@ import numpy as np
 
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
+from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_stage, check_workers,
-                     create_or_check_objects, open_group, stage_summary)
+                     create_or_check_objects, encode_source, open_group, stage_summary)
 
 log = logging.getLogger(__name__)
 
@@ -94,11 +95,15 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
         "mesh_faces": ((n,), "int64", (1,), ["object"]),
         "mesh_boundary_edges": ((n,), "int64", (1,), ["object"]),
     }
+    from ..integrity import checksummed, reset_damaged
+
     for name, (shape, dtype, chunks, dims) in specs.items():
         if name not in g:
-            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims)
+            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims,
+                           compressors=checksummed())
     if "source_sha256" not in g:
-        g.create_array("source_sha256", shape=(n,), dtype=str, chunks=(1,), fill_value="", dimension_names=["object"])
+        g.create_array("source_sha256", shape=(n,), dtype=str, chunks=(1,), fill_value="", dimension_names=["object"],
+                       compressors=checksummed())
     want = {
         "grid_origin": origin.tolist(),
         "voxel_size": h,
@@ -111,13 +116,14 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
     if "sdf" in g and (g["sdf"].shape != (n, R, R, R) or str(g["sdf"].dtype) != cfg.dtype):
         del g["sdf"]  # only reached under --force (begin_stage refuses otherwise)
     if "sdf" not in g:
-        from zarr.codecs import BloscCodec
+        from zarr.codecs import BloscCodec, Crc32cCodec
 
         g.create_array(
             "sdf", shape=(n, R, R, R), dtype=cfg.dtype, chunks=(1, R, R, R), fill_value=0,
-            dimension_names=["object", "x", "y", "z"], compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")],
+            dimension_names=["object", "x", "y", "z"], compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()],
         )
     g["sdf"].attrs.update(want)
+    reset_damaged(g, STAGE)  # finished objects whose chunks were lost are redone
 
 
 def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
@@ -159,6 +165,7 @@ def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads:
         return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0}
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Run the stage.
 
@@ -173,7 +180,7 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
         ids=[r.id for r in records],
         split=[r.split for r in records],
         category=[r.category for r in records],
-        source=[f"procedural:{r.procedural}" if r.procedural else str(r.path) for r in records],
+        source=[f"procedural:{r.procedural}" if r.procedural else encode_source(r.path) for r in records],
     )
     dataset = {"name": cfg.dataset, "root": str(cfg.data.root) if cfg.data.root else None,
                "categories": list(cfg.data.categories), "limit": cfg.data.limit,

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import ConfigError, MeshError, StoreError
 from ..hand import FINGERS, HandConfig
+from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for
 from ..sensor import SensorConfig, quantise_depth
 from ..sim import GraspConfig
@@ -193,7 +194,9 @@ def _record(g, i: int):
     rid = str(g["ids"][i])
     if src.startswith("procedural:"):
         return MeshRecord(id=rid, path=None, procedural=src.split(":", 1)[1])
-    return MeshRecord(id=rid, path=Path(src))
+    from ..store import decode_source
+
+    return MeshRecord(id=rid, path=decode_source(src))
 
 
 def _arrays(cfg: TouchConfig, n: int) -> dict[str, tuple]:
@@ -226,7 +229,7 @@ def _arrays(cfg: TouchConfig, n: int) -> dict[str, tuple]:
 
 
 def _ensure_arrays(g, cfg: TouchConfig, n: int, force: bool) -> None:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     base = f"touch/{cfg.mode}"
     if base in g and g[base].attrs.get("source") == "activevt" and not force:
@@ -239,7 +242,7 @@ def _ensure_arrays(g, cfg: TouchConfig, n: int, force: bool) -> None:
         if path not in g:
             g.create_array(path, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], fill_value=0, dimension_names=dims,
                            compressors=[BloscCodec(cname="zstd", clevel=5,
-                                                   shuffle="bitshuffle" if dtype == "uint16" else "shuffle")])
+                                                   shuffle="bitshuffle" if dtype == "uint16" else "shuffle"), Crc32cCodec()])
         g[path].attrs.update(attrs)
     g[base].attrs.update({"source": "render-touch", "mode": cfg.mode, "sensor": cfg.sensor.as_dict(), "frame": "canonical",
                           "depth_frame": "sensor camera, metres x 1e6 stored as uint16",
@@ -303,6 +306,7 @@ def require_sdf(g, store) -> np.ndarray:
     return g["status/sdf"][:] if n else np.zeros(0, np.uint8)
 
 
+@holds_store_lock(lambda cfg: stage_name(cfg.mode))
 def run(cfg: TouchConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Run the stage on every object with an ok T-SDF; objects without one fail with the reason."""
     cfg.validate()
@@ -316,7 +320,9 @@ def run(cfg: TouchConfig, execution: ExecConfig = ExecConfig(), progress=None) -
     begin_stage(g, stage, cfg.identity(), execution.force)
     _ensure_arrays(g, cfg, n, execution.force)
     todo = objects_to_do(g, stage, sdf_status)
-    skipped = n - len(todo)
+    # done before: ok already (objects without a T-SDF were just recorded failed; they are no skip)
+    done_before = int((g[f"status/{stage}"][:] == OK).sum()) if n else 0
+    skipped = done_before
     threads = kernel_threads_for(execution)
     log.info("%s: %d objects, %d to simulate", stage, n, len(todo))
     ok = run_objects(process_object, [(str(store), i, cfg, threads) for i in todo], execution, progress)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, MeshError
+from ..locking import holds_store_lock
 from ..runner import ExecConfig
 from ..store import OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
 from ._common import objects_to_do, record_failure, run_objects
@@ -99,8 +100,9 @@ def process_object(store_path: str, index: int, cfg: ViewConfig) -> dict[str, An
         return record_failure(g, STAGE, index, exc, t0, log)
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     cfg.validate()
     t0 = time.perf_counter()
@@ -121,11 +123,13 @@ def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) ->
     if "view/rgb" not in g:
         g.create_array("view/rgb", shape=shape, dtype="uint8", chunks=(1,) + shape[1:], fill_value=0,
                        dimension_names=["object", "v", "u", "rgb"],
-                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
     g["view/rgb"].attrs.update({"source": "render-view", "frame": "simulator", **cfg.identity(),
                                 "camera": "pybullet computeViewMatrix(eye, target, up) + computeProjectionMatrixFOV"})
     todo = objects_to_do(g, STAGE, sdf_status)
+    # done before: ok already (objects without a T-SDF were just recorded failed; they are no skip)
+    done_before = int((g[f"status/{STAGE}"][:] == OK).sum()) if n else 0
     ok = run_objects(process_object, [(str(store), i, cfg) for i in todo], execution, progress)
     summary = stage_summary(g, STAGE)
-    return StageResult(STAGE, n, ok, summary["failed"], n - len(todo), time.perf_counter() - t0,
+    return StageResult(STAGE, n, ok, summary["failed"], done_before, time.perf_counter() - t0,
                        summary["failures"], store)

@@ -26,6 +26,7 @@ import numpy as np
 from t2s_data.charts import SOURCES, array_name, assemble, chart_info, stage_name  # noqa: F401
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
+from t2s_data.locking import holds_store_lock
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
 from t2s_data.stages.sdf import StageResult
 from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
@@ -213,9 +214,10 @@ def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any], dict[str, A
     return p, sha256_file(p), dict(payload["model_config"]), dict(payload["chart"])
 
 
+@holds_store_lock(lambda cfg: cfg.stage)
 def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Write the charts of every object whose touch stage is ok and whose charts stage is not yet ok."""
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     from ..checkpoint import resolve_device
 
@@ -228,7 +230,7 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
         raise StoreError(f"store {store} has no touches (`touch/{cfg.mode}`); run "
                          f"`t2s-data render-touch --store {store} --mode {cfg.mode}` first")
     device = str(resolve_device(cfg.device))
-    attrs: dict[str, Any] = {"source": cfg.source, "mode": cfg.mode, "frame": "canonical",
+    attrs: dict[str, Any] = {"stage": cfg.stage, "source": cfg.source, "mode": cfg.mode, "frame": "canonical",
                              "channels": ["x", "y", "z", "status"],
                              "status_codes": {"2": "touch", "1": "no touch (vertices at the sensor position)",
                                               "0": "no intersection (zeros)"},
@@ -257,16 +259,28 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     if cfg.array not in g:
         g.create_array(cfg.array, shape=shape, dtype="float32", chunks=(1, A, F, 25, 4), fill_value=0,
                        dimension_names=["object", "action", "finger", "vertex", "channel"],
-                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
     g[cfg.array].attrs.update(attrs)
     begin_stage(g, cfg.stage, identity, execution.force)
     tname = f"status/touch-{cfg.mode}"
     if tname in g:
         touch_ok = g[tname][:] == OK
+        upstream = [f"touch-{cfg.mode}"]
     elif "status/import-activevt" in g:
         touch_ok = g["status/import-activevt"][:] == OK
+        upstream = ["import-activevt"]
     else:
         touch_ok = np.ones(n, bool)
+        upstream = []
+    from t2s_data.integrity import reset_damaged
+    from t2s_data.lineage import stale_mask, sync_inputs
+
+    reset_damaged(g, cfg.stage)  # finished objects whose chunks were lost are redone
+
+    stale_touch = stale_mask(g, upstream[0]) if upstream else None
+    if stale_touch is not None:
+        touch_ok &= ~stale_touch  # touches computed from an older T-SDF are no input: rerun render-touch
+    sync_inputs(g, cfg.stage, upstream)  # charts of changed touches are stale: redone below
     status = g[f"status/{cfg.stage}"][:] if n else np.zeros(0, np.uint8)
     skipped = int(((status == OK) & touch_ok).sum())
     for i in np.flatnonzero(~touch_ok):

@@ -17,6 +17,7 @@ import numpy as np
 
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
+from t2s_data.locking import holds_store_lock
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
 from t2s_data.stages.sdf import StageResult
 from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
@@ -42,8 +43,21 @@ class EncodeConfig:
 def _checkpoint_info(path: Path) -> tuple[Path, str, dict[str, Any]]:
     from ..checkpoint import load_checkpoint, resolve_checkpoint
 
+    from ..errors import CheckpointError
+
     p = resolve_checkpoint(path).absolute()
     payload = load_checkpoint(p)
+    kind = payload.get("model_name", "vqvae")
+    if kind != "vqvae":  # refused before any object is touched (and before the store records it)
+        raise CheckpointError(f"checkpoint {p} holds a {kind!r} model, not a VQ-VAE; `t2s-data encode` needs a "
+                              "VQ-VAE run (`t2s-train vqvae --out RUN ...`, then --checkpoint RUN)")
+    try:
+        from ..models.vqvae import VQVAEConfig
+
+        VQVAEConfig.from_dict(dict(payload["model_config"]))
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {p} has no usable VQ-VAE model config ({type(exc).__name__}: {exc}); "
+                              "give the checkpoint of a `t2s-train vqvae` run") from None
     return p, sha256_file(p), dict(payload["model_config"])
 
 
@@ -61,7 +75,7 @@ def check_compatible(model_config: dict[str, Any], sdf_shape: tuple[int, ...], c
 
 
 def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict, ckpt: Path, force: bool) -> None:
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     c, r = latent_shape[0], latent_shape[1]
     want = {"latent": ((n, *latent_shape), "float32", (1, *latent_shape), ["object", "channel", "x", "y", "z"]),
@@ -82,7 +96,7 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
                                  f"{sha[:12]}… ({ckpt}); use --force to re-encode every object with the new one")
         if name not in g:
             g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")])
+                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
         g[name].attrs.update({**attrs, **({"n_embed": model_config.get("n_embed")} if name == "latent_codes" else {})})
 
 
@@ -160,6 +174,7 @@ def process_batch(store_path: str, indices: list[int], ckpt: str, sha: str, devi
             "seconds": time.perf_counter() - t0}
 
 
+@holds_store_lock(lambda cfg: STAGE)
 def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) -> StageResult:
     """Encode every object with an ok T-SDF whose `encode` status is not ok; record the rest as failed."""
     from ..checkpoint import resolve_device
@@ -184,6 +199,11 @@ def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     identity = {"checkpoint_sha256": sha, "model_config": model_config, "latent_shape": list(latent_shape)}
     _ensure_arrays(g, n, latent_shape, sha, model_config, ckpt, execution.force)
     begin_stage(g, STAGE, identity, execution.force)
+    from t2s_data.integrity import reset_damaged
+    from t2s_data.lineage import sync_inputs
+
+    reset_damaged(g, STAGE)  # finished objects whose chunks were lost are redone
+    sync_inputs(g, STAGE, ["sdf"])  # latents of a changed T-SDF are stale: reset to pending, redone below
     sdf_status = g["status/sdf"][:] if n else np.zeros(0, np.uint8)
     status = g[f"status/{STAGE}"][:] if n else np.zeros(0, np.uint8)
     skipped = int(((status == OK) & (sdf_status == OK)).sum())
