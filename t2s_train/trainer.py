@@ -244,6 +244,9 @@ class Recipe:
         """Extra checkpoint fields (model weights, optimiser, step and train_config are the Trainer's)."""
         return {}
 
+    def before_save(self, t: "Trainer") -> None:
+        """Called before each step checkpoint is written (e.g. to refresh BatchNorm statistics)."""
+
     def after_update(self, t: "Trainer", step: int, metrics: dict[str, Any]) -> dict[str, Any]:
         """Metrics of a finished step (1-based ``step``) beyond the loss; ``"_log": True`` forces a row."""
         return metrics
@@ -314,9 +317,11 @@ class Trainer:
         of ``loss_fn`` (the loss averaged over micro-batches as ``loss``)."""
         opt = self.optimizer
         lr = self.lr(step)
-        if lr is not None:
+        if lr is not None:  # every group follows the schedule relative to its own initial rate
+            base = float(self.cfg.lr)
             for group in opt.param_groups:
-                group["lr"] = lr
+                start = group.setdefault("initial_lr", group["lr"])
+                group["lr"] = lr if start == base else start * (lr / base)
         parts = int(self.opt("grad_accum", 1) or 1)
         micro = split_batch(batch, parts)
         metrics: dict[str, Any] = {}
@@ -379,6 +384,7 @@ class Trainer:
     def save(self, step: int) -> Path:
         from .checkpoint import metrics_io, save_checkpoint
 
+        self.recipe.before_save(self)
         path = self.out / checkpoint_name(step)
         save_checkpoint(path, self._payload(step))
         metrics_io(self.out / "metrics.csv", self.recipe.columns, self.rows)
@@ -431,6 +437,8 @@ class Trainer:
         if float(self.opt("ema", 0.0) or 0.0) > 0:
             self.ema = EMA(self.model, float(cfg.ema))
         step = 0
+        for group in self.optimizer.param_groups:  # the schedule's reference (saved with the optimiser)
+            group.setdefault("initial_lr", group["lr"])
         if ck is not None:
             r.check_resume(self, ck, latest)
             self.model.load_state_dict(ck["model"])

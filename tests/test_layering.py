@@ -15,6 +15,7 @@ import pytest
 DATA = Path(__file__).parent / "data"
 FINGERPRINT = DATA / "tiny-pipeline-fingerprint.json"
 VOLATILE_COLUMNS = {"seconds", "time", "wall", "elapsed"}  # wall-clock columns of metrics.csv
+LINEAGE = "inputs/"  # what each object was computed from (t2s_data.lineage: digests of installed mesh files)
 
 
 def _array_print(a: np.ndarray) -> dict:
@@ -38,6 +39,8 @@ def _store_print(path: Path) -> dict:
 
     def walk(grp, prefix=""):
         for name, arr in sorted(grp.arrays()):
+            if (prefix + name).startswith(LINEAGE):
+                continue
             out[prefix + name] = _array_print(arr[...])
         for name, sub in sorted(grp.groups()):
             walk(sub, f"{prefix}{name}/")

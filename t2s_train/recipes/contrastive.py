@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -39,6 +37,7 @@ import torch
 
 from ..data import QUERY_MODALITIES, ChartLatentDataset
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +73,7 @@ def view_preset(preset: str) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class ContrastiveTrainConfig:
+class ContrastiveTrainConfig(TrainingOptions):
     """Everything that determines a contrastive training run (written to config.json)."""
 
     store: Path
@@ -117,6 +116,7 @@ class ContrastiveTrainConfig:
                    moco=moco, modality=modality, view=view, **kw)
 
     def validate(self) -> None:
+        self.validate_training()
         if self.modality not in MODALITIES:
             raise ConfigError(f"--modality must be one of {', '.join(MODALITIES)}, got {self.modality!r}")
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "max_grasps"):
@@ -147,10 +147,9 @@ class ContrastiveTrainConfig:
         return cls.from_dict(json.loads((p / "config.json" if p.is_dir() else p).read_text()))
 
     def identity(self) -> dict[str, Any]:
-        d = self.to_dict()
-        for k in ("steps", "device", "out", "store", "vqvae", "ckpt_every", "val_every", "log_every"):
-            d.pop(k)
-        return d
+        """What a resumed run must share with the stored one (steps may grow; device, cadences and the
+        retention may change; the store is checked by the Trainer's run.json)."""
+        return identity_of(self, ("steps", "out", "store", "vqvae"))
 
 
 @dataclass(frozen=True)
@@ -248,93 +247,84 @@ def retrieval_top1(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 
     return float((top == torch.arange(len(ds))).float().mean()), 1.0 / len(ds)
 
 
+class ContrastiveRecipe(Recipe):
+    """The contrastive encoder's part of a Trainer run: (query, latent) batches and the MoCo loss (Eq. 3)."""
+
+    name = MODEL_NAME
+    columns = METRIC_COLUMNS
+
+    def __init__(self, cfg: "ContrastiveTrainConfig"):
+        super().__init__(cfg)
+        self.reads = ("encode", "view" if cfg.modality == "view" else "charts")
+
+    def prepare(self, t: Trainer) -> None:
+        from ..runs import vqvae_for_latents
+
+        cfg = self.cfg
+        ds = self.ds = ChartLatentDataset(cfg.store, "train", cfg.modality)
+        what = f"an ok latent and {SOURCES[cfg.modality]}"
+        if len(ds) == 0:
+            raise StoreError(f"store {cfg.store} has no object in the train split with {what}; see `t2s-data info`")
+        if len(ds) < 2:
+            raise StoreError(f"store {cfg.store} has {len(ds)} train object with {what}; contrastive "
+                             "training needs at least 2 (negatives, BatchNorm)")
+        self.val = ChartLatentDataset(cfg.store, "val", cfg.modality)
+        self.vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
+        if cfg.modality == "touch" and cfg.max_grasps > ds.info["actions"]:
+            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
+
+    def build(self, t: Trainer, ck) -> None:
+        cfg = self.cfg
+        torch.manual_seed(cfg.seed)
+        t.model = build_model(cfg, self.ds.latent_shape, 1.0 / max(self.ds.latent_std(), 1e-8)).to(t.device)
+        self.params = [p for p in t.model.parameters() if p.requires_grad]
+        t.optimizer = torch.optim.Adam(self.params, lr=cfg.lr)
+
+    def check_resume(self, t: Trainer, ck, path: Path) -> None:
+        if ck.get("model_config") != t.model.model_config():
+            raise CheckpointError(f"{path} holds another model config than --out's config.json (e.g. another "
+                                  "store's latent size); choose a new --out")
+
+    def before_save(self, t: Trainer) -> None:
+        precise_bn(t.model, self.ds, self.cfg.max_grasps)
+
+    def payload(self, t: Trainer) -> dict[str, Any]:
+        ds, cfg = self.ds, self.cfg
+        return {"vqvae_checkpoint": str(self.vq_ckpt), "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
+                "latent_shape": list(ds.latent_shape), "fingers": ds.info["fingers"], "actions": ds.info["actions"],
+                "max_grasps": cfg.max_grasps, "modality": cfg.modality}
+
+    def batches(self, t: Trainer, start_step: int):
+        from ..data import StepBatchSampler
+
+        cfg = self.cfg
+        self.sampler = StepBatchSampler(len(self.ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=start_step)
+        yield from t.loader(self.ds, self.sampler)
+
+    def loss(self, t: Trainer, batch, step: int):
+        cfg = self.cfg
+        gen = step_generator(cfg.seed, step)
+        x = query_inputs(cfg.modality, batch[cfg.modality], cfg.max_grasps, gen, min_grasps=cfg.min_grasps)
+        res = t.model.loss(x.to(t.device), batch["latent"].to(t.device), batch["index"].to(t.device))
+        return res["loss"], {k: float(v.detach()) for k, v in res.items()}
+
+    def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
+        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m}
+
+    def validate(self, t: Trainer, step: int) -> dict[str, Any]:
+        precise_bn(t.model, self.ds, self.cfg.max_grasps)
+        top1, chance = retrieval_top1(t.model, self.val, self.cfg.max_grasps)
+        return {"val_top1": top1, "val_chance": chance}
+
+
 def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = None) -> ContrastiveResult:
     """Train (or resume) the contrastive touch / view encoder of ``cfg`` (one process: docs/distributed.md)."""
-    from ..distributed import require_single_process
-
-    require_single_process("t2s-train contrastive", "MoCo's queue and momentum encoder would need keys gathered "
-                                                    "from every rank")
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
-                              resolve_device, save_checkpoint)
-    from ..data import StepBatchSampler
-    from ..runs import vqvae_for_latents
-
     cfg.validate()
-    t0 = time.perf_counter()
-    device = resolve_device(cfg.device)
-    ds = ChartLatentDataset(cfg.store, "train", cfg.modality)
-    what = f"an ok latent and {SOURCES[cfg.modality]}"
-    if len(ds) == 0:
-        raise StoreError(f"store {cfg.store} has no object in the train split with {what}; see `t2s-data info`")
-    if len(ds) < 2:
-        raise StoreError(f"store {cfg.store} has {len(ds)} train object with {what}; contrastive "
-                         "training needs at least 2 (negatives, BatchNorm)")
-    val = ChartLatentDataset(cfg.store, "val", cfg.modality)
-    vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
-    if cfg.modality == "touch" and cfg.max_grasps > ds.info["actions"]:
-        raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
-    out = open_run_folder(cfg)
-
-    torch.manual_seed(cfg.seed)
-    latest = latest_checkpoint(out)
-    ck = load_checkpoint(latest) if latest is not None else None
-    model = build_model(cfg, ds.latent_shape, 1.0 / max(ds.latent_std(), 1e-8)).to(device)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    step = 0
-    if ck is not None:
-        if ck.get("model_config") != model.model_config():
-            raise CheckpointError(f"{latest} holds another model config than --out's config.json (e.g. another "
-                                  "store's latent size); choose a new --out")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step = int(ck["step"])
-    resumed_from = step
-    rows = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
-    sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=step)
-    loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, num_workers=0)
-    ck_path, last = latest, {}
-
-    def checkpoint(s: int) -> Path:
-        precise_bn(model, ds, cfg.max_grasps)
-        p = out / checkpoint_name(s)
-        save_checkpoint(p, {"model_name": MODEL_NAME, "model_config": model.model_config(),
-                            "model": model.state_dict(), "optimizer": opt.state_dict(), "step": s,
-                            "train_config": cfg.to_dict(), "vqvae_checkpoint": str(vq_ckpt),
-                            "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
-                            "latent_shape": list(ds.latent_shape), "fingers": ds.info["fingers"],
-                            "actions": ds.info["actions"], "max_grasps": cfg.max_grasps,
-                            "modality": cfg.modality})
-        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
-        return p
-
-    model.train()
-    with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        for batch in loader:
-            gen = step_generator(cfg.seed, step)
-            x = query_inputs(cfg.modality, batch[cfg.modality], cfg.max_grasps, gen, min_grasps=cfg.min_grasps)
-            res = model.loss(x.to(device), batch["latent"].to(device), batch["index"].to(device))
-            opt.zero_grad(set_to_none=True)
-            res["loss"].backward()
-            opt.step()
-            step += 1
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr,
-                    **{k: float(v.detach()) for k, v in res.items()}}
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                precise_bn(model, ds, cfg.max_grasps)
-                last["val_top1"], last["val_chance"] = retrieval_top1(model, val, cfg.max_grasps)
-            if step % cfg.log_every == 0 or step == cfg.steps or "val_top1" in last:
-                rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
-                             "seconds": f"{time.perf_counter() - t0:.2f}"})
-            if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                ck_path = checkpoint(step)
-            advance(1)
-    if ck_path is None:
-        raise CheckpointError(f"no checkpoint was written to {out}")
-    if step == resumed_from and rows:
-        last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
-    return ContrastiveResult(out, step, resumed_from, ck_path, last, time.perf_counter() - t0,
-                             sum(p.numel() for p in params))
+    recipe = ContrastiveRecipe(cfg)
+    res = Trainer(cfg, recipe, progress, single_process="MoCo's queue and momentum encoder would need keys "
+                                                        "gathered from every rank").fit()
+    return ContrastiveResult(res.out, res.step, res.resumed_from, res.checkpoint, res.metrics, res.seconds,
+                             sum(p.numel() for p in recipe.params))
 
 
 # ---------------------------------------------------------------------------------------------------

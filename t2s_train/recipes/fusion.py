@@ -25,8 +25,7 @@ point readers are ``t2s_train.data``'s.
 from __future__ import annotations
 
 import json
-import time
-from contextlib import nullcontext
+import logging
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -38,6 +37,9 @@ import torch.nn.functional as F
 from ..data import TOUCH_MODE, FusionDataset
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..runs import check_latent_compat, load_run, vqvae_for_latents
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+
+log = logging.getLogger(__name__)
 
 MODEL_NAME = "fusion"
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "lambda", "val_l1", "val_l1_vqvae", "val_near_touch",
@@ -54,7 +56,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 
 
 @dataclass(frozen=True)
-class FusionTrainConfig:
+class FusionTrainConfig(TrainingOptions):
     store: Path
     out: Path
     vqvae: Path
@@ -85,6 +87,7 @@ class FusionTrainConfig:
         return cls(store=Path(store), out=Path(out), vqvae=Path(vqvae), preset=preset, fusion=fusion, **kw)
 
     def validate(self) -> None:
+        self.validate_training()
         for name in ("steps", "batch_size", "ckpt_every", "val_every", "log_every", "max_grasps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(self, name)}")
@@ -115,10 +118,9 @@ class FusionTrainConfig:
         return cls.from_dict(json.loads((p / "config.json" if p.is_dir() else p).read_text()))
 
     def identity(self) -> dict[str, Any]:
-        d = self.to_dict()
-        for k in ("steps", "device", "out", "store", "vqvae", "ckpt_every", "val_every", "log_every"):
-            d.pop(k)
-        return d
+        """What a resumed run must share with the stored one (steps may grow; device, cadences and the
+        retention may change; the store is checked by the Trainer's run.json)."""
+        return identity_of(self, ("steps", "out", "store", "vqvae"))
 
 
 @dataclass(frozen=True)
@@ -204,110 +206,147 @@ def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device, band: int
     return {k: float(np.mean(v)) if v else float("nan") for k, v in out.items()}
 
 
+def save_preview(model, vqvae, ds: FusionDataset, device, path: Path, grasps: int, n: int = 3,
+                 title: str = "") -> Path | None:
+    """PNG: for the first ``n`` objects of ``ds``, the stored T-SDF, the VQ-VAE's decoding of the latent and
+    the fusion decoder's with the touches of the first ``grasps`` grasps (their contact points in black)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from t2s_data.preview import marching_cubes_mesh, render_mesh
+
+    n = min(n, len(ds))
+    if n == 0:
+        return None
+    was = model.training
+    model.eval()
+    fig = Figure(figsize=(9.6, 3.2 * n), dpi=80)
+    FigureCanvasAgg(fig)
+    acts = list(range(min(grasps, ds.actions)))
+    for j in range(n):
+        it = ds[j]
+        occ = occupancy_batch(it["points"][None], it["status"][None], [acts], ds.resolution, ds.origin, ds.voxel)
+        with torch.no_grad():
+            z = it["latent"][None].to(device)
+            fused = model(z, occ.to(device))[0, 0].cpu().numpy()
+            plain = vqvae.decode(z.to(next(vqvae.parameters()).device))[0, 0].float().cpu().numpy()
+        pts = it["points"][acts][it["status"][acts] == 2].reshape(-1, 3).numpy() if len(acts) else np.zeros((0, 3))
+        for col, (sdf, label) in enumerate(((it["sdf"].numpy(), "stored T-SDF"), (plain, "VQ-VAE decoder"),
+                                            (fused, f"fusion, {len(acts)} grasps"))):
+            ax = fig.add_subplot(n, 3, 3 * j + col + 1, projection="3d")
+            try:
+                v, f = marching_cubes_mesh(sdf, ds.origin, ds.voxel)
+                render_mesh(ax, v, f, color=(0.6, 0.7, 0.9) if col == 0 else (0.9, 0.65, 0.5))
+            except ValueError:  # no zero crossing
+                render_mesh(ax, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+            if col == 2 and len(pts):
+                ax.scatter(*pts[::8].T, s=0.5, c="k")
+            ax.set_title(f"object {int(it['index'])}: {label}", fontsize=8)
+    model.train(was)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
+
+
+class FusionRecipe(Recipe):
+    """The fusion decoder's part of a Trainer run: latents + voxelised touches → T-SDF, L1 (Eq. 4)."""
+
+    name = MODEL_NAME
+    columns = METRIC_COLUMNS
+    reads = ("encode", "sdf", "touch-grasp", "import-activevt")
+    best = ("val_l1", "min")
+
+    def prepare(self, t: Trainer) -> None:
+        cfg = self.cfg
+        ds = self.ds = FusionDataset(cfg.store, "train")
+        self.val = FusionDataset(cfg.store, "val")
+        if len(ds) == 0:
+            raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and grasps; see "
+                             "`t2s-data info`")
+        if cfg.max_grasps > ds.actions:
+            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.actions} actions")
+        vq_run = load_run(vqvae_for_latents(cfg.vqvae, ds.latent_attrs), t.device, kind="vqvae")
+        self.vqvae, self.vq_ckpt = vq_run.model, vq_run.path
+        check_latent_compat(self.vqvae.config, ds.latent_shape, cfg.store)
+        if self.vqvae.config.resolution != ds.resolution:
+            raise CheckpointError(f"the VQ-VAE decodes {self.vqvae.config.resolution}³, the store's T-SDFs are "
+                                  f"{ds.resolution}³")
+        if len(ds) < t.dist.world_size:
+            raise ConfigError(f"{len(ds)} training objects cannot be shared by {t.dist.world_size} data-parallel "
+                              "ranks")
+
+    def build(self, t: Trainer, ck) -> None:
+        from .. import distributed as ddp
+        from ..models.fusion import FusionConfig, FusionDecoder
+
+        cfg = self.cfg
+        torch.manual_seed(cfg.seed)
+        model = t.model = FusionDecoder.from_vqvae(self.vqvae, FusionConfig.from_dict(cfg.fusion)).to(t.device)
+        lams = [f.lam for f in model.fuse]
+        rest = [p for p in model.parameters() if all(p is not q for q in lams)]
+        t.optimizer = torch.optim.Adam([{"params": rest}, {"params": lams, "lr": cfg.lambda_lr or cfg.lr}], lr=cfg.lr)
+        self.net, self.model = ddp.wrap(model, t.dist, t.device), model
+
+    def check_resume(self, t: Trainer, ck, path: Path) -> None:
+        if ck.get("model_config") != t.model.model_config():
+            raise CheckpointError(f"{path} holds another model config (another VQ-VAE?); choose a new --out")
+
+    def payload(self, t: Trainer) -> dict[str, Any]:
+        return {"vqvae_checkpoint": str(self.vq_ckpt), "latent_sha256": self.ds.latent_attrs.get("checkpoint_sha256"),
+                "latent_shape": list(self.ds.latent_shape), "touch_mode": TOUCH_MODE}
+
+    def batches(self, t: Trainer, start_step: int):
+        from .. import distributed as ddp
+        from ..data import StepBatchSampler
+
+        cfg = self.cfg
+        self.sampler = StepBatchSampler(len(self.ds), cfg.batch_size * t.dist.world_size, cfg.seed, cfg.steps,
+                                        start_step=start_step)
+        yield from t.loader(self.ds, ddp.ShardedBatches(self.sampler, t.dist))
+
+    def loss(self, t: Trainer, batch, step: int):
+        from .. import distributed as ddp
+
+        cfg, ds, device = self.cfg, self.ds, t.device
+        gen = step_generator(ddp.rank_seed(cfg.seed, t.dist), step)
+        B = batch["latent"].shape[0]
+        counts = torch.randint(cfg.min_grasps, cfg.max_grasps + 1, (B,), generator=gen)
+        acts = [torch.randperm(ds.actions, generator=gen)[: int(c)].tolist() for c in counts]
+        occ = occupancy_batch(batch["points"], batch["status"], acts, ds.resolution, ds.origin, ds.voxel)
+        z = mix_latents(ds, batch, cfg.latent_mix, gen) if cfg.latent_mix > 0 else batch["latent"]
+        pred = self.net(z.to(device), occ.to(device))[:, 0]
+        err = (pred - batch["sdf"].to(device)).abs()
+        if cfg.touch_weight > 0:  # voxels near the touches: where the touch branch has something to say
+            near = F.max_pool3d(occ.to(device), 2 * cfg.touch_band + 1, stride=1, padding=cfg.touch_band)[:, 0]
+            err = err * (1 + cfg.touch_weight * near)
+        loss = err.mean()
+        return loss, {"loss": ddp.mean(float(loss.detach()), t.dist, device)}
+
+    def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
+        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m,
+                "lambda": float(np.mean(t.model.lambdas))}
+
+    def validate(self, t: Trainer, step: int) -> dict[str, Any]:
+        if not t.dist.is_main:
+            return {}
+        return evaluate(t.model, self.vqvae, self.val, self.cfg.max_grasps, t.device, self.cfg.touch_band)
+
+    def preview(self, t: Trainer, step: int) -> Path | None:
+        return save_preview(t.model, self.vqvae, self.val if len(self.val) else self.ds, t.device,
+                            t.out / f"preview-step-{step:09d}.png", self.cfg.max_grasps,
+                            title=f"fusion ({self.cfg.preset}) step {step}")
+
+
 def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) -> FusionResult:
     """Train (or resume) the fusion decoder of ``cfg``.
 
     Under ``torchrun`` the run is data-parallel (t2s_train/distributed.py): each rank takes its share
     of a global batch of world_size × batch_size objects, rank 0 validates and writes the run folder.
     """
-    from .. import distributed as ddp
-    from ..checkpoint import resolve_device
-
     cfg.validate()
-    t0 = time.perf_counter()
-    return ddp.launch(resolve_device(cfg.device), lambda dist_ctx, device: _train(cfg, progress, dist_ctx, device, t0))
-
-
-def _train(cfg: FusionTrainConfig, progress, dist_ctx, device, t0: float) -> FusionResult:
-    from .. import distributed as ddp
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
-                              save_checkpoint)
-    from ..data import StepBatchSampler
-    from ..models.fusion import FusionConfig, FusionDecoder
-
-    ds, val = FusionDataset(cfg.store, "train"), FusionDataset(cfg.store, "val")
-    if len(ds) == 0:
-        raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and grasps; see "
-                         "`t2s-data info`")
-    if cfg.max_grasps > ds.actions:
-        raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.actions} actions")
-    vq_run = load_run(vqvae_for_latents(cfg.vqvae, ds.latent_attrs), device, kind="vqvae")
-    vqvae, vq_ckpt = vq_run.model, vq_run.path
-    check_latent_compat(vqvae.config, ds.latent_shape, cfg.store)
-    if vqvae.config.resolution != ds.resolution:
-        raise CheckpointError(f"the VQ-VAE decodes {vqvae.config.resolution}³, the store's T-SDFs are "
-                              f"{ds.resolution}³")
-    out = open_run_folder(cfg, write=dist_ctx.is_main)
-    if len(ds) < dist_ctx.world_size:
-        raise ConfigError(f"{len(ds)} training objects cannot be shared by {dist_ctx.world_size} data-parallel ranks")
-
-    torch.manual_seed(cfg.seed)
-    model = FusionDecoder.from_vqvae(vqvae, FusionConfig.from_dict(cfg.fusion)).to(device)
-    lams = [f.lam for f in model.fuse]
-    rest = [p for p in model.parameters() if all(p is not q for q in lams)]
-    opt = torch.optim.Adam([{"params": rest}, {"params": lams, "lr": cfg.lambda_lr or cfg.lr}], lr=cfg.lr)
-    latest = latest_checkpoint(out)
-    step = 0
-    if latest is not None:
-        ck = load_checkpoint(latest)
-        if ck.get("model_config") != model.model_config():
-            raise CheckpointError(f"{latest} holds another model config (another VQ-VAE?); choose a new --out")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step = int(ck["step"])
-    resumed_from = step
-    rows = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
-    sampler = StepBatchSampler(len(ds), cfg.batch_size * dist_ctx.world_size, cfg.seed, cfg.steps, start_step=step)
-    loader = torch.utils.data.DataLoader(ds, batch_sampler=ddp.ShardedBatches(sampler, dist_ctx), num_workers=0)
-    net = ddp.wrap(model, dist_ctx, device)
-    ck_path, last = latest, {}
-
-    def checkpoint(s: int) -> Path:
-        p = out / checkpoint_name(s)
-        save_checkpoint(p, {"model_name": MODEL_NAME, "model_config": model.model_config(),
-                            "model": model.state_dict(), "optimizer": opt.state_dict(), "step": s,
-                            "train_config": cfg.to_dict(), "vqvae_checkpoint": str(vq_ckpt),
-                            "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
-                            "latent_shape": list(ds.latent_shape), "touch_mode": TOUCH_MODE})
-        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
-        return p
-
-    model.train()
-    with (progress(cfg.steps - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        for batch in loader:
-            gen = step_generator(ddp.rank_seed(cfg.seed, dist_ctx), step)
-            B = batch["latent"].shape[0]
-            counts = torch.randint(cfg.min_grasps, cfg.max_grasps + 1, (B,), generator=gen)
-            acts = [torch.randperm(ds.actions, generator=gen)[: int(c)].tolist() for c in counts]
-            occ = occupancy_batch(batch["points"], batch["status"], acts, ds.resolution, ds.origin, ds.voxel)
-            z = mix_latents(ds, batch, cfg.latent_mix, gen) if cfg.latent_mix > 0 else batch["latent"]
-            pred = net(z.to(device), occ.to(device))[:, 0]
-            err = (pred - batch["sdf"].to(device)).abs()
-            if cfg.touch_weight > 0:  # voxels near the touches: where the touch branch has something to say
-                near = F.max_pool3d(occ.to(device), 2 * cfg.touch_band + 1, stride=1, padding=cfg.touch_band)[:, 0]
-                err = err * (1 + cfg.touch_weight * near)
-            loss = err.mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            last = {"step": step, "epoch": (step - 1) // sampler.per_epoch, "lr": cfg.lr,
-                    "loss": ddp.mean(float(loss.detach()), dist_ctx, device), "lambda": float(np.mean(model.lambdas))}
-            if (step % cfg.val_every == 0 or step == cfg.steps) and dist_ctx.is_main:
-                last.update(evaluate(model, vqvae, val, cfg.max_grasps, device, cfg.touch_band))
-            if step % cfg.log_every == 0 or step == cfg.steps or "val_l1" in last:
-                rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
-                             "seconds": f"{time.perf_counter() - t0:.2f}"})
-            if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                if dist_ctx.is_main:
-                    checkpoint(step)
-                ddp.barrier(dist_ctx)
-                ck_path = out / checkpoint_name(step)
-            advance(1)
-    ddp.check_in_sync(model, dist_ctx, device)
-    if ck_path is None:
-        raise CheckpointError(f"no checkpoint was written to {out}")
-    if step == resumed_from and rows:
-        last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
-    return FusionResult(out, step, resumed_from, ck_path, last, time.perf_counter() - t0,
-                        sum(p.numel() for p in model.parameters()))
+    recipe = FusionRecipe(cfg)
+    res = Trainer(cfg, recipe, progress).fit()
+    return FusionResult(res.out, res.step, res.resumed_from, res.checkpoint, res.metrics, res.seconds,
+                        sum(p.numel() for p in recipe.model.parameters()))

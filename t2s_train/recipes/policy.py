@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -30,6 +28,7 @@ import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +47,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 
 
 @dataclass(frozen=True)
-class PolicyTrainConfig:
+class PolicyTrainConfig(TrainingOptions):
     """Everything that determines a policy training run (written to config.json)."""
 
     store: Path
@@ -89,6 +88,7 @@ class PolicyTrainConfig:
         return cls(store=Path(store), diffusion=Path(diffusion), out=Path(out), preset=preset, recon=recon, **kw)
 
     def validate(self) -> None:
+        self.validate_training()
         from ..policy.env import ReconSettings
 
         for k in ("budget", "epochs", "envs", "batch_size", "replay_size", "updates_per_step", "target_every",
@@ -136,11 +136,9 @@ class PolicyTrainConfig:
         return cls.from_dict(json.loads((p / "config.json" if p.is_dir() else p).read_text()))
 
     def identity(self) -> dict[str, Any]:
-        """What a resumed run must share with the stored one (epochs may grow, the device may change)."""
-        d = self.to_dict()
-        for k in ("epochs", "device", "out", "store", "diffusion", "contrastive", "ckpt_every"):
-            d.pop(k)
-        return d
+        """What a resumed run must share with the stored one (epochs may grow; device, cadences and the
+        retention may change; the store is checked by the Trainer's run.json)."""
+        return identity_of(self, ("epochs", "out", "store", "diffusion", "contrastive"))
 
 
 @dataclass(frozen=True)
@@ -180,117 +178,117 @@ def _load_cache(recon, d: dict[str, Any]) -> None:
         recon._cd[(int(i), tuple(a))] = float(v)
 
 
+class PolicyRecipe(Recipe):
+    """The DQN policy's part of a Trainer run: one step = one round of episodes (Eq. 5–6 updates)."""
+
+    name = MODEL_NAME
+    columns = METRIC_COLUMNS
+    reads = ("encode", "charts", "sdf")
+    validates = False
+
+    def prepare(self, t: Trainer) -> None:
+        from ..policy.env import GraspEnv, ReconSettings, Reconstructor
+        from ..policy.simulate import SimulateConfig
+
+        cfg = self.cfg
+        self.settings = ReconSettings.from_dict({**cfg.recon, "seed": cfg.recon.get("seed", cfg.seed)})
+        self.recon = Reconstructor(cfg.store, cfg.diffusion, self.settings, contrastive=cfg.contrastive,
+                                   need_decoder=cfg.reward == "cd", fusion=cfg.fusion,
+                                   device=t.device, simulate=SimulateConfig.from_dict(cfg.simulate))
+        self.env = GraspEnv(self.recon, cfg.budget, reward=cfg.reward)
+        self.objs = self.recon.objects(cfg.split)
+        if not len(self.objs):
+            raise StoreError(f"store {cfg.store} has no ok object (T-SDF, latent, charts) in split {cfg.split!r}; "
+                             "see `t2s-data info`")
+
+    def build(self, t: Trainer, ck) -> None:
+        from ..policy.agents import QNetwork, ReplayBuffer, copy_target
+
+        cfg, recon = self.cfg, self.recon
+        torch.manual_seed(cfg.seed)
+        t.model = QNetwork(recon.feature_dim, recon.n_actions, cfg.hidden, cfg.action_dim).to(t.device)
+        self.target = copy_target(t.model)
+        t.optimizer = torch.optim.Adam(t.model.parameters(), lr=cfg.lr)
+        self.replay = ReplayBuffer(cfg.replay_size, recon.feature_dim, recon.n_actions)
+        self.plan = round_plan(len(self.objs), cfg.envs, cfg.epochs, cfg.seed)
+        if t.dist.is_main:  # for `pipeline status`: the rounds depend on the store's objects
+            (t.out / "plan.json").write_text(json.dumps({"rounds": len(self.plan), "objects": len(self.objs)}) + "\n")
+        self.updates, self.episodes = 0, 0
+
+    def total_steps(self, t: Trainer) -> int:
+        return len(self.plan)
+
+    def check_resume(self, t: Trainer, ck, path: Path) -> None:
+        if ck.get("model_name") != MODEL_NAME or ck.get("model_config") != t.model.model_config():
+            raise CheckpointError(f"{path} holds another model than --out's config.json (e.g. another feature "
+                                  "size); choose a new --out")
+
+    def restore(self, t: Trainer, ck) -> None:
+        self.target.load_state_dict(ck["target"])
+        self.replay.load_state_dict(ck["replay"])
+        _load_cache(self.recon, ck.get("cache", {}))
+        self.updates, self.episodes = int(ck["updates"]), int(ck["episodes"])
+
+    def payload(self, t: Trainer) -> dict[str, Any]:
+        cfg, recon = self.cfg, self.recon
+        return {"target": self.target.state_dict(), "replay": self.replay.state_dict(), "cache": _cache_state(recon),
+                "updates": self.updates, "episodes": self.episodes, "diffusion": str(cfg.diffusion),
+                "mode": recon.mode, "contrastive": None if cfg.contrastive is None else str(cfg.contrastive),
+                "state_encoder": recon.encoder_desc, "feature_dim": recon.feature_dim,
+                "n_actions": recon.n_actions, "budget": cfg.budget, "recon": self.settings.to_dict()}
+
+    def train_mode(self, t: Trainer) -> None:
+        pass  # the round switches the Q-network between acting (eval) and updates (train)
+
+    def batches(self, t: Trainer, start_step: int):
+        # the initial states of all train objects, in fixed batches (the same in a resumed run)
+        self.recon.features([(int(i), ()) for i in self.objs])
+        yield from range(start_step, len(self.plan))
+
+    def train_step(self, t: Trainer, step: int, _step: int) -> dict[str, Any]:
+        """One round: an episode per environment, DQN updates (Eq. 6) after every action once the
+        replay buffer holds a batch, the target network copied every ``target_every`` updates."""
+        from ..policy.agents import dqn_loss, epsilon_at, epsilon_greedy
+
+        cfg, env, q_net = self.cfg, self.env, t.model
+        epoch, pos = self.plan[step]
+        rng = np.random.default_rng([cfg.seed, step, 17])
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 65_537)
+        eps = epsilon_at(self.episodes, cfg.eps_start, cfg.eps_end, cfg.eps_decay)
+        obs = env.reset([int(self.objs[p]) for p in pos])
+        rewards, losses, qs = [], [], []
+        done = False
+        while not done:
+            with torch.no_grad():
+                q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs])).cpu()
+            qs.append(float(q.masked_fill(torch.as_tensor(np.stack([o.mask for o in obs])), float("nan")).nanmean()))
+            acts = [epsilon_greedy(q[k], o.mask, eps, rng) for k, o in enumerate(obs)]
+            nxt, r, done = env.step(acts)
+            for o, a, rr, n in zip(obs, acts, r, nxt):
+                self.replay.add(o.f0, o.fn, a, rr, n.fn, n.mask, done)
+            rewards += r
+            obs = nxt
+            if self.replay.size >= cfg.batch_size:
+                q_net.train()
+                for _ in range(cfg.updates_per_step):
+                    batch = {k: v.to(t.device) for k, v in self.replay.sample(cfg.batch_size, gen).items()}
+                    m = t.update(lambda b: (dqn_loss(q_net, self.target, b, cfg.gamma), {}), batch, step)
+                    self.updates += 1
+                    losses.append(m["loss"])
+                    if self.updates % cfg.target_every == 0:
+                        self.target.load_state_dict(q_net.state_dict())
+                q_net.eval()
+        self.episodes += len(pos)
+        return {"epoch": epoch, "episodes": self.episodes, "epsilon": eps,
+                "loss": float(np.mean(losses)) if losses else float("nan"), "reward": float(np.mean(rewards)),
+                "return": float(np.sum(rewards) / len(pos)), "q_mean": float(np.mean(qs)), "updates": self.updates}
+
+
 def run(cfg: PolicyTrainConfig, progress: Callable[[int], Any] | None = None) -> PolicyTrainResult:
     """Train (or resume) the DQN grasp policy of ``cfg``; returns the last round's metrics."""
-    from ..distributed import require_single_process
-
-    require_single_process("t2s-train policy", "its episodes are sequential reconstructions, not batches")
-    from ..checkpoint import (checkpoint_name, latest_checkpoint, load_checkpoint, metrics_io, open_run_folder,
-                              resolve_device, save_checkpoint)
-    from ..policy.agents import QNetwork, ReplayBuffer, copy_target, dqn_loss, epsilon_at, epsilon_greedy
-    from ..policy.env import GraspEnv, ReconSettings, Reconstructor
-    from ..policy.simulate import SimulateConfig
-
     cfg.validate()
-    t0 = time.perf_counter()
-    device = resolve_device(cfg.device)
-    settings = ReconSettings.from_dict({**cfg.recon, "seed": cfg.recon.get("seed", cfg.seed)})
-    recon = Reconstructor(cfg.store, cfg.diffusion, settings, contrastive=cfg.contrastive,
-                          need_decoder=cfg.reward == "cd", fusion=cfg.fusion,
-                          device=device, simulate=SimulateConfig.from_dict(cfg.simulate))
-    env = GraspEnv(recon, cfg.budget, reward=cfg.reward)
-    objs = recon.objects(cfg.split)
-    if not len(objs):
-        raise StoreError(f"store {cfg.store} has no ok object (T-SDF, latent, charts) in split {cfg.split!r}; see "
-                         "`t2s-data info`")
-    out = open_run_folder(cfg)
-
-    torch.manual_seed(cfg.seed)
-    q_net = QNetwork(recon.feature_dim, recon.n_actions, cfg.hidden, cfg.action_dim).to(device)
-    target = copy_target(q_net)
-    opt = torch.optim.Adam(q_net.parameters(), lr=cfg.lr)
-    replay = ReplayBuffer(cfg.replay_size, recon.feature_dim, recon.n_actions)
-    plan = round_plan(len(objs), cfg.envs, cfg.epochs, cfg.seed)
-    (out / "plan.json").write_text(json.dumps({"rounds": len(plan), "objects": len(objs)}) + "\n")  # for `status`
-    step, updates, episodes = 0, 0, 0
-    latest = latest_checkpoint(out)
-    if latest is not None:
-        ck = load_checkpoint(latest)
-        if ck.get("model_name") != MODEL_NAME or ck.get("model_config") != q_net.model_config():
-            raise CheckpointError(f"{latest} holds another model than --out's config.json (e.g. another feature "
-                                  "size); choose a new --out")
-        q_net.load_state_dict(ck["model"])
-        target.load_state_dict(ck["target"])
-        opt.load_state_dict(ck["optimizer"])
-        replay.load_state_dict(ck["replay"])
-        _load_cache(recon, ck.get("cache", {}))
-        step, updates, episodes = int(ck["step"]), int(ck["updates"]), int(ck["episodes"])
-        log.info("resuming from %s (round %d)", latest, step)
-    resumed_from = step
-    rows = metrics_io(out / "metrics.csv", METRIC_COLUMNS, upto=step)
-    ck_path, last = latest, {}
-    # the initial states of all train objects, in fixed batches (the same in a resumed run)
-    recon.features([(int(i), ()) for i in objs])
-
-    def checkpoint(s: int) -> Path:
-        p = out / checkpoint_name(s)
-        save_checkpoint(p, {"model_name": MODEL_NAME, "model_config": q_net.model_config(), "model": q_net.state_dict(),
-                            "target": target.state_dict(), "optimizer": opt.state_dict(), "replay": replay.state_dict(),
-                            "cache": _cache_state(recon), "step": s, "updates": updates, "episodes": episodes,
-                            "train_config": cfg.to_dict(), "diffusion": str(cfg.diffusion), "mode": recon.mode,
-                            "contrastive": None if cfg.contrastive is None else str(cfg.contrastive),
-                            "state_encoder": recon.encoder_desc, "feature_dim": recon.feature_dim,
-                            "n_actions": recon.n_actions, "budget": cfg.budget, "recon": settings.to_dict()})
-        metrics_io(out / "metrics.csv", METRIC_COLUMNS, rows)
-        return p
-
-    with (progress(len(plan) - step) if progress is not None else nullcontext(lambda n=1: None)) as advance:
-        while step < len(plan):
-            epoch, pos = plan[step]
-            rng = np.random.default_rng([cfg.seed, step, 17])
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step + 65_537)
-            eps = epsilon_at(episodes, cfg.eps_start, cfg.eps_end, cfg.eps_decay)
-            obs = env.reset([int(objs[p]) for p in pos])
-            rewards, losses, qs = [], [], []
-            done = False
-            while not done:
-                with torch.no_grad():
-                    q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs])).cpu()
-                qs.append(float(q.masked_fill(torch.as_tensor(np.stack([o.mask for o in obs])), float("nan"))
-                                .nanmean()))
-                acts = [epsilon_greedy(q[k], o.mask, eps, rng) for k, o in enumerate(obs)]
-                nxt, r, done = env.step(acts)
-                for o, a, rr, n in zip(obs, acts, r, nxt):
-                    replay.add(o.f0, o.fn, a, rr, n.fn, n.mask, done)
-                rewards += r
-                obs = nxt
-                if replay.size >= cfg.batch_size:
-                    q_net.train()
-                    for _ in range(cfg.updates_per_step):
-                        batch = {k: v.to(device) for k, v in replay.sample(cfg.batch_size, gen).items()}
-                        loss = dqn_loss(q_net, target, batch, cfg.gamma)
-                        opt.zero_grad(set_to_none=True)
-                        loss.backward()
-                        opt.step()
-                        updates += 1
-                        losses.append(float(loss.detach()))
-                        if updates % cfg.target_every == 0:
-                            target.load_state_dict(q_net.state_dict())
-                    q_net.eval()
-            episodes += len(pos)
-            step += 1
-            last = {"step": step, "epoch": epoch, "episodes": episodes, "epsilon": eps,
-                    "loss": float(np.mean(losses)) if losses else float("nan"),
-                    "reward": float(np.mean(rewards)), "return": float(np.sum(rewards) / len(pos)),
-                    "q_mean": float(np.mean(qs)), "updates": updates}
-            rows.append({**{k: (repr(float(v)) if isinstance(v, float) else v) for k, v in last.items()},
-                         "seconds": f"{time.perf_counter() - t0:.2f}"})
-            if step % cfg.ckpt_every == 0 or step == len(plan):
-                ck_path = checkpoint(step)
-            advance(1)
-    if ck_path is None:
-        raise CheckpointError(f"no checkpoint was written to {out}")
-    if step == resumed_from and rows:
-        last = {k: float(v) for k, v in rows[-1].items() if v not in ("", None) and k != "seconds"}
-    return PolicyTrainResult(out, step, resumed_from, ck_path, last, time.perf_counter() - t0,
-                             sum(p.numel() for p in q_net.parameters()), episodes)
+    recipe = PolicyRecipe(cfg)
+    res = Trainer(cfg, recipe, progress, single_process="its episodes are sequential reconstructions, "
+                                                        "not batches").fit()
+    return PolicyTrainResult(res.out, res.step, res.resumed_from, res.checkpoint, res.metrics, res.seconds,
+                             sum(p.numel() for p in recipe.target.parameters()), recipe.episodes)
