@@ -258,7 +258,7 @@ def verify(
 ) -> None:
     """Read every chunk of a store (checksums) and list the damaged objects; they are marked failed
     ("damaged: …") so that their stage's next run recomputes them. Exit 1 if anything is damaged."""
-    from .integrity import verify_store
+    from .verify import verify_store
 
     rep = verify_store(store_location(store), mark=not check_only)
     if as_json:

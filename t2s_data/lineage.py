@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .store import OK, PENDING
+from .status_codes import OK, PENDING
 
 log = logging.getLogger(__name__)
 

@@ -25,8 +25,7 @@ from .errors import StoreError
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
-PENDING, OK, FAILED = 0, 1, 2
-STATUS_NAMES = {PENDING: "pending", OK: "ok", FAILED: "failed"}
+from .status_codes import FAILED, OK, PENDING, STATUS_NAMES  # noqa: E402,F401  (re-exported: store.OK, …)
 
 StoreLocation = Union[Path, str]
 """A local store folder (Path) or an fsspec URL (str containing ``://``)."""
