@@ -9,14 +9,16 @@ from typing import Optional
 import typer
 from rich.markup import escape
 
-from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, guarded, simulate_config
+from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, CliExtras, guarded, recipe_options, simulate_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Train Touch2Shape models on a t2s store.")
 
 
 @app.command()
 @guarded
+@recipe_options
 def vqvae(
+    cli: CliExtras,
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with T-SDFs (t2s-data sdf)"),
     out: Path = typer.Option(..., "--out", "-o", help="run folder: config.json, step-*.ckpt, metrics.csv, previews"),
     config: str = typer.Option("tiny", "--config", "-c", help="model config: tiny or sdfusion"),
@@ -27,8 +29,6 @@ def vqvae(
     seed: int = typer.Option(0, "--seed", help="seed of initialisation, batch order and code restarts"),
     ckpt_every: int = typer.Option(200, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     val_every: int = typer.Option(200, "--val-every", help="validation IoU every N steps (and at the end)"),
-    warmup: Optional[int] = typer.Option(None, "--warmup", help="linear learning-rate warm-up steps (default: the config's)"),
-    schedule: Optional[str] = typer.Option(None, "--schedule", help="after warm-up: constant or cosine (default: the config's)"),
     surface_weight: Optional[float] = typer.Option(None, "--surface-weight",
                                                    help="extra L1 weight of voxels near the surface (default: the config's)"),
     surface_band: Optional[float] = typer.Option(None, "--surface-band",
@@ -56,9 +56,10 @@ def vqvae(
     model = {k: v for k, v in {"ch": ch, "n_embed": n_embed}.items() if v is not None}
     cfg = TrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(), steps=steps,
                                  batch_size=batch_size, lr=lr, seed=seed, device=device, ckpt_every=ckpt_every,
-                                 val_every=val_every, warmup_steps=warmup, lr_decay=schedule, surface_weight=surface_weight,
+                                 val_every=val_every, surface_weight=surface_weight,
                                  surface_band=surface_band, sign_weight=sign_weight, sign_scale=sign_scale,
                                  augment=augment, model=model)
+    cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"vqvae ({config})"))
     t = Table(title=escape(f"vqvae ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "rec L1", "dead codes", "val L1", "val IoU", "time"):
@@ -73,7 +74,9 @@ def vqvae(
 
 @app.command()
 @guarded
+@recipe_options
 def diffusion(
+    cli: CliExtras,
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents (t2s-data encode) and conditions"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run (or .ckpt) that encoded the latents"),
     mode: str = typer.Option("T", "--mode", "-m", help="condition: T (touch charts), V (initial view), TV (both)"),
@@ -115,6 +118,7 @@ def diffusion(
         import torch
 
         torch.set_num_threads(threads)
+    cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"diffusion ({config}, {mode})"))
     t = Table(title=escape(f"diffusion ({config}, mode {mode}): {res.out}"))
     for col in ("step", "resumed from", "loss", "parameters", "time"):
@@ -128,7 +132,9 @@ def diffusion(
 
 @app.command("touch-cnn")
 @guarded
+@recipe_options
 def touch_cnn(
+    cli: CliExtras,
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with touches (t2s-data render-touch)"),
     out: Path = typer.Option(..., "--out", "-o", help="run folder: config.json, step-*.ckpt, metrics.csv, previews"),
     config: str = typer.Option("tiny", "--config", "-c", help="model config: tiny or paper"),
@@ -152,6 +158,7 @@ def touch_cnn(
     cfg = TouchTrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(), mode=mode,
                                       steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
                                       ckpt_every=ckpt_every, val_every=val_every, threads=threads)
+    cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"touch-cnn ({config})"))
     t = Table(title=escape(f"touch-cnn ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "val CD mm²", "flat template CD mm²", "improvement", "time"):
@@ -166,7 +173,9 @@ def touch_cnn(
 
 @app.command()
 @guarded
+@recipe_options
 def contrastive(
+    cli: CliExtras,
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents (t2s-data encode) and charts "
                                                           "(--modality view: view/rgb, t2s-data render-view)"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run (or .ckpt) that encoded the latents"),
@@ -199,6 +208,7 @@ def contrastive(
                                             vqvae.expanduser().absolute(), steps=steps, batch_size=batch_size,
                                             lr=lr, seed=seed, device=device, ckpt_every=ckpt_every, moco=moco,
                                             modality=modality)
+    cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"contrastive {modality} ({config})"))
     t = Table(title=escape(f"contrastive {modality} ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "train acc", "val top-1", "chance", "time"):
@@ -213,7 +223,9 @@ def contrastive(
 
 @app.command()
 @guarded
+@recipe_options
 def fusion(
+    cli: CliExtras,
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents, T-SDFs and grasps"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run (or .ckpt) that encoded the latents"),
     out: Path = typer.Option(..., "--out", "-o", help="run folder: config.json, step-*.ckpt, metrics.csv"),
@@ -245,6 +257,7 @@ def fusion(
                                        vqvae.expanduser().absolute(), steps=steps, batch_size=batch_size, lr=lr,
                                        lambda_lr=lambda_lr, latent_mix=latent_mix, seed=seed, device=device,
                                        ckpt_every=ckpt_every)
+    cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"fusion ({config})"))
     t = Table(title=escape(f"fusion ({config}): {res.out}"))
     for col in ("step", "resumed from", "loss", "mean λ", "val L1", "val L1 VQ-VAE", "val L1 near touches "
@@ -260,7 +273,9 @@ def fusion(
 
 @app.command()
 @guarded
+@recipe_options
 def policy(
+    cli: CliExtras,
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents and grasp charts (train split)"),
     diffusion: Path = typer.Option(..., "--diffusion", help="t2s-train diffusion run (mode T or TV) that reconstructs"),
     out: Path = typer.Option(..., "--out", "-o", help="run folder: config.json, step-*.ckpt, metrics.csv"),
@@ -307,6 +322,7 @@ def policy(
                                        gamma=gamma, split=split, seed=seed, device=device, recon=recon, reward=reward,
                                        fusion=fusion.expanduser().absolute() if fusion else None,
                                        simulate=simulate_config(simulate_missing, touch_cnn, ground_truth_charts))
+    cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"policy ({config}) rounds"))
     t = Table(title=escape(f"policy ({config}): {res.out}"))
     for col in ("round", "resumed from", "episodes", "ε", "DQN loss", "mean reward", "time"):

@@ -205,3 +205,36 @@ def test_lr_schedule():
     assert scheduled_lr(2.0, 6, 10, 2, "linear", 0.5) == pytest.approx(2.0 * (0.5 + 0.5 * 0.5))
     with pytest.raises(ConfigError, match="--precision"):
         ToyConfig(out=Path("x"), precision="fp8").validate_training()
+
+
+COMMANDS = {  # the required options of each `t2s-train` command (nothing is read before --print-config)
+    "vqvae": ["--store", "s.zarr", "--out", "o"],
+    "touch-cnn": ["--store", "s.zarr", "--out", "o"],
+    "contrastive": ["--store", "s.zarr", "--out", "o", "--vqvae", "v"],
+    "diffusion": ["--store", "s.zarr", "--out", "o", "--vqvae", "v"],
+    "fusion": ["--store", "s.zarr", "--out", "o", "--vqvae", "v"],
+    "policy": ["--store", "s.zarr", "--out", "o", "--diffusion", "d"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_recipe_takes_the_trainer_options_a_config_file_and_print_config(command, tmp_path, monkeypatch):
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from t2s_train.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "run.toml"
+    f.write_text('seed = 7\nema = 0.25\nkeep_last = 3\n')
+    res = CliRunner().invoke(app, [command, *COMMANDS[command], "--config", str(f), "--precision", "bf16",
+                                   "--grad-clip", "1.5", "--seed", "9", "--print-config"])
+    assert res.exit_code == 0, res.output
+    cfg = tomllib.loads(res.stdout)
+    assert (cfg["precision"], cfg["grad_clip"], cfg["ema"], cfg["keep_last"]) == ("bf16", 1.5, 0.25, 3)
+    assert cfg["seed"] == 9  # the command line wins over the file
+    assert not (tmp_path / "o").exists()  # printing trains nothing
+    f.write_text('no_such_option = 1\n')
+    res = CliRunner().invoke(app, [command, *COMMANDS[command], "--config", str(f), "--print-config"])
+    assert res.exit_code == 2 and "no_such_option" in res.output

@@ -320,7 +320,7 @@ def test_cli_recipe_flags_reach_the_config(store64, tmp_path):
         r = runner.invoke(train_app, ["vqvae", "--store", str(store64), "--out", str(out), "--device", "cpu",
                                       "--steps", "1", "--threads", "1", "--lr", "1e-3", "--batch-size", "1",
                                       "--surface-weight", "2", "--surface-band", "3", "--sign-weight", "0.2",
-                                      "--sign-scale", "2", "--warmup", "0", "--schedule", "constant", "--no-augment",
+                                      "--sign-scale", "2", "--warmup-steps", "0", "--lr-decay", "constant", "--no-augment",
                                       "--ch", "4", "--n-embed", "64"])
         assert r.exit_code == 0, r.output
         assert torch.get_num_threads() == 1
