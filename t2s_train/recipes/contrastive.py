@@ -231,6 +231,13 @@ def retrieval_top1(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 
     """
     if len(ds) < 2:
         return float("nan"), float("nan")
+    sim = similarity(model, ds, max_grasps, chunk)
+    top = sim.argmax(1)
+    return float((top == torch.arange(len(ds))).float().mean()), 1.0 / len(ds)
+
+
+def similarity(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 64) -> torch.Tensor:
+    """(n, n) CPU similarities of each object's query (row) with each object's latent key (column)."""
     gen = torch.Generator().manual_seed(12_345)
     was = model.training
     model.eval()
@@ -242,9 +249,31 @@ def retrieval_top1(model, ds: ChartLatentDataset, max_grasps: int, chunk: int = 
                                            counts=torch.full((len(items),), max_grasps))))
         z = torch.stack([it["latent"] for it in items]).to(model.latent_scale.device) * model.latent_scale
         ks.append(model.latent_key(z))
-    top = (torch.cat(qs) @ torch.cat(ks).t()).argmax(1).cpu()
+    with torch.no_grad():
+        sim = (torch.cat(qs) @ torch.cat(ks).t()).cpu()
     model.train(was)
-    return float((top == torch.arange(len(ds))).float().mean()), 1.0 / len(ds)
+    return sim
+
+
+def save_preview(model, ds: ChartLatentDataset, max_grasps: int, path: Path, title: str = "") -> Path | None:
+    """PNG: the query × latent-key similarity matrix of ``ds``'s objects (a good encoder: a bright diagonal)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if len(ds) < 2:
+        return None
+    sim = similarity(model, ds, max_grasps).numpy()
+    fig = Figure(figsize=(5.5, 5), dpi=90)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    im = ax.imshow(sim, cmap="viridis")
+    fig.colorbar(im, ax=ax)
+    ax.set_xlabel("object (latent key)")
+    ax.set_ylabel(f"object ({model.modality} query)")
+    ax.set_title(title, fontsize=9)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
 
 
 class ContrastiveRecipe(Recipe):
@@ -315,6 +344,11 @@ class ContrastiveRecipe(Recipe):
         precise_bn(t.model, self.ds, self.cfg.max_grasps)
         top1, chance = retrieval_top1(t.model, self.val, self.cfg.max_grasps)
         return {"val_top1": top1, "val_chance": chance}
+
+    def preview(self, t: Trainer, step: int) -> Path | None:
+        shown, which = (self.val, "val") if len(self.val) >= 2 else (self.ds, "train")
+        return save_preview(t.model, shown, self.cfg.max_grasps, t.out / f"preview-step-{step:09d}.png",
+                            f"contrastive ({self.cfg.preset}, {self.cfg.modality}) step {step}: similarity, {which} split")
 
 
 def run(cfg: ContrastiveTrainConfig, progress: Callable[[int], Any] | None = None) -> ContrastiveResult:

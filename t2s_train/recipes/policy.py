@@ -237,6 +237,28 @@ class PolicyRecipe(Recipe):
                 "state_encoder": recon.encoder_desc, "feature_dim": recon.feature_dim,
                 "n_actions": recon.n_actions, "budget": cfg.budget, "recon": self.settings.to_dict()}
 
+    def preview(self, t: Trainer, step: int) -> Path | None:
+        """PNG: return, mean reward, DQN loss and ε per round (from metrics.csv's rows)."""
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        rows = [r for r in t.rows if r.get("step") not in ("", None)]
+        if not rows:
+            return None
+        x = [int(r["step"]) for r in rows]
+        fig = Figure(figsize=(9, 3.2), dpi=90)
+        FigureCanvasAgg(fig)
+        for k, name in enumerate(("return", "reward", "loss", "epsilon")):
+            ax = fig.add_subplot(1, 4, k + 1)
+            ax.plot(x, [float(r.get(name, "nan") or "nan") for r in rows], marker=".")
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("round")
+        fig.suptitle(f"policy ({self.cfg.preset}, reward {self.cfg.reward}) after {step} rounds", fontsize=9)
+        fig.tight_layout()
+        path = t.out / f"preview-step-{step:09d}.png"
+        fig.savefig(path, format="png")
+        return path
+
     def train_mode(self, t: Trainer) -> None:
         pass  # the round switches the Q-network between acting (eval) and updates (train)
 
