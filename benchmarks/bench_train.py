@@ -1,9 +1,9 @@
 """Training speed and memory of every recipe on the Trainer (issue 18), side by side in one run.
 
-1. Steps/s and peak memory (max RSS of a fresh process) of each recipe's tiny preset on CPU, on a
+1. Steps/s and peak memory (VmHWM of a fresh process) of each recipe's tiny preset on CPU, on a
    small store built by tests/data/tiny-pipeline.toml (3 demo objects: T-SDFs, grasps, views, charts,
    latents).
-2. The TouchCNN's peak memory on synthetic stores of 100 and 1,000 objects (50 grasps × 4 fingers of
+2. The TouchCNN's peak memory on synthetic stores of 100 and 1,000 objects (10 grasps × 4 fingers of
    121² tactile depth each, every touch valid): its touches stream from the store, so memory must not
    grow with the store (the recipe before the Trainer held every touch in memory).
 3. Precision: the tiny diffusion trained N steps in fp32 and in bf16 (autocast) from the same seed;
@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r'''
-import json, resource, sys, time
+import json, sys, time
 from pathlib import Path
 import torch
 torch.set_num_threads(int(sys.argv[4]))
@@ -61,7 +61,9 @@ dt = time.perf_counter() - t0
 rows = [l.split(",") for l in (out / "metrics.csv").read_text().splitlines()]
 head = rows[0]
 losses = [float(r[head.index("loss")]) for r in rows[1:] if r[head.index("loss")] not in ("", "nan")]
-print(json.dumps({"steps": res.step, "seconds": dt, "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+# VmHWM: this process's peak resident memory (ru_maxrss would carry the forking parent's over exec)
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) / 1024
+print(json.dumps({"steps": res.step, "seconds": dt, "max_rss_mb": hwm,
                   "loss_tail": sum(losses[-20:]) / max(1, len(losses[-20:])), "losses": len(losses)}))
 '''
 
@@ -90,8 +92,8 @@ def tiny_store(work: Path) -> Path:
 
 
 def synthetic_touch_store(path: Path, n: int) -> Path:
-    """A store of ``n`` objects whose 50 × 4 touches are all valid, with smooth random tactile depth and
-    256-point patches (T-SDF arrays are not needed by the TouchCNN)."""
+    """A store of ``n`` objects whose 10 × 4 touches are all valid, each tactile depth a smooth bump at a
+    random place, and 32-point patches (T-SDF arrays are not needed by the TouchCNN)."""
     import numpy as np
     import zarr
 
@@ -108,7 +110,7 @@ def synthetic_touch_store(path: Path, n: int) -> Path:
     st = g.create_array("status/touch-grasp", shape=(n,), dtype="uint8", chunks=(1,))
     st[:] = np.ones(n, np.uint8)
     t = g.require_group("touch/grasp")
-    A, F, S, K = 50, 4, 121, 256
+    A, F, S, K = 10, 4, 121, 32
     depth = t.create_array("depth", shape=(n, A, F, S, S), dtype="uint16", chunks=(1, A, F, S, S))
     status = t.create_array("status", shape=(n, A, F), dtype="uint8", chunks=(1, A, F))
     pos = t.create_array("sensor_pos", shape=(n, A, F, 3), dtype="float32", chunks=(1, A, F, 3))
@@ -118,10 +120,10 @@ def synthetic_touch_store(path: Path, n: int) -> Path:
 
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[:S, :S]
-    bump = 0.025 - 0.004 * np.exp(-((xx - 60) ** 2 + (yy - 60) ** 2) / 400.0)
     for i in range(n):
-        d = np.broadcast_to(bump, (A, F, S, S)) + rng.normal(0, 1e-4, (A, F, S, S))
-        depth[i] = quantise_depth(d)
+        cx, cy = rng.uniform(30, 90, 2)
+        bump = 0.025 - 0.004 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 400.0)
+        depth[i] = quantise_depth(np.broadcast_to(bump, (A, F, S, S)))
         status[i] = np.full((A, F), 2, np.uint8)
         pos[i] = rng.normal(0, 0.1, (A, F, 3))
         rot[i] = np.broadcast_to(np.eye(3), (A, F, 3, 3))
@@ -165,7 +167,7 @@ def main() -> None:
                 r = child("touch-cnn", s, work / "runs" / f"mem{n}", args.threads, device="cpu", steps=30,
                           val_every=10_000, batch_size=16)
                 mem[n] = r
-                print(f"touch-cnn on {n} objects ({n * 200} touches, store built in {time.perf_counter() - t0:.0f} s): "
+                print(f"touch-cnn on {n} objects ({n * 40} touches, store built in {time.perf_counter() - t0:.0f} s): "
                       f"peak {r.get('max_rss_mb', float('nan')):.0f} MB, {r.get('steps', 0) / max(r.get('seconds', 1), 1e-9):.2f} steps/s"
                       if "error" not in r else f"touch-cnn on {n} objects: error {r['error']}")
             out["touchcnn_memory"] = mem

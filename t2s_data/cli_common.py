@@ -65,10 +65,10 @@ def store_location(value: str):
 
 def local_out(out: str) -> Path:
     """--out of a preview: a local file (a URL is refused: previews are for a person to open)."""
+    import os
+
     from .errors import ConfigError
     from .store import is_url
-
-    import os
 
     if is_url(out):
         raise ConfigError(f"--out {out}: previews are written to a local file; give a path such as preview.png "
@@ -77,8 +77,11 @@ def local_out(out: str) -> Path:
     if path.is_dir():
         raise ConfigError(f"--out {path} is a folder; give a file name such as {path / 'preview.png'}")
     parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ConfigError(f"--out {path}: folder {parent} does not exist; create it or choose another --out")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {path}: folder {parent} cannot be created ({exc.strerror or exc}); "
+                          "choose another --out") from None
     if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise ConfigError(f"--out {path} is not writable; choose another --out")
     return path

@@ -135,6 +135,14 @@ def stage_lock(location, stage: str, config: Any, force: bool) -> Iterator[None]
             fs.rm_file(mine)
         except Exception:  # the folder was rebuilt (--force) or removed: nothing to release
             pass
+        if not exists:  # a run refused before it made the store leaves no folder behind
+            try:
+                if not fs.ls(ldir, detail=False):
+                    fs.rmdir(ldir)
+                if not fs.ls(root, detail=False):
+                    fs.rmdir(root)
+            except Exception:
+                pass
 
 
 def holds_store_lock(stage_of: Callable[[Any], str]):

@@ -259,7 +259,7 @@ def test_bad_cli_values_are_refused(small_store: Path, tmp_path: Path):
         assert out.exit_code == 2 and "--workers must be at least 1" in out.output, out.output
     out = _cli("show", small_store, "--out", tmp_path)
     assert out.exit_code == 2 and "is a folder" in out.output
-    out = _cli("show", small_store, "--out", tmp_path / "nope" / "x.png")
-    assert out.exit_code == 2 and "does not exist" in out.output
+    out = _cli("show", small_store, "--out", tmp_path / "nope" / "x.png")  # a missing folder is created
+    assert out.exit_code == 0 and (tmp_path / "nope" / "x.png").is_file(), out.output
     out = _cli("show", small_store, "--touch", "--mode", "foo", "--out", tmp_path / "x.png")
     assert out.exit_code == 2 and "--mode must be one of grasp, poke" in out.output and "render-touch" not in out.output
