@@ -438,112 +438,322 @@ def _solid_angle(px, py, pz, V, a, b, c):
     return 2.0 * math.atan2(det, den)
 
 
-@njit(cache=True)
-def build_cap_tree(apex, radius, area):
-    """Binary tree over cap components for bounded far-field skipping.
+WALL_GROUP = 8
+"""boundary edges per group of the wall bounds (consecutive edges of one boundary component)"""
+CAP_BUDGET = 0.05
+"""largest summed far-field bound of the cap components a column leaves unevaluated"""
+WALL_RESID = 0.02 * 4.0 * math.pi
+"""summed width (steradians) of the wall bounds below which an anchor evaluates no further group"""
 
-    apex (K,3), radius (K,), area (K,) of the components. Returns per node: centre (n,3),
-    radius (n,) of a sphere holding all its components' spheres, total area (n,), children
-    left/right (-1 at a leaf) and the leaf's component (-1 for inner nodes).
+
+@njit(cache=True, inline="always")
+def _wall(px, py, pz, V, u, v):
+    """Solid angle of the wall hanging from edge u->v down to z = -inf, oriented as (v, u, -z)."""
+    ax, ay, az = V[v, 0] - px, V[v, 1] - py, V[v, 2] - pz
+    bx, by, bz = V[u, 0] - px, V[u, 1] - py, V[u, 2] - pz
+    la = math.sqrt(ax * ax + ay * ay + az * az)
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    det = -(ax * by - ay * bx)
+    den = la * lb + (ax * bx + ay * by + az * bz) - az * lb - bz * la
+    return 2.0 * math.atan2(det, den)
+
+
+@njit(cache=True)
+def _walls_of_group(px, py, pz, V, Fc, s, e):
+    """Sums of the positive and of the negative (as a magnitude) wall solid angles of cap rows s:e."""
+    sp = 0.0
+    sm = 0.0
+    for t in range(s, e):
+        o = _wall(px, py, pz, V, Fc[t, 2], Fc[t, 1])
+        if o > 0:
+            sp += o
+        else:
+            sm -= o
+    return sp, sm
+
+
+@njit(cache=True)
+def build_wall_groups(V, Fc, comp_start):
+    """Groups of up to WALL_GROUP consecutive boundary edges of one component.
+
+    Fc rows (apex, b, a) are the cap triangles of the boundary edges a->b, grouped by component
+    (comp_start). Returns group row ranges (G+1,), component (G,), xy box (G, 4) and the total
+    xy-projected length (G,) of each group.
     """
-    K = apex.shape[0]
-    n_max = 2 * K
-    cen = np.zeros((n_max, 3))
-    rad = np.zeros(n_max)
-    are = np.zeros(n_max)
-    left = np.full(n_max, -1, np.int64)
-    right = np.full(n_max, -1, np.int64)
-    comp = np.full(n_max, -1, np.int64)
-    members = np.arange(K)
-    start = np.zeros(n_max, np.int64)
-    count = np.zeros(n_max, np.int64)
-    stack = np.empty(n_max, np.int64)
-    count[0] = K
-    n_nodes = 1
-    sp = 1
-    stack[0] = 0
-    while sp > 0:
-        sp -= 1
-        node = stack[sp]
-        s, c = start[node], count[node]
-        for q in range(s, s + c):
-            m = members[q]
-            for d in range(3):
-                cen[node, d] += apex[m, d] / c
-            are[node] += area[m]
-        for q in range(s, s + c):
-            m = members[q]
-            dx = apex[m, 0] - cen[node, 0]
-            dy = apex[m, 1] - cen[node, 1]
-            dz = apex[m, 2] - cen[node, 2]
-            rad[node] = max(rad[node], math.sqrt(dx * dx + dy * dy + dz * dz) + radius[m])
-        if c == 1:
-            comp[node] = members[s]
-            continue
-        lo = np.full(3, np.inf)
-        hi = np.full(3, -np.inf)
-        for q in range(s, s + c):
-            for d in range(3):
-                lo[d] = min(lo[d], apex[members[q], d])
-                hi[d] = max(hi[d], apex[members[q], d])
-        axis = int(np.argmax(hi - lo))
-        n_nodes, sp = _split_node(members, apex, axis, node, n_nodes, start, count, left, right, stack, sp)
-    return cen[:n_nodes], rad[:n_nodes], are[:n_nodes], left[:n_nodes], right[:n_nodes], comp[:n_nodes]
+    K = comp_start.shape[0] - 1
+    n = 0
+    for m in range(K):
+        n += (comp_start[m + 1] - comp_start[m] + WALL_GROUP - 1) // WALL_GROUP
+    gst = np.empty(n + 1, np.int64)
+    gcomp = np.empty(n, np.int64)
+    box = np.empty((n, 4))
+    glen = np.zeros(n)
+    g = 0
+    for m in range(K):
+        s = comp_start[m]
+        while s < comp_start[m + 1]:
+            e = min(s + WALL_GROUP, comp_start[m + 1])
+            gst[g] = s
+            gcomp[g] = m
+            box[g, 0] = np.inf
+            box[g, 1] = -np.inf
+            box[g, 2] = np.inf
+            box[g, 3] = -np.inf
+            for t in range(s, e):
+                for v in (Fc[t, 1], Fc[t, 2]):
+                    box[g, 0] = min(box[g, 0], V[v, 0])
+                    box[g, 1] = max(box[g, 1], V[v, 0])
+                    box[g, 2] = min(box[g, 2], V[v, 1])
+                    box[g, 3] = max(box[g, 3], V[v, 1])
+                dx = V[Fc[t, 1], 0] - V[Fc[t, 2], 0]
+                dy = V[Fc[t, 1], 1] - V[Fc[t, 2], 1]
+                glen[g] += math.sqrt(dx * dx + dy * dy)
+            g += 1
+            s = e
+    gst[n] = comp_start[K]
+    return gst, gcomp, box, glen
+
+
+@njit(cache=True)
+def _column_on_wall(px, py, V, Fc, s, e):
+    """True if the column (px, py) passes (within 1e-9) through the xy projection of an edge in rows s:e."""
+    for t in range(s, e):
+        u, v = Fc[t, 2], Fc[t, 1]
+        ax, ay = V[v, 0] - px, V[v, 1] - py
+        ex, ey = V[u, 0] - V[v, 0], V[u, 1] - V[v, 1]
+        L2 = ex * ex + ey * ey
+        tt = -(ax * ex + ay * ey) / L2 if L2 > 0 else 0.0
+        tt = min(1.0, max(0.0, tt))
+        qx, qy = ax + tt * ex, ay + tt * ey
+        if qx * qx + qy * qy <= 1e-18:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
+    """w minus the exact cap winding numbers of the listed components."""
+    inv4pi = 1.0 / (4.0 * math.pi)
+    for q in range(ncomps):
+        m = comps[q]
+        for t in range(comp_start[m], comp_start[m + 1]):
+            w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+    return w
 
 
 @njit(cache=True, parallel=True)
-def cap_winding_sign(Vc, Fc, comp_start, tcen, trad, tarea, tleft, tright, tcomp, wint, origin, h, R):
-    """Inside mask (R,R,R) bool: w_M = wint - w_C >= 1/2, with w_C from the cap triangles.
+def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, glen, wint, origin, h, R):
+    """Inside mask (R,R,R) bool of an open mesh: w_M = wint - w_C >= 1/2, decided column by column.
 
-    Vc, Fc : cap vertices and triangles, grouped by boundary component (comp_start: ranges);
-    tcen, trad, tarea, tleft, tright, tcomp : the tree of ``build_cap_tree``.
+    V, Fc, comp_start: vertices (mesh + apexes) and cap triangles (apex, b, a) of the boundary edges
+    a->b grouped by component; apex, radius, area: each component's cap apex, bounding radius and
+    area; gst, gcomp, gbox, glen: ``build_wall_groups``; wint: integer winding of mesh + caps.
 
-    A node of the tree changes w by at most A / (4 pi (r - R)^2) at distance r from its centre.
-    wint is an integer, so the decision w >= 1/2 has a margin of 1/2 before any cap: a node whose
-    bound is below 0.4 * A_node / A_total is skipped and its bound added to an uncertainty (the
-    skipped bounds sum to less than 0.4); the components of the other nodes are summed exactly.
-    Only a point whose result lies within that uncertainty of 1/2 is summed exactly over every cap.
+    Per column, each cap component is either *far* (its bound A / (4 pi r^2) over the whole
+    column is small: the far ones' bounds sum to at most CAP_BUDGET, left as an uncertainty U)
+    or *near*. A near component's cap is traded for its walls: the vertical strips hanging from
+    its boundary edges down to z = -inf, which span the same boundary, so
+    w_cap = w_walls + (crossings of that cap above the point). A wall is planar and vertical, so
+    along a column its solid angle keeps one sign and its magnitude only grows as z decreases
+    (from 0 at +inf to twice the edge's xy angle at -inf). The positive and negative wall sums
+    S+ and S- are therefore monotone in z: exact values at a few anchors bound them at every
+    point between, and the sign of points whose bound interval excludes 1/2 is decided without
+    evaluating anything. Undecided intervals are bisected; at an anchor only the wall groups
+    whose bounds are widest are evaluated, until the anchor is decided with a margin (or the
+    summed width is below WALL_RESID). A point still within U of 1/2 after exact walls gets the
+    far components' caps summed exactly. A column that passes through the xy projection of a
+    near boundary edge (a wall seen edge-on from inside) is summed exactly over every cap.
     """
     inside = np.empty((R, R, R), np.bool_)
     inv4pi = 1.0 / (4.0 * math.pi)
-    budget = 0.4 / tarea[0] if tarea[0] > 0 else 0.0
-    for ij in prange(R * R):
-        i = ij // R
-        j = ij - i * R
+    two_pi = 2.0 * math.pi
+    K = apex.shape[0]
+    G = gcomp.shape[0]
+    z0 = origin[2]
+    z1 = origin[2] + (R - 1) * h
+    all_comps = np.arange(K)
+    slack = 1e-10
+    for i in prange(R):
+        # anchors are indexed 0 (z = -inf), k + 1 (grid point k), R + 1 (z = +inf)
+        lo_p = np.empty((G, R + 2))
+        hi_p = np.empty((G, R + 2))
+        lo_m = np.empty((G, R + 2))
+        hi_m = np.empty((G, R + 2))
+        S4 = np.empty((4, R + 2))  # sums over the groups of lo_p, hi_p, lo_m, hi_m
+        bnd = np.empty(K)
+        near = np.empty(K, np.bool_)
+        far = np.empty(K, np.int64)
+        wg = np.empty(G, np.int64)
+        width = np.empty(G)
+        base = np.empty(R, np.int64)
+        stack = np.empty(4 * R + 8, np.int64)
         px = origin[0] + i * h
-        py = origin[1] + j * h
-        stack = np.empty(2 * tcen.shape[0] + 2, np.int64)
-        for k in range(R):
-            pz = origin[2] + k * h
-            w = float(wint[i, j, k])
-            unc = 0.0
-            sp = 1
+        for j in range(R):
+            py = origin[1] + j * h
+            for m in range(K):
+                dz = 0.0
+                if apex[m, 2] < z0:
+                    dz = z0 - apex[m, 2]
+                elif apex[m, 2] > z1:
+                    dz = apex[m, 2] - z1
+                dx = apex[m, 0] - px
+                dy = apex[m, 1] - py
+                r = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[m]
+                bnd[m] = area[m] * inv4pi / (r * r) if r > 0 else np.inf
+            order = np.argsort(bnd)
+            U = 0.0
+            nfar = 0
+            while nfar < K and U + bnd[order[nfar]] <= CAP_BUDGET:
+                U += bnd[order[nfar]]
+                far[nfar] = order[nfar]
+                near[order[nfar]] = False
+                nfar += 1
+            for q in range(nfar, K):
+                near[order[q]] = True
+            # base = wint minus the near caps' crossings above each point
+            for k in range(R):
+                base[k] = wint[i, j, k]
+            nG = 0
+            bad = False
+            for g in range(G):
+                if not near[gcomp[g]]:
+                    continue
+                wg[nG] = g
+                dx = max(gbox[g, 0] - px, 0.0, px - gbox[g, 1])
+                dy = max(gbox[g, 2] - py, 0.0, py - gbox[g, 3])
+                d = math.sqrt(dx * dx + dy * dy)
+                if d <= 1e-9 and _column_on_wall(px, py, V, Fc, gst[g], gst[g + 1]):
+                    bad = True
+                cap = two_pi * (gst[g + 1] - gst[g])
+                b = min(2.0 * glen[g] / d, cap) if d > 0 else cap
+                lo_p[nG, 0] = 0.0
+                lo_m[nG, 0] = 0.0
+                hi_p[nG, 0] = b
+                hi_m[nG, 0] = b
+                lo_p[nG, R + 1] = 0.0
+                hi_p[nG, R + 1] = 0.0
+                lo_m[nG, R + 1] = 0.0
+                hi_m[nG, R + 1] = 0.0
+                for t in range(gst[g], gst[g + 1]):
+                    wn = _tri_wn(V, Fc, t, px, py)
+                    if wn != 0:
+                        zc = _plane_z(V, Fc, t, px, py)
+                        for k in range(R):
+                            if zc > origin[2] + k * h:
+                                base[k] -= wn
+                nG += 1
+            if bad:
+                for k in range(R):
+                    pz = origin[2] + k * h
+                    w = _caps_exact(px, py, pz, V, Fc, comp_start, all_comps, K, float(wint[i, j, k]))
+                    inside[i, j, k] = w >= 0.5
+                continue
+            for a in (0, R + 1):
+                S4[0, a] = 0.0
+                S4[1, a] = 0.0
+                S4[2, a] = 0.0
+                S4[3, a] = 0.0
+                for q in range(nG):
+                    S4[0, a] += lo_p[q, a]
+                    S4[1, a] += hi_p[q, a]
+                    S4[2, a] += lo_m[q, a]
+                    S4[3, a] += hi_m[q, a]
             stack[0] = 0
-            while sp > 0:
-                sp -= 1
-                node = stack[sp]
-                dx = px - tcen[node, 0]
-                dy = py - tcen[node, 1]
-                dz = pz - tcen[node, 2]
-                r = math.sqrt(dx * dx + dy * dy + dz * dz) - trad[node]
-                if r > 0.0:
-                    bound = tarea[node] * inv4pi / (r * r)
-                    if bound < budget * tarea[node]:
-                        unc += bound
-                        continue
-                m = tcomp[node]
-                if m >= 0:
-                    for t in range(comp_start[m], comp_start[m + 1]):
-                        w -= _solid_angle(px, py, pz, Vc, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
-                else:
-                    stack[sp] = tleft[node]
-                    stack[sp + 1] = tright[node]
-                    sp += 2
-            if abs(w - 0.5) <= unc:  # the skipped components could matter: sum them exactly
-                w = float(wint[i, j, k])
-                for t in range(Fc.shape[0]):
-                    w -= _solid_angle(px, py, pz, Vc, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
-            inside[i, j, k] = w >= 0.5
+            stack[1] = R + 1
+            ns = 2
+            while ns > 0:
+                ns -= 2
+                a = stack[ns]
+                b = stack[ns + 1]
+                if b - a <= 1:
+                    continue
+                # S+ and S- do not increase with z: S(b) <= S(x) <= S(a) for a < x < b
+                lo = -(S4[1, a] - S4[2, b]) * inv4pi - U - slack
+                hi = -(S4[0, b] - S4[3, a]) * inv4pi + U + slack
+                ok = True
+                for x in range(a + 1, b):
+                    c = base[x - 1]
+                    if c + lo >= 0.5:
+                        inside[i, j, x - 1] = True
+                    elif c + hi < 0.5:
+                        inside[i, j, x - 1] = False
+                    else:
+                        ok = False
+                        break
+                if ok:
+                    continue
+                m = (a + b) // 2
+                k = m - 1
+                pz = origin[2] + k * h
+                tot = 0.0
+                S4[0, m] = 0.0
+                S4[1, m] = 0.0
+                S4[2, m] = 0.0
+                S4[3, m] = 0.0
+                for q in range(nG):
+                    lo_p[q, m] = lo_p[q, b]
+                    hi_p[q, m] = hi_p[q, a]
+                    lo_m[q, m] = lo_m[q, b]
+                    hi_m[q, m] = hi_m[q, a]
+                    width[q] = (hi_p[q, a] - lo_p[q, b]) + (hi_m[q, a] - lo_m[q, b])
+                    tot += width[q]
+                    S4[0, m] += lo_p[q, m]
+                    S4[1, m] += hi_p[q, m]
+                    S4[2, m] += lo_m[q, m]
+                    S4[3, m] += hi_m[q, m]
+                c = base[k]
+                if tot > WALL_RESID:
+                    srt = np.argsort(-width[:nG])
+                    for qq in range(nG):
+                        wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U
+                        wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U
+                        if tot <= WALL_RESID or wl - 0.5 >= wh - wl or 0.5 - wh >= wh - wl:
+                            break
+                        q = srt[qq]
+                        g = wg[q]
+                        sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gst[g + 1])
+                        S4[0, m] += sp - lo_p[q, m]
+                        S4[1, m] += sp - hi_p[q, m]
+                        S4[2, m] += sm - lo_m[q, m]
+                        S4[3, m] += sm - hi_m[q, m]
+                        lo_p[q, m] = sp
+                        hi_p[q, m] = sp
+                        lo_m[q, m] = sm
+                        hi_m[q, m] = sm
+                        tot -= width[q]
+                wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U - slack
+                wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U + slack
+                if wl >= 0.5:
+                    inside[i, j, k] = True
+                elif wh < 0.5:
+                    inside[i, j, k] = False
+                else:  # every near wall exactly, then the far caps exactly if still undecided
+                    for q in range(nG):
+                        if lo_p[q, m] != hi_p[q, m] or lo_m[q, m] != hi_m[q, m]:
+                            g = wg[q]
+                            sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gst[g + 1])
+                            lo_p[q, m] = sp
+                            hi_p[q, m] = sp
+                            lo_m[q, m] = sm
+                            hi_m[q, m] = sm
+                    sp = 0.0
+                    sm = 0.0
+                    for q in range(nG):
+                        sp += lo_p[q, m]
+                        sm += lo_m[q, m]
+                    S4[0, m] = sp
+                    S4[1, m] = sp
+                    S4[2, m] = sm
+                    S4[3, m] = sm
+                    w = c - (sp - sm) * inv4pi
+                    if abs(w - 0.5) <= U + slack:
+                        w = _caps_exact(px, py, pz, V, Fc, comp_start, far, nfar, w)
+                    inside[i, j, k] = w >= 0.5
+                stack[ns] = a
+                stack[ns + 1] = m
+                stack[ns + 2] = m
+                stack[ns + 3] = b
+                ns += 4
     return inside
 
 

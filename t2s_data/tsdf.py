@@ -122,8 +122,8 @@ def compute_tsdf(
     V_all, F_all, Fc, comp_start, apex, radius, area, n_edges = close_with_caps(V, F)
     wint = K.column_winding(V_all, F_all, origin, h, resolution)
     if len(Fc):
-        tree = K.build_cap_tree(apex, radius, area)
-        inside = K.cap_winding_sign(V_all, Fc, comp_start, *tree, wint, origin, h, resolution)
+        groups = K.build_wall_groups(V_all, Fc, comp_start)
+        inside = K.open_winding_sign(V_all, Fc, comp_start, apex, radius, area, *groups, wint, origin, h, resolution)
     else:
         inside = wint >= 1  # integer winding: >= 1/2 means >= 1
     sdf = np.minimum(dist, truncation)
