@@ -440,8 +440,10 @@ def _solid_angle(px, py, pz, V, a, b, c):
 
 WALL_GROUP = 8
 """boundary edges per group of the wall bounds (consecutive edges of one boundary component)"""
-CAP_BUDGET = 0.05
-"""largest summed far-field bound of the cap components a column leaves unevaluated"""
+FAR_BOUND = 0.02
+"""a cap component whose far-field bound over a column is at most this is left unevaluated there..."""
+FAR_BUDGET = 0.25
+"""... as long as the bounds left so summed stay below this (the uncertainty U of the column)"""
 WALL_RESID = 0.02 * 4.0 * math.pi
 """summed width (steradians) of the wall bounds below which an anchor evaluates no further group"""
 
@@ -473,8 +475,8 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
 
 
 @njit(cache=True)
-def build_wall_groups(V, Fc, comp_start):
-    """Groups of up to WALL_GROUP consecutive boundary edges of one component.
+def build_wall_groups(V, Fc, comp_start, is_cone):
+    """Groups of up to WALL_GROUP consecutive boundary edges of one cone component.
 
     Fc rows (apex, b, a) are the cap triangles of the boundary edges a->b, grouped by component
     (comp_start). Returns group row ranges (G+1,), component (G,), xy box (G, 4) and the total
@@ -483,7 +485,8 @@ def build_wall_groups(V, Fc, comp_start):
     K = comp_start.shape[0] - 1
     n = 0
     for m in range(K):
-        n += (comp_start[m + 1] - comp_start[m] + WALL_GROUP - 1) // WALL_GROUP
+        if is_cone[m]:
+            n += (comp_start[m + 1] - comp_start[m] + WALL_GROUP - 1) // WALL_GROUP
     gst = np.empty(n + 1, np.int64)
     gcomp = np.empty(n, np.int64)
     box = np.empty((n, 4))
@@ -491,7 +494,7 @@ def build_wall_groups(V, Fc, comp_start):
     g = 0
     for m in range(K):
         s = comp_start[m]
-        while s < comp_start[m + 1]:
+        while is_cone[m] and s < comp_start[m + 1]:
             e = min(s + WALL_GROUP, comp_start[m + 1])
             gst[g] = s
             gcomp[g] = m
@@ -510,8 +513,10 @@ def build_wall_groups(V, Fc, comp_start):
                 glen[g] += math.sqrt(dx * dx + dy * dy)
             g += 1
             s = e
-    gst[n] = comp_start[K]
-    return gst, gcomp, box, glen
+    gend = np.empty(n, np.int64)
+    for q in range(n):
+        gend[q] = min(gst[q] + WALL_GROUP, comp_start[gcomp[q] + 1])
+    return gst[:n], gend, gcomp, box, glen
 
 
 @njit(cache=True)
@@ -542,7 +547,7 @@ def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
 
 
 @njit(cache=True, parallel=True)
-def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, glen, wint, origin, h, R):
+def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend, gcomp, gbox, glen, wint, origin, h, R):
     """Inside mask (R,R,R) bool of an open mesh: w_M = wint - w_C >= 1/2, decided column by column.
 
     V, Fc, comp_start: vertices (mesh + apexes) and cap triangles (apex, b, a) of the boundary edges
@@ -585,7 +590,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, g
         far = np.empty(K, np.int64)
         wg = np.empty(G, np.int64)
         width = np.empty(G)
-        base = np.empty(R, np.int64)
+        base = np.empty(R)
         stack = np.empty(4 * R + 8, np.int64)
         px = origin[0] + i * h
         for j in range(R):
@@ -603,16 +608,24 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, g
             order = np.argsort(bnd)
             U = 0.0
             nfar = 0
-            while nfar < K and U + bnd[order[nfar]] <= CAP_BUDGET:
+            while nfar < K and bnd[order[nfar]] <= FAR_BOUND and U + bnd[order[nfar]] <= FAR_BUDGET:
                 U += bnd[order[nfar]]
                 far[nfar] = order[nfar]
                 near[order[nfar]] = False
                 nfar += 1
             for q in range(nfar, K):
                 near[order[q]] = True
-            # base = wint minus the near caps' crossings above each point
+            # base = wint minus the near cones' crossings above each point, minus the near
+            # zipper components' exact winding numbers
             for k in range(R):
                 base[k] = wint[i, j, k]
+            for q in range(nfar, K):
+                m = order[q]
+                if not is_cone[m]:
+                    for k in range(R):
+                        pz = origin[2] + k * h
+                        for t in range(comp_start[m], comp_start[m + 1]):
+                            base[k] -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
             nG = 0
             bad = False
             for g in range(G):
@@ -622,9 +635,9 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, g
                 dx = max(gbox[g, 0] - px, 0.0, px - gbox[g, 1])
                 dy = max(gbox[g, 2] - py, 0.0, py - gbox[g, 3])
                 d = math.sqrt(dx * dx + dy * dy)
-                if d <= 1e-9 and _column_on_wall(px, py, V, Fc, gst[g], gst[g + 1]):
+                if d <= 1e-9 and _column_on_wall(px, py, V, Fc, gst[g], gend[g]):
                     bad = True
-                cap = two_pi * (gst[g + 1] - gst[g])
+                cap = two_pi * (gend[g] - gst[g])
                 b = min(2.0 * glen[g] / d, cap) if d > 0 else cap
                 lo_p[nG, 0] = 0.0
                 lo_m[nG, 0] = 0.0
@@ -634,7 +647,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, g
                 hi_p[nG, R + 1] = 0.0
                 lo_m[nG, R + 1] = 0.0
                 hi_m[nG, R + 1] = 0.0
-                for t in range(gst[g], gst[g + 1]):
+                for t in range(gst[g], gend[g]):
                     wn = _tri_wn(V, Fc, t, px, py)
                     if wn != 0:
                         zc = _plane_z(V, Fc, t, px, py)
@@ -711,7 +724,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, g
                             break
                         q = srt[qq]
                         g = wg[q]
-                        sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gst[g + 1])
+                        sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gend[g])
                         S4[0, m] += sp - lo_p[q, m]
                         S4[1, m] += sp - hi_p[q, m]
                         S4[2, m] += sm - lo_m[q, m]
@@ -731,7 +744,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, gst, gcomp, gbox, g
                     for q in range(nG):
                         if lo_p[q, m] != hi_p[q, m] or lo_m[q, m] != hi_m[q, m]:
                             g = wg[q]
-                            sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gst[g + 1])
+                            sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gend[g])
                             lo_p[q, m] = sp
                             hi_p[q, m] = sp
                             lo_m[q, m] = sm
