@@ -41,13 +41,90 @@ def kernel_threads_for(execution: ExecConfig) -> int:
     return max(1, cores // execution.n_workers())
 
 
+LAZY_CLUSTER_S = 15.0
+"""with ``inline``: start the local cluster only once the tasks left would take longer than this in-process"""
+
+
+def _start_local_cluster(execution: ExecConfig, n_tasks: int):
+    from dask.distributed import Client, LocalCluster
+
+    cluster = LocalCluster(
+        n_workers=min(execution.n_workers(), n_tasks),
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        silence_logs=logging.WARNING,
+    )
+    return cluster, Client(cluster)
+
+
+def _run_inline_then_cluster(fn, inline, tasks, execution, on_result) -> tuple | None:
+    """Run tasks in the driver; once the rest would take over LAZY_CLUSTER_S, start the local
+    cluster in a background thread and go on in the driver until it is up.
+
+    Returns (cluster, client, remaining tasks), or None when the driver did every task.
+    """
+    import statistics
+    import threading
+    import time
+
+    box: dict[str, Any] = {}
+    up = threading.Event()
+
+    def start() -> None:
+        try:
+            box["cc"] = _start_local_cluster(execution, len(tasks))
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the driver
+            box["error"] = exc
+        finally:
+            up.set()
+
+    starter = None
+    seconds: list[float] = []
+    i = 0
+    while i < len(tasks):
+        if starter is not None and up.is_set():
+            break
+        t0 = time.perf_counter()
+        on_result(inline(tasks[i]))
+        seconds.append(time.perf_counter() - t0)
+        i += 1
+        # the first tasks pay for imports and the JIT cache: judge by the later ones
+        recent = seconds[1:][-8:] or seconds
+        if starter is None and statistics.median(recent) * (len(tasks) - i) > LAZY_CLUSTER_S:
+            log.debug("starting the local cluster after %d in-process tasks", i)
+            starter = threading.Thread(target=start, name="t2s-cluster-start", daemon=True)
+            starter.start()
+    if starter is None:
+        return None
+    up.wait()
+    if "error" in box:
+        raise box["error"]
+    cluster, client = box["cc"]
+    if i == len(tasks):
+        client.close()
+        cluster.close()
+        return None
+    return cluster, client, tasks[i:]
+
+
 def run_tasks(
     fn: Callable[..., dict[str, Any]],
     tasks: Iterable[tuple],
     execution: ExecConfig,
     on_result: Callable[[dict[str, Any]], None],
+    inline: Callable[[tuple], dict[str, Any]] | None = None,
 ) -> None:
-    """Run ``fn(*task)`` for every task; call ``on_result`` in the driver as each finishes."""
+    """Run ``fn(*task)`` for every task; call ``on_result`` in the driver as each finishes.
+
+    ``inline(task)``, if given, runs a task in the driver (e.g. with every core for its
+    kernels). With a local cluster (workers > 1, no scheduler) the tasks then start in the
+    driver, and the cluster is started, in the background, only when the tasks left would take
+    longer than LAZY_CLUSTER_S in the driver; it takes over the rest once it is up. A small run
+    never pays for the cluster's start-up. Tasks must be idempotent (they are: each writes its
+    own chunks), so where a task ran does not change the result.
+    """
     tasks = list(tasks)
     if not tasks:
         return
@@ -55,10 +132,20 @@ def run_tasks(
         for t in tasks:
             on_result(fn(*t))
         return
-    from dask.distributed import Client, LocalCluster, as_completed
-
     cluster = None
-    if execution.scheduler is not None:
+    if execution.scheduler is None and inline is not None:
+        started = _run_inline_then_cluster(fn, inline, tasks, execution, on_result)
+        if started is None:
+            return
+        cluster, client, tasks = started
+    from dask.distributed import (  # not imported by a run done in the driver
+        Client,
+        as_completed,
+    )
+
+    if cluster is not None:  # started by _run_inline_then_cluster
+        client = started[1]
+    elif execution.scheduler is not None:
         try:
             client = Client(execution.scheduler, timeout="10s")
         except (OSError, TimeoutError, ValueError) as exc:
@@ -69,15 +156,7 @@ def run_tasks(
                 "start one (`dask scheduler`, then `dask worker ADDRESS --nthreads 1`) or drop --scheduler"
             ) from None
     else:
-        cluster = LocalCluster(
-            n_workers=min(execution.n_workers(), len(tasks)),
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            silence_logs=logging.WARNING,
-        )
-        client = Client(cluster)
+        cluster, client = _start_local_cluster(execution, len(tasks))
     try:
         futures = [client.submit(fn, *t, pure=False) for t in tasks]
         for fut in as_completed(futures):

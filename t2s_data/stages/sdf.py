@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -198,7 +199,12 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
             done["ok" if res["status"] == OK else "failed"] += 1
             advance(1)
 
-        run_tasks(process_object, tasks, execution, on_result)
+        cores = os.cpu_count() or 1
+
+        def inline(task):  # in the driver: every core for the kernels
+            return process_object(*task[:-1], cores)
+
+        run_tasks(process_object, tasks, execution, on_result, inline=inline)
     summary = stage_summary(g, STAGE)
     _record_input_digest(g, n)
     return StageResult(STAGE, n, done["ok"], summary["failed"], skipped, time.perf_counter() - t0,

@@ -1,0 +1,131 @@
+"""Open, many-component meshes (unwelded seams, many holes, shells): exact sign and distance, and the
+sdf stage's in-driver start with a lazily started cluster."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from reference import grid_coords, point_triangle_distance
+from t2s_data.tsdf import boundary_cycle, close_with_caps, compute_tsdf
+
+TRUNC = 0.2
+
+
+def _patches(v, f, n, jitter, seed):
+    """Faces grouped by the nearest of n random seed points; each patch gets its own jittered vertices."""
+    rng = np.random.default_rng(seed)
+    cen = v[f].mean(axis=1)
+    label = np.argmin(((cen[:, None] - cen[rng.choice(len(f), n, replace=False)][None]) ** 2).sum(-1), axis=1)
+    vs, fs, off = [], [], 0
+    for p in range(n):
+        used, inv = np.unique(f[label == p], return_inverse=True)
+        vs.append(v[used] + jitter * rng.standard_normal((len(used), 3)))
+        fs.append(inv.reshape(-1, 3) + off)
+        off += len(used)
+    return np.concatenate(vs), np.concatenate(fs)
+
+
+def _sheet(nu, nv, fn):
+    u, w = np.meshgrid(np.linspace(0, 1, nu), np.linspace(0, 1, nv), indexing="ij")
+    p = fn(u, w).reshape(-1, 3)
+    idx = np.arange(nu * nv).reshape(nu, nv)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    return p, np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+
+
+def _merge(parts):
+    off, vs, fs = 0, [], []
+    for v, f in parts:
+        vs.append(v)
+        fs.append(f + off)
+        off += len(v)
+    return np.concatenate(vs), np.concatenate(fs)
+
+
+def _cases():
+    s = trimesh.creation.icosphere(3, radius=0.7)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    rng = np.random.default_rng(4)
+    tubes = _merge([_sheet(33, 12, lambda u, w, r=r: np.stack([r * np.cos(2 * np.pi * u), r * np.sin(2 * np.pi * u),
+                                                                 -0.6 + 1.1 * w + 0.1 * r], -1)) for r in (0.3, 0.5, 0.7)])
+    bowls = _merge([(v * r, f[(v[f].mean(axis=1)[:, 2]) < 0.7 * r * z]) for r, z in ((1.2, 0.3), (0.8, -0.1))])
+    holes = (v, f[~np.isin(np.arange(len(f)), rng.choice(len(f), 120, replace=False))])
+    return {
+        "seams": _patches(v, f, 10, 1e-4, 1),  # unwelded UV seams: zipper caps
+        "seams-wide": _patches(v, f, 6, 3e-3, 2),  # gaps wider than the snap radius in places
+        "holes": holes,
+        "tubes": tubes,  # nested open tubes: long boundary loops near every column (walls)
+        "bowls": bowls,
+        "seams+holes": _patches(*holes, 8, 1e-4, 3),
+    }
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+def test_open_mesh_sign_and_distance_everywhere(name):
+    igl = pytest.importorskip("igl")
+    v, f = _cases()[name]
+    assert len(boundary_cycle(f)) > 0
+    r = 32
+    h = 2.0 / (r - 1)
+    t = compute_tsdf(v, f, r, TRUNC)
+    P = grid_coords(r).reshape(-1, 3)
+    sdf = t.sdf.reshape(-1).astype(np.float64)
+    far = np.abs(sdf) > h
+    w = igl.winding_number(v.astype(np.float64), f.astype(np.int64), P[far])  # exact, every far voxel
+    assert ((w >= 0.5) != (sdf[far] < 0)).sum() == 0, name
+    idx = np.random.default_rng(0).choice(len(P), 1500, replace=False)
+    want = np.minimum(point_triangle_distance(P[idx], v[f]), TRUNC)
+    assert np.abs(np.abs(sdf[idx]) - want).max() < 1e-3 * h
+
+
+def test_caps_close_the_mesh():
+    """mesh + zipper strips + cones has no boundary, and a seam split closes mostly by zippers."""
+    v, f = _cases()["seams"]
+    V_all, F_all, Fc, comp_start, centre, radius, area, is_cone, n_edges = close_with_caps(v, f)
+    assert len(boundary_cycle(F_all)) == 0
+    assert n_edges > 100 and (~is_cone).sum() > 0
+    assert comp_start[-1] == len(Fc) and len(centre) == len(radius) == len(area) == len(is_cone) == len(comp_start) - 1
+    # the seams cancel after snapping: far fewer cone rows than boundary edges
+    assert comp_start[int(is_cone.sum())] < 0.2 * n_edges
+
+
+def test_column_through_a_boundary_edge():
+    """A sheet whose boundary edges lie exactly on grid columns' xy lines (walls seen edge-on)."""
+    igl = pytest.importorskip("igl")
+    r = 33  # grid points -1 + k / 16
+    sheet = _sheet(9, 9, lambda u, w: np.stack([-0.5 + u, -0.5 + w, 0.1 * np.sin(3 * u) * np.cos(2 * w)], -1))
+    cup = trimesh.creation.box(extents=[1.0, 1.0, 0.5])
+    cup = cup.subdivide().subdivide()
+    keep = cup.triangles_center[:, 2] < 0.249  # open top, rim at x, y = +-0.5 (grid lines)
+    v, f = _merge([sheet, (np.asarray(cup.vertices) - [0, 0, 0.3], np.asarray(cup.faces)[keep])])
+    t = compute_tsdf(v, f, r, TRUNC)
+    P = grid_coords(r).reshape(-1, 3)
+    sdf = t.sdf.reshape(-1)
+    far = np.abs(sdf) > 2.0 / (r - 1)
+    w = igl.winding_number(v.astype(np.float64), f.astype(np.int64), P[far])
+    assert ((w >= 0.5) != (sdf[far] < 0)).sum() == 0
+
+
+def test_lazy_cluster_gives_the_same_store(tmp_path, monkeypatch):
+    """workers=2: tasks start in the driver; with LAZY_CLUSTER_S = 0 the cluster starts after the
+    first task and takes over the rest. The store equals a one-process run's, byte for byte."""
+    from test_sdf_stage import assert_same_store
+
+    from t2s_data import runner
+    from t2s_data.datasets import DatasetConfig
+    from t2s_data.runner import ExecConfig
+    from t2s_data.stages.sdf import SdfConfig, run
+
+    ref = tmp_path / "one.zarr"
+    run(SdfConfig(dataset="demo", store=ref, data=DatasetConfig(limit=6)), ExecConfig(workers=1, progress=False))
+    small = tmp_path / "inline.zarr"  # small run: everything in the driver, no cluster
+    res = run(SdfConfig(dataset="demo", store=small, data=DatasetConfig(limit=6)), ExecConfig(workers=2, progress=False))
+    assert res.ok == 6
+    assert_same_store(small, ref)
+    monkeypatch.setattr(runner, "LAZY_CLUSTER_S", 0.0)
+    lazy = tmp_path / "lazy.zarr"
+    res = run(SdfConfig(dataset="demo", store=lazy, data=DatasetConfig(limit=6)), ExecConfig(workers=2, progress=False))
+    assert res.ok == 6 and res.failed == 0
+    assert_same_store(lazy, ref)
