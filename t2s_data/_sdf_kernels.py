@@ -550,24 +550,27 @@ def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
 def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend, gcomp, gbox, glen, wint, origin, h, R):
     """Inside mask (R,R,R) bool of an open mesh: w_M = wint - w_C >= 1/2, decided column by column.
 
-    V, Fc, comp_start: vertices (mesh + apexes) and cap triangles (apex, b, a) of the boundary edges
-    a->b grouped by component; apex, radius, area: each component's cap apex, bounding radius and
-    area; gst, gcomp, gbox, glen: ``build_wall_groups``; wint: integer winding of mesh + caps.
+    V, Fc, comp_start: vertices (mesh + apexes) and cap triangles grouped into components; a cone
+    component (is_cone) holds rows (apex, b, a) over the snapped boundary edges a->b, the others
+    zipper triangles. apex, radius, area: each component's centre, bounding radius and area;
+    gst, gend, gcomp, gbox, glen: ``build_wall_groups``; wint: integer winding of mesh + caps.
 
-    Per column, each cap component is either *far* (its bound A / (4 pi r^2) over the whole
-    column is small: the far ones' bounds sum to at most CAP_BUDGET, left as an uncertainty U)
-    or *near*. A near component's cap is traded for its walls: the vertical strips hanging from
-    its boundary edges down to z = -inf, which span the same boundary, so
-    w_cap = w_walls + (crossings of that cap above the point). A wall is planar and vertical, so
-    along a column its solid angle keeps one sign and its magnitude only grows as z decreases
-    (from 0 at +inf to twice the edge's xy angle at -inf). The positive and negative wall sums
+    Per column, a component is *far* if its bound A / (4 pi (r - radius)^2) over the whole column
+    is at most FAR_BOUND, while the far bounds summed (the uncertainty U) stay below FAR_BUDGET;
+    it is not evaluated. A near zipper component is summed exactly at every point of the column.
+    A near cone is traded for its walls: the vertical strips hanging from its boundary edges down
+    to z = -inf, which span the same boundary, so w_cone = w_walls + (crossings of that cone above
+    the point). A wall is planar and vertical, so along a column its solid angle keeps one sign
+    and its magnitude only grows as z decreases (from 0 at +inf to twice the edge's xy angle at
+    -inf, used as the anchor at -inf for groups near in xy). The positive and negative wall sums
     S+ and S- are therefore monotone in z: exact values at a few anchors bound them at every
-    point between, and the sign of points whose bound interval excludes 1/2 is decided without
-    evaluating anything. Undecided intervals are bisected; at an anchor only the wall groups
-    whose bounds are widest are evaluated, until the anchor is decided with a margin (or the
-    summed width is below WALL_RESID). A point still within U of 1/2 after exact walls gets the
-    far components' caps summed exactly. A column that passes through the xy projection of a
-    near boundary edge (a wall seen edge-on from inside) is summed exactly over every cap.
+    point between, and the sign of points whose interval excludes 1/2 is decided without
+    evaluating anything. An interval with undecided points gets an anchor midway between its
+    first and last undecided point; there only the wall groups whose bounds are widest are
+    evaluated, until the anchor is decided with a margin (or the summed width is below
+    WALL_RESID). A point still within U of 1/2 after exact walls gets the far components summed
+    exactly. A column that passes through the xy projection of a near boundary edge (a wall seen
+    edge-on from inside) is summed exactly over every cap.
     """
     inside = np.empty((R, R, R), np.bool_)
     inv4pi = 1.0 / (4.0 * math.pi)
@@ -639,10 +642,26 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                     bad = True
                 cap = two_pi * (gend[g] - gst[g])
                 b = min(2.0 * glen[g] / d, cap) if d > 0 else cap
-                lo_p[nG, 0] = 0.0
-                lo_m[nG, 0] = 0.0
-                hi_p[nG, 0] = b
-                hi_m[nG, 0] = b
+                if b > 0.1:  # near in xy: the exact limits at -inf, twice each edge's xy angle
+                    ap = 0.0
+                    am = 0.0
+                    for t in range(gst[g], gend[g]):
+                        ax, ay = V[Fc[t, 1], 0] - px, V[Fc[t, 1], 1] - py
+                        bx, by = V[Fc[t, 2], 0] - px, V[Fc[t, 2], 1] - py
+                        phi = 2.0 * math.atan2(-(ax * by - ay * bx), ax * bx + ay * by)
+                        if phi > 0:
+                            ap += phi
+                        else:
+                            am -= phi
+                    lo_p[nG, 0] = ap * (1.0 - 1e-12)
+                    lo_m[nG, 0] = am * (1.0 - 1e-12)
+                    hi_p[nG, 0] = ap * (1.0 + 1e-12) + 1e-12
+                    hi_m[nG, 0] = am * (1.0 + 1e-12) + 1e-12
+                else:
+                    lo_p[nG, 0] = 0.0
+                    lo_m[nG, 0] = 0.0
+                    hi_p[nG, 0] = b
+                    hi_m[nG, 0] = b
                 lo_p[nG, R + 1] = 0.0
                 hi_p[nG, R + 1] = 0.0
                 lo_m[nG, R + 1] = 0.0
@@ -683,7 +702,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 # S+ and S- do not increase with z: S(b) <= S(x) <= S(a) for a < x < b
                 lo = -(S4[1, a] - S4[2, b]) * inv4pi - U - slack
                 hi = -(S4[0, b] - S4[3, a]) * inv4pi + U + slack
-                ok = True
+                first = -1
+                last = -1
                 for x in range(a + 1, b):
                     c = base[x - 1]
                     if c + lo >= 0.5:
@@ -691,11 +711,12 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                     elif c + hi < 0.5:
                         inside[i, j, x - 1] = False
                     else:
-                        ok = False
-                        break
-                if ok:
+                        if first < 0:
+                            first = x
+                        last = x
+                if first < 0:
                     continue
-                m = (a + b) // 2
+                m = (first + last) // 2
                 k = m - 1
                 pz = origin[2] + k * h
                 tot = 0.0
