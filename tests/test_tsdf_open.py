@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-
 from reference import grid_coords, point_triangle_distance
+
 from t2s_data.tsdf import boundary_cycle, close_with_caps, compute_tsdf
 
 TRUNC = 0.2
@@ -83,7 +83,7 @@ def test_open_mesh_sign_and_distance_everywhere(name):
 def test_caps_close_the_mesh():
     """mesh + zipper strips + cones has no boundary, and a seam split closes mostly by zippers."""
     v, f = _cases()["seams"]
-    V_all, F_all, Fc, comp_start, centre, radius, area, is_cone, n_edges = close_with_caps(v, f)
+    _, F_all, Fc, comp_start, centre, radius, area, is_cone, n_edges = close_with_caps(v, f)
     assert len(boundary_cycle(F_all)) == 0
     assert n_edges > 100 and (~is_cone).sum() > 0
     assert comp_start[-1] == len(Fc) and len(centre) == len(radius) == len(area) == len(is_cone) == len(comp_start) - 1
