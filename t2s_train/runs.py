@@ -216,3 +216,21 @@ def check_latent_compat(vq_config, latent_shape, store: Path) -> None:
     if tuple(vq_config.latent_shape) != tuple(latent_shape):
         raise CheckpointError(f"the VQ-VAE's latent is {tuple(vq_config.latent_shape)}, store {store} holds latents "
                               f"{tuple(latent_shape)}; give the run that encoded them")
+
+
+_STAGE_MODELS: dict[tuple[str, str, str, str], Any] = {}  # per (worker) process: the one model in use
+
+
+def stage_model(ckpt: str | Path, sha: str, device: str, kind: str):
+    """The eval-mode model of checkpoint ``ckpt`` for a store stage's tasks (``t2s-data charts`` /
+    ``encode``), loaded once per process; CheckpointError if the file changed since the stage read its
+    SHA-256 (``sha``)."""
+    from t2s_data.runfolder import sha256_file
+
+    key = (str(ckpt), sha, str(device), kind)
+    if key not in _STAGE_MODELS:
+        if sha256_file(Path(ckpt)) != sha:
+            raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
+        _STAGE_MODELS.clear()
+        _STAGE_MODELS[key] = load_run(Path(ckpt), device, kind=kind).model
+    return _STAGE_MODELS[key]

@@ -34,7 +34,6 @@ from t2s_data.tactile import object_scale, tactile_images
 
 log = logging.getLogger(__name__)
 
-_MODELS: dict[tuple[str, str, str], Any] = {}  # per worker process: (path, sha, device) -> model
 
 
 @dataclass(frozen=True)
@@ -71,16 +70,9 @@ class ChartsConfig:
 # --- per object ------------------------------------------------------------------------------------
 
 def _model(ckpt: str, sha: str, device: str):
-    key = (ckpt, sha, device)
-    if key not in _MODELS:
-        from ..errors import CheckpointError
-        from ..runs import load_run
+    from ..runs import stage_model
 
-        if sha256_file(Path(ckpt)) != sha:
-            raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
-        _MODELS.clear()
-        _MODELS[key] = load_run(Path(ckpt), device, kind="touchcnn").model
-    return _MODELS[key]
+    return stage_model(ckpt, sha, device, "touchcnn")
 
 
 def predict_offsets(model, images_u8: np.ndarray, batch: int = 256) -> np.ndarray:

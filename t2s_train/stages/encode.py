@@ -25,7 +25,6 @@ from t2s_data.store import FAILED, OK, as_location, begin_stage, check_workers, 
 log = logging.getLogger(__name__)
 
 STAGE = "encode"
-_MODELS: dict[tuple[str, str, str], Any] = {}  # per worker process: (path, sha, device) -> model
 
 
 @dataclass(frozen=True)
@@ -101,16 +100,9 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
 
 
 def _model(ckpt: str, sha: str, device: str):
-    key = (ckpt, sha, device)
-    if key not in _MODELS:
-        from ..runs import load_run
-        from ..errors import CheckpointError
+    from ..runs import stage_model
 
-        if sha256_file(Path(ckpt)) != sha:
-            raise CheckpointError(f"checkpoint {ckpt} changed during the run (SHA-256 differs); rerun the stage")
-        _MODELS.clear()
-        _MODELS[key] = load_run(Path(ckpt), device, kind="vqvae").model
-    return _MODELS[key]
+    return stage_model(ckpt, sha, device, "vqvae")
 
 
 def encode_batch(model, sdf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
