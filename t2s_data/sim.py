@@ -90,6 +90,20 @@ def ray_hull(origin: np.ndarray, direction: np.ndarray, planes: np.ndarray) -> t
     return origin + t_in * direction, n[k_in] / np.linalg.norm(n[k_in])
 
 
+MAX_SHAPE_FACES = 100_000  # faces per pybullet mesh shape (its index arrays fail above ~175k faces)
+
+
+def mesh_chunks(V: np.ndarray, F: np.ndarray, max_faces: int = MAX_SHAPE_FACES):
+    """The mesh as pieces of at most ``max_faces`` faces, each (vertices, faces) with its own indices;
+    together they are the same surface (a small mesh is one piece, itself)."""
+    if len(F) <= max_faces:
+        yield V, F
+        return
+    for s in range(0, len(F), max_faces):
+        used, local = np.unique(F[s:s + max_faces], return_inverse=True)
+        yield V[used], local.reshape(-1, 3)
+
+
 class ObjectWorld:
     """A pybullet DIRECT client holding one static concave object mesh (simulator frame)."""
 
@@ -99,14 +113,18 @@ class ObjectWorld:
         self.cid = pb.connect(pb.DIRECT)
         V = np.asarray(vertices, np.float64)
         F = np.asarray(faces, np.int64)
+        self.bodies: list[int] = []
         try:
-            shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=V.tolist(), indices=F.ravel().tolist(),
-                                            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=self.cid)
-            if shape < 0:
-                raise MeshError("pybullet could not create a collision shape from the mesh")
-            self.body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, physicsClientId=self.cid)
-            if self.body < 0:
-                raise MeshError("pybullet could not create a body from the mesh")
+            for Vc, Fc in mesh_chunks(V, F):  # pybullet's index limit: one static body per chunk
+                shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=Vc.tolist(), indices=Fc.ravel().tolist(),
+                                                flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=self.cid)
+                if shape < 0:
+                    raise MeshError("pybullet could not create a collision shape from the mesh")
+                body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, physicsClientId=self.cid)
+                if body < 0:
+                    raise MeshError("pybullet could not create a body from the mesh")
+                self.bodies.append(body)
+            self.body = self.bodies[0]
         except pb.error as exc:
             self.close()
             raise MeshError(f"pybullet cannot load the mesh: {exc}") from None
@@ -122,7 +140,7 @@ class ObjectWorld:
             res = self.pb.rayTestBatch(origins[s:s + MAX_RAYS_PER_BATCH].tolist(), ends[s:s + MAX_RAYS_PER_BATCH].tolist(),
                                        physicsClientId=self.cid)
             for i, r in enumerate(res):
-                if r[0] == self.body:
+                if r[0] in self.bodies:
                     out[s + i] = r[2]
         return out
 
@@ -182,7 +200,6 @@ class Hand:
     def close_fingers(self) -> GraspResult:
         """Close all fingers under position control; a finger stops (holds) at its first contact."""
         pb, cid, body, cfg = self.world.pb, self.world.cid, self.body, self.cfg
-        obj = self.world.body
         links = [(j, s) for j, s in zip(self.joints, self.sensors)]
         target = [cfg.q_close] * 4
         moving = [True] * 4
@@ -207,8 +224,8 @@ class Hand:
             for k, (j, s) in enumerate(links):
                 if not moving[k]:
                     continue
-                touching = bool(pb.getContactPoints(body, obj, linkIndexA=j, physicsClientId=cid)) or bool(
-                    pb.getContactPoints(body, obj, linkIndexA=s, physicsClientId=cid))
+                touching = any(bool(pb.getContactPoints(body, o, linkIndexA=link, physicsClientId=cid))
+                               for o in self.world.bodies for link in (j, s))
                 if touching:  # stop on contact: hold the finger where it is
                     contact[k], moving[k], target[k] = True, False, float(q[k])
                 elif abs(q[k] - cfg.q_close) < self.grasp_cfg.settle_tol or (

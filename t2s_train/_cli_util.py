@@ -107,6 +107,22 @@ def to_toml(d: dict) -> str:
     return "\n".join(table(d, "")) + "\n"
 
 
+def refuse_urls(options: dict) -> None:
+    """ConfigError for a path option given as an fsspec URL: training reads local folders (the data stages
+    take URLs). Typer has made it a Path already, which folds ``s3://b/x`` into ``s3:/b/x``: restored."""
+    import re
+    from pathlib import Path
+
+    from .errors import ConfigError
+
+    for name, v in options.items():
+        if isinstance(v, Path) and re.match(r"^[A-Za-z][A-Za-z0-9+.-]*:/[^/]", str(v)):
+            url = re.sub(r"^([A-Za-z][A-Za-z0-9+.-]*):/", r"\1://", str(v))
+            raise ConfigError(f"--{name.replace('_', '-')} {url}: t2s-train reads a local store or run folder, not an "
+                              "fsspec URL (the t2s-data stages take URLs); copy it to a local folder first "
+                              f"(for S3: `aws s3 sync {url} ./local.zarr`) and give that")
+
+
 def recipe_options(fn):
     """Give a `t2s-train` command the Trainer's options (``--precision``, ``--ema``, ``--grad-clip``,
     ``--grad-accum``, ``--warmup-steps``, ``--lr-decay``, ``--lr-min-ratio``, ``--keep-last``,
@@ -143,6 +159,7 @@ def recipe_options(fn):
 
     @functools.wraps(fn)
     def wrapper(**kw):
+        refuse_urls(kw)
         training = {f.name: kw.pop(f.name) for f in fields if f.name in kw}
         training = {k: v for k, v in training.items() if v is not None}
         print_config = bool(kw.pop("print_config", False))

@@ -239,8 +239,8 @@ class MetricConfig:
         if units == "activevt" and frame != "sim":
             raise ConfigError(f"--units activevt is defined in simulator metres; it needs --frame sim, got --frame {frame}"
                               " (use --units l2 for a Chamfer in another frame)")
-        points = self.points or DEFAULT_POINTS[m]
-        draws = self.draws or DEFAULT_DRAWS[m]
+        points = DEFAULT_POINTS[m] if self.points is None else self.points  # 0 is a bad value, not "unset"
+        draws = DEFAULT_DRAWS[m] if self.draws is None else self.draws
         if points < 1 or draws < 1:
             raise ConfigError(f"--points and --draws must be ≥ 1, got {points}, {draws}")
         if self.fscore_threshold is not None and not self.fscore_threshold > 0:

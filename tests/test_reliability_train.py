@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import pytest
 import torch
 import zarr
 from typer.testing import CliRunner
@@ -32,3 +33,19 @@ def test_encode_refuses_a_touchcnn_checkpoint_before_any_work(store32, micro_run
     g = zarr.open_group(str(store), mode="r")
     n = int(g.attrs["objects"])
     assert int((g["status/encode"][:] == 1).sum()) == n
+
+
+def test_url_store_to_t2s_train_and_zero_points_to_t2s_eval_are_refused_clearly(tmp_path):
+    """Issue 19, item 9: a URL --store keeps its `://` in t2s-train's refusal; `t2s-eval --points 0` is refused."""
+    from typer.testing import CliRunner
+
+    from t2s_train.cli import app as train_app
+    from t2s_train.errors import ConfigError
+    from t2s_train.metric_eval import MetricConfig
+
+    r = CliRunner().invoke(train_app, ["vqvae", "--store", "s3://bucket/demo.zarr", "--out", str(tmp_path / "r")])
+    assert r.exit_code == 2 and "s3://bucket/demo.zarr" in r.output and "local" in r.output, r.output
+    assert not (tmp_path / "r").exists()
+    for bad in ({"points": 0}, {"draws": 0}):
+        with pytest.raises(ConfigError, match="must be ≥ 1"):
+            MetricConfig(metric="cd", pred=tmp_path / "p", gt=tmp_path / "g", **bad).resolved()

@@ -356,3 +356,31 @@ def test_cli_render_view_and_show_touch(touch_store, tmp_path):
     r = subprocess.run([str(exe), "show", str(s), "--touch", "--mode", "poke", "--out", str(out)],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "render-touch" in r.stderr
+
+
+def test_meshes_beyond_pybullets_index_limit_render(tmp_path):
+    """A 327,680-face sphere (pybullet's mesh shapes fail above ~175k faces) is loaded as several
+    shapes: rays hit the true sphere and its view renders (render-touch uses the same ObjectWorld)."""
+    import trimesh
+
+    from t2s_data.sim import MAX_SHAPE_FACES, ObjectWorld, mesh_chunks
+    from t2s_data.stages.view import ViewConfig, render_view
+
+    m = trimesh.creation.icosphere(subdivisions=7, radius=0.1)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    assert len(F) > 175_000
+    chunks = list(mesh_chunks(V, F))
+    assert len(chunks) == -(-len(F) // MAX_SHAPE_FACES) and sum(len(f) for _, f in chunks) == len(F)
+    for v, f in chunks:  # every piece is the same surface, reindexed
+        assert np.allclose(np.linalg.norm(v[f], axis=-1), 0.1, atol=1e-9)
+    world = ObjectWorld(V, F)
+    try:
+        assert len(world.bodies) == len(chunks)
+        dirs = np.random.default_rng(0).normal(size=(64, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        frac = world.ray_test(0.3 * dirs, -0.3 * dirs)  # from 0.3 m outside through the centre
+        assert np.allclose(frac * 0.6, 0.2, atol=1e-3)  # first hit at radius 0.1: 0.2 m along the ray
+    finally:
+        world.close()
+    rgb = render_view(V, F, ViewConfig(store=tmp_path / "x.zarr", size=64))
+    assert rgb.shape == (64, 64, 3) and (rgb != rgb[0, 0]).any(axis=-1).mean() > 0.02  # the sphere is in view

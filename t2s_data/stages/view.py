@@ -57,7 +57,7 @@ def render_view(V_sim: np.ndarray, F: np.ndarray, cfg: ViewConfig) -> np.ndarray
     """(size, size, 3) uint8 RGB of a mesh in the simulator frame."""
     import trimesh
 
-    from ..sim import import_pybullet
+    from ..sim import MAX_SHAPE_FACES, import_pybullet
 
     pb = import_pybullet()
 
@@ -65,12 +65,17 @@ def render_view(V_sim: np.ndarray, F: np.ndarray, cfg: ViewConfig) -> np.ndarray
     V_sim, F, normals = np.asarray(shaded.vertices), np.asarray(shaded.faces), np.asarray(shaded.vertex_normals)
     cid = pb.connect(pb.DIRECT)
     try:
-        vs = pb.createVisualShape(pb.GEOM_MESH, vertices=V_sim.tolist(), indices=np.asarray(F).ravel().tolist(),
-                                  normals=np.asarray(normals).tolist(), rgbaColor=[*cfg.colour, 1.0],
-                                  physicsClientId=cid)
-        if vs < 0:
-            raise MeshError("pybullet could not create a visual shape from the mesh")
-        pb.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=cid)
+        F = np.asarray(F)
+        chunks = ([(np.arange(len(V_sim)), F)] if len(F) <= MAX_SHAPE_FACES else  # pybullet's index limit:
+                  [np.unique(F[k:k + MAX_SHAPE_FACES], return_inverse=True)      # one body per chunk
+                   for k in range(0, len(F), MAX_SHAPE_FACES)])
+        for used, local in chunks:
+            vs = pb.createVisualShape(pb.GEOM_MESH, vertices=V_sim[used].tolist(), indices=local.ravel().tolist(),
+                                      normals=np.asarray(normals)[used].tolist(), rgbaColor=[*cfg.colour, 1.0],
+                                      physicsClientId=cid)
+            if vs < 0:
+                raise MeshError("pybullet could not create a visual shape from the mesh")
+            pb.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=cid)
         view = pb.computeViewMatrix(list(cfg.eye), list(cfg.target), list(cfg.up))
         proj = pb.computeProjectionMatrixFOV(cfg.fov_deg, 1.0, cfg.near, cfg.far)
         _, _, rgba, _, _ = pb.getCameraImage(cfg.size, cfg.size, view, proj, renderer=pb.ER_TINY_RENDERER,
