@@ -307,6 +307,22 @@ class Trainer:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
 
+    def batches_of(self, n: int, start_step: int):
+        """The step-seeded batches (``StepBatchSampler``: a step's batch depends only on seed and step) of
+        ``n`` items from ``start_step``, global batch ``batch_size × world_size``, each cut to this
+        rank's rows; ``self.sampler`` keeps the sampler (its ``per_epoch``)."""
+        from . import distributed as ddp
+        from .data import StepBatchSampler
+
+        cfg = self.cfg
+        self.sampler = StepBatchSampler(n, cfg.batch_size * self.dist.world_size, cfg.seed, cfg.steps,
+                                        start_step=start_step)
+        return ddp.ShardedBatches(self.sampler, self.dist)
+
+    def epoch(self, step: int) -> int:
+        """The 0-based epoch of 1-based ``step``."""
+        return (step - 1) // self.sampler.per_epoch
+
     def loader(self, dataset, batch_sampler) -> torch.utils.data.DataLoader:
         """A DataLoader over ``dataset`` with ``loader_workers`` processes (pinned memory on CUDA)."""
         workers = int(self.opt("loader_workers", 0) or 0)

@@ -324,11 +324,7 @@ class ContrastiveRecipe(Recipe):
                 "max_grasps": cfg.max_grasps, "modality": cfg.modality}
 
     def batches(self, t: Trainer, start_step: int):
-        from ..data import StepBatchSampler
-
-        cfg = self.cfg
-        self.sampler = StepBatchSampler(len(self.ds), cfg.batch_size, cfg.seed, cfg.steps, start_step=start_step)
-        yield from t.loader(self.ds, self.sampler)
+        yield from t.loader(self.ds, t.batches_of(len(self.ds), start_step))
 
     def loss(self, t: Trainer, batch, step: int):
         cfg = self.cfg
@@ -338,7 +334,7 @@ class ContrastiveRecipe(Recipe):
         return res["loss"], {k: float(v.detach()) for k, v in res.items()}
 
     def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
-        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m}
+        return {"step": step, "epoch": t.epoch(step), "lr": m.get("lr", self.cfg.lr), **m}
 
     def validate(self, t: Trainer, step: int) -> dict[str, Any]:
         precise_bn(t.model, self.ds, self.cfg.max_grasps)

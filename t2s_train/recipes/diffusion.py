@@ -265,13 +265,7 @@ class DiffusionRecipe(Recipe):
                 "view_encoder": d["view_encoder"]}
 
     def batches(self, t: Trainer, start_step: int):
-        from .. import distributed as ddp
-        from ..data import StepBatchSampler
-
-        cfg = self.cfg
-        self.sampler = StepBatchSampler(len(self.ds), cfg.batch_size * t.dist.world_size, cfg.seed, cfg.steps,
-                                        start_step=start_step)
-        yield from t.loader(self.ds, ddp.ShardedBatches(self.sampler, t.dist))
+        yield from t.loader(self.ds, t.batches_of(len(self.ds), start_step))
 
     def loss(self, t: Trainer, batch, step: int):
         from .. import distributed as ddp
@@ -280,7 +274,7 @@ class DiffusionRecipe(Recipe):
         return loss, {"loss": ddp.mean(float(loss.detach()), t.dist, t.device)}
 
     def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
-        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m}
+        return {"step": step, "epoch": t.epoch(step), "lr": m.get("lr", self.cfg.lr), **m}
 
     def preview(self, t: Trainer, step: int) -> Path | None:
         return save_preview(t, self.ds, self.vq_ckpt, self.cfg.preview_objects,

@@ -298,13 +298,7 @@ class FusionRecipe(Recipe):
                 "latent_shape": list(self.ds.latent_shape), "touch_mode": TOUCH_MODE}
 
     def batches(self, t: Trainer, start_step: int):
-        from .. import distributed as ddp
-        from ..data import StepBatchSampler
-
-        cfg = self.cfg
-        self.sampler = StepBatchSampler(len(self.ds), cfg.batch_size * t.dist.world_size, cfg.seed, cfg.steps,
-                                        start_step=start_step)
-        yield from t.loader(self.ds, ddp.ShardedBatches(self.sampler, t.dist))
+        yield from t.loader(self.ds, t.batches_of(len(self.ds), start_step))
 
     def loss(self, t: Trainer, batch, step: int):
         from .. import distributed as ddp
@@ -325,7 +319,7 @@ class FusionRecipe(Recipe):
         return loss, {"loss": ddp.mean(float(loss.detach()), t.dist, device)}
 
     def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
-        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m,
+        return {"step": step, "epoch": t.epoch(step), "lr": m.get("lr", self.cfg.lr), **m,
                 "lambda": float(np.mean(t.model.lambdas))}
 
     def validate(self, t: Trainer, step: int) -> dict[str, Any]:

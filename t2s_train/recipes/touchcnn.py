@@ -386,13 +386,7 @@ class TouchCNNRecipe(Recipe):
         return {"chart": chart_info(), "torch_rng": torch.get_rng_state()}
 
     def batches(self, t: Trainer, start_step: int):
-        from .. import distributed as ddp
-        from ..data import StepBatchSampler
-
-        cfg = self.cfg
-        self.sampler = StepBatchSampler(len(self.train), cfg.batch_size * t.dist.world_size, cfg.seed, cfg.steps,
-                                        start_step=start_step)
-        for idx in ddp.ShardedBatches(self.sampler, t.dist):
+        for idx in t.batches_of(len(self.train), start_step):
             yield np.asarray(idx, np.int64)
 
     def loss(self, t: Trainer, idx, step: int):
@@ -409,7 +403,7 @@ class TouchCNNRecipe(Recipe):
                       "chamfer_mm2": ddp.mean(float(cd.detach().mean()), t.dist, t.device)}
 
     def after_update(self, t: Trainer, step: int, m: dict[str, Any]) -> dict[str, Any]:
-        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", self.cfg.lr), **m}
+        return {"step": step, "epoch": t.epoch(step), "lr": m.get("lr", self.cfg.lr), **m}
 
     def validate(self, t: Trainer, step: int) -> dict[str, Any]:
         return evaluate(t.model, self.val, t.device, self.cfg.chart_samples) if t.dist.is_main else {}

@@ -349,11 +349,7 @@ class VQVAERecipe(Recipe):
         return {"generator": self.gen.get_state(), "usage": self.usage.clone(), "torch_rng": torch.get_rng_state()}
 
     def batches(self, t: Trainer, start_step: int):
-        from ..data import StepBatchSampler
-
-        self.sampler = StepBatchSampler(len(self.train_ds), self.cfg.batch_size, self.cfg.seed, self.cfg.steps,
-                                        start_step=start_step)
-        for x, _idx in t.loader(self.train_ds, self.sampler):
+        for x, _idx in t.loader(self.train_ds, t.batches_of(len(self.train_ds), start_step)):
             yield x
 
     def loss(self, t: Trainer, x, step: int):
@@ -379,7 +375,7 @@ class VQVAERecipe(Recipe):
             if cfg.restart_dead and self.last_dead:
                 restarted = t.model.quantize.restart(dead, o["z"], self.gen)
             self.usage.zero_()
-        return {"step": step, "epoch": (step - 1) // self.sampler.per_epoch, "lr": m.get("lr", cfg.lr),
+        return {"step": step, "epoch": t.epoch(step), "lr": m.get("lr", cfg.lr),
                 "loss": m["loss"], "rec_loss": float(o["rec_loss"].detach()),
                 "codebook_loss": float(o["codebook_loss"].detach()),
                 "commitment_loss": float(o["commitment_loss"].detach()), "perplexity": perplexity,
