@@ -21,7 +21,29 @@ from .errors import ConfigError, StoreError
 from .models.latent_diffusion import CONDITIONS
 
 
-class SdfDataset(torch.utils.data.Dataset):
+class StoreDataset(torch.utils.data.Dataset):
+    """A torch Dataset over ``self.indices`` (object indices) of the store at ``self.store``, whose Zarr
+    group is opened lazily (``group()``), also after pickling into a DataLoader worker."""
+
+    store: Path
+    indices: np.ndarray
+    _g: Any = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def group(self):
+        if self._g is None:
+            self._g = open_store(self.store, "r")
+        return self._g
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_g"] = None
+        return d
+
+
+class SdfDataset(StoreDataset):
     """Item i = (T-SDF (1, R, R, R) float32 tensor, object index); reads one chunk per item.
 
     Nothing is loaded up front: the Zarr group is opened lazily (also in DataLoader workers).
@@ -36,23 +58,10 @@ class SdfDataset(torch.utils.data.Dataset):
         self.attrs = dict(arr.attrs)
         self._g = None
 
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def _group(self):
-        if self._g is None:
-            self._g = open_store(self.store, "r")
-        return self._g
-
     def __getitem__(self, i: int):
         index = int(self.indices[i])
-        sdf = np.asarray(self._group()["sdf"][index], dtype=np.float32)
+        sdf = np.asarray(self.group()["sdf"][index], dtype=np.float32)
         return torch.from_numpy(sdf)[None], index
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_g"] = None
-        return d
 
 
 class StepBatchSampler(torch.utils.data.Sampler):
@@ -84,7 +93,7 @@ class StepBatchSampler(torch.utils.data.Sampler):
         return max(0, self.steps - self.start)
 
 
-class LatentDataset(torch.utils.data.Dataset):
+class LatentDataset(StoreDataset):
     """Item i = {"latent": (C, r, r, r) float32, <source>: raw condition, "index": int}; lazy Zarr reads.
 
     ``sources``: condition names of ``t2s_train.models.latent_diffusion.CONDITIONS`` (touch: `charts`
@@ -114,29 +123,17 @@ class LatentDataset(torch.utils.data.Dataset):
                      "resolution": int(g["sdf"].shape[1]) if "sdf" in g else 0}
         self._g = None
 
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def _group(self):
-        if self._g is None:
-            self._g = open_store(self.store, "r")
-        return self._g
-
     def __getitem__(self, i: int) -> dict[str, Any]:
         index = int(self.indices[i])
-        g = self._group()
+        g = self.group()
         item = {"latent": torch.from_numpy(np.asarray(g["latent"][index], np.float32)), "index": index}
         for s in self.sources:
             item[s] = torch.from_numpy(np.ascontiguousarray(CONDITIONS[s].load(g, index)))
         return item
 
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_g"] = None
-        return d
 
     def latent_std(self, limit: int = 256) -> float:
-        g = self._group()
+        g = self.group()
         z = np.stack([np.asarray(g["latent"][int(j)], np.float32) for j in self.indices[:limit]])
         return float(z.std())
 
@@ -200,7 +197,7 @@ def grid_of(g) -> tuple[np.ndarray, float, int]:
     return np.asarray(a.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64), float(a.get("voxel_size", 2 / (R - 1))), R
 
 
-class FusionDataset(torch.utils.data.Dataset):
+class FusionDataset(StoreDataset):
     """Item i = {"latent", "sdf" (R³), "points" (A, F, K, 3), "status" (A, F), "index"} of one split."""
 
     def __init__(self, store: Path, split: str):
@@ -221,14 +218,6 @@ class FusionDataset(torch.utils.data.Dataset):
         self.actions = int(g[f"touch/{TOUCH_MODE}/status"].shape[1])
         self._g = None
 
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def group(self):
-        if self._g is None:
-            self._g = open_store(self.store, "r")
-        return self._g
-
     def __getitem__(self, i: int) -> dict[str, Any]:
         j, g = int(self.indices[i]), self.group()
         return {"latent": torch.from_numpy(np.asarray(g["latent"][j], np.float32)),
@@ -236,7 +225,4 @@ class FusionDataset(torch.utils.data.Dataset):
                 "points": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/points"][j], np.float32)),
                 "status": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/status"][j], np.uint8)), "index": j}
 
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_g"] = None
-        return d
+

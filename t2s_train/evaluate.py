@@ -85,7 +85,7 @@ def run(cfg: EvalConfig) -> EvalResult:
     if len(ds) == 0:
         raise ConfigError(f"store {cfg.store} has no ok T-SDF in split {cfg.split!r}; see `t2s-data info {cfg.store}`")
     indices = ds.indices[: cfg.limit] if cfg.limit else ds.indices
-    g = ds._group()
+    g = ds.group()
     ids = g["ids"][:]
     origin = np.asarray(ds.attrs.get("grid_origin", [-1, -1, -1]), np.float64)
     h = float(ds.attrs.get("voxel_size", 2 / (ds.resolution - 1)))

@@ -278,7 +278,7 @@ def save_preview(model, dataset, device, path: Path, n: int, title: str = "") ->
         return None
     attrs = dataset.attrs
     origin, h = attrs.get("grid_origin", [-1, -1, -1]), float(attrs.get("voxel_size", 2 / (dataset.resolution - 1)))
-    g = dataset._group()
+    g = dataset.group()
     ids = g["ids"]
     fig = Figure(figsize=(3.2 * n, 6.4), dpi=90)
     FigureCanvasAgg(fig)
