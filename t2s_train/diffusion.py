@@ -17,6 +17,21 @@ Notation (Ho et al. 2020, "DDPM"; Song et al. 2021, "DDIM")
 
 Timesteps are 0-based (t = 0 is the least noisy); ᾱ_{−1} := 1 (the "set_alpha_to_one" of
 diffusers' DDIMScheduler), so the last DDIM step lands on x_0 itself.
+
+Options beyond PROTOCOLS.md (the CPU presets use them; the paper's defaults are eps, leading, no rescale):
+
+    prediction "v"       v = √ᾱ_t ε − √(1 − ᾱ_t) x_0 (Salimans & Ho 2022, "progressive distillation",
+                         Sec. 4); from a prediction v̂: x̂_0 = √ᾱ_t x_t − √(1 − ᾱ_t) v̂,
+                         ε̂ = √(1 − ᾱ_t) x_t + √ᾱ_t v̂
+    zero_terminal_snr    √ᾱ_t shifted and scaled so that √ᾱ_{T−1} = 0 and √ᾱ_0 is unchanged
+                         (Lin et al. 2024, "Common diffusion noise schedules and sample steps are
+                         flawed", Algorithm 1). With PROTOCOLS.md's schedule √ᾱ_999 = 0.068: over a
+                         3 × 16³ latent that much signal names a training object from x_999 alone, so
+                         a model trained on it meets pure noise only at sampling time and returns a
+                         blend (docs/models.md, "Why samples shrank"). Needs prediction "v" (ε-prediction
+                         cannot give x̂_0 where ᾱ = 0).
+    timestep_spacing     "leading": τ = (S−1, …, 0)·⌊T/S⌋ (starts at T − ⌊T/S⌋); "trailing": τ_i =
+                         round(T − i·T/S) − 1 (starts at T − 1; Lin et al. Sec. 3.3)
 """
 
 from __future__ import annotations
@@ -28,6 +43,8 @@ from typing import Any
 import torch
 
 SCHEDULES = ("linear", "linear_beta")
+PREDICTIONS = ("eps", "v")
+SPACINGS = ("leading", "trailing")
 
 
 @dataclass(frozen=True)
@@ -38,13 +55,25 @@ class ScheduleConfig:
     beta_start: float = 0.00085
     beta_end: float = 0.012
     beta_schedule: str = "linear"  # "linear": linspace in √β (PROTOCOLS.md); "linear_beta": linspace in β
+    prediction: str = "eps"  # what the network predicts: "eps" (PROTOCOLS.md) or "v"
+    zero_terminal_snr: bool = False  # rescale √ᾱ so that ᾱ_{T−1} = 0 (needs prediction "v")
+    timestep_spacing: str = "leading"  # DDIM timesteps: "leading" (diffusers' default) or "trailing"
+
+    def validate(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {', '.join(PREDICTIONS)}, got {self.prediction!r}")
+        if self.timestep_spacing not in SPACINGS:
+            raise ValueError(f"timestep_spacing must be one of {', '.join(SPACINGS)}, got {self.timestep_spacing!r}")
+        if self.zero_terminal_snr and self.prediction != "v":
+            raise ValueError("zero_terminal_snr needs prediction 'v': with ᾱ_{T−1} = 0 an ε-prediction gives no x̂_0")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ScheduleConfig":
-        return cls(**{k: d[k] for k in ("num_train_timesteps", "beta_start", "beta_end", "beta_schedule") if k in d})
+        # keys absent from older checkpoints keep their defaults (= the schedule those checkpoints used)
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
 
 def make_betas(cfg: ScheduleConfig) -> torch.Tensor:
@@ -61,6 +90,16 @@ def make_betas(cfg: ScheduleConfig) -> torch.Tensor:
     raise ValueError(f"beta_schedule must be one of {', '.join(SCHEDULES)}, got {cfg.beta_schedule!r}")
 
 
+def rescale_zero_terminal_snr(betas: torch.Tensor) -> torch.Tensor:
+    """β of the schedule whose √ᾱ is √ᾱ shifted to end at 0 and scaled to keep √ᾱ_0 (Lin et al., Alg. 1)."""
+    sab = torch.cumprod(1.0 - betas, 0).sqrt()
+    first, last = sab[0].clone(), sab[-1].clone()
+    sab = (sab - last) * first / (first - last)
+    ab = sab ** 2
+    alphas = torch.cat([ab[:1], ab[1:] / ab[:-1]])
+    return 1.0 - alphas
+
+
 def _bcast(v: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """(B,) or () schedule values → shape (B, 1, 1, …) on like's device and dtype."""
     v = v.to(device=like.device, dtype=like.dtype)
@@ -72,7 +111,10 @@ class DDIMScheduler:
 
     def __init__(self, config: ScheduleConfig | None = None):
         self.config = config or ScheduleConfig()
+        self.config.validate()
         self.betas = make_betas(self.config)
+        if self.config.zero_terminal_snr:
+            self.betas = rescale_zero_terminal_snr(self.betas)
         self.alphas = 1.0 - self.betas
         self.alphas_cumprod = torch.cumprod(self.alphas, 0)
         self.final_alpha_cumprod = torch.tensor(1.0, dtype=torch.float64)  # ᾱ_{−1} = 1
@@ -86,10 +128,25 @@ class DDIMScheduler:
 
     add_noise = q_sample  # diffusers' name
 
-    @staticmethod
-    def training_target(x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """What ε_θ regresses onto: ε itself (eps-prediction, DDPM Eq. 14; PROTOCOLS.md)."""
-        return noise
+    @property
+    def prediction(self) -> str:
+        return self.config.prediction
+
+    def training_target(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """What the network regresses onto: ε (eps-prediction, DDPM Eq. 14; PROTOCOLS.md) or
+        v = √ᾱ_t ε − √(1 − ᾱ_t) x_0 (prediction "v")."""
+        if self.config.prediction == "eps":
+            return noise
+        ab = self.alphas_cumprod[t.cpu()]
+        return _bcast(ab.sqrt(), noise) * noise - _bcast((1 - ab).sqrt(), x0) * x0
+
+    def split(self, output: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x̂_0, ε̂) of a network output at x_t, t (B,) int64 (per row), in the schedule's parametrisation."""
+        ab = self.alphas_cumprod[t.cpu()]
+        a, s = _bcast(ab.sqrt(), x_t), _bcast((1 - ab).sqrt(), x_t)
+        if self.config.prediction == "v":
+            return a * x_t - s * output, s * x_t + a * output
+        return (x_t - s * output) / a, output
 
     def sample_timesteps(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """t ~ U{0, …, T−1} (n,) int64 on the CPU."""
@@ -100,6 +157,9 @@ class DDIMScheduler:
         """Descending DDIM timesteps τ (S,) int64: (S−1, …, 1, 0) · ⌊T / S⌋ (diffusers' "leading" spacing)."""
         if not 1 <= num_inference_steps <= self.T:
             raise ValueError(f"num_inference_steps must be in [1, {self.T}], got {num_inference_steps}")
+        if self.config.timestep_spacing == "trailing":
+            ts = torch.round(torch.arange(self.T, 0, -self.T / num_inference_steps, dtype=torch.float64)) - 1
+            return ts.to(torch.int64)[:num_inference_steps]
         ratio = self.T // num_inference_steps
         return (torch.arange(num_inference_steps, dtype=torch.int64) * ratio).flip(0)
 
@@ -110,7 +170,8 @@ class DDIMScheduler:
              generator: torch.Generator | None = None, noise: torch.Tensor | None = None):
         """One DDIM step x_t → x_{prev_t} (Song et al. 2021, Eq. 12). Returns (x_prev, x0_pred).
 
-        eps : ε_θ(x_t, t) (same shape as x_t); t > prev_t ≥ −1 (−1 = the clean sample);
+        eps : the network's output at (x_t, t) (same shape as x_t): ε_θ, or v̂ with prediction "v";
+        t > prev_t ≥ −1 (−1 = the clean sample);
         eta : η ≥ 0 (0 = deterministic DDIM, PROTOCOLS.md; 1 = DDPM's posterior variance);
         noise : the z of step 5 (default: drawn from ``generator``), only used when η > 0.
         """
@@ -121,9 +182,13 @@ class DDIMScheduler:
         # 1. ᾱ_t and ᾱ_{t−1} (here t−1 means prev_t, ᾱ_{−1} = 1)
         ab_t, ab_prev = self._alpha_bar(t), self._alpha_bar(prev_t)
         # 2. predicted x_0 = (x_t − √(1 − ᾱ_t) ε_θ) / √ᾱ_t        (Eq. 12, "predicted x_0"; DDPM Eq. 4 inverted)
-        x0_pred = (x_t - math.sqrt(1 - ab_t) * eps) / math.sqrt(ab_t)
+        if self.config.prediction == "v":  # x̂_0 = √ᾱ_t x_t − √(1 − ᾱ_t) v̂, ε̂ = √(1 − ᾱ_t) x_t + √ᾱ_t v̂
+            a, s = math.sqrt(float(ab_t)), math.sqrt(float(1 - ab_t))
+            x0_pred, eps = a * x_t - s * eps, s * x_t + a * eps
+        else:
+            x0_pred = (x_t - math.sqrt(1 - ab_t) * eps) / math.sqrt(ab_t)
         # 3. σ_t(η) = η √((1 − ᾱ_{t−1}) / (1 − ᾱ_t)) √(1 − ᾱ_t / ᾱ_{t−1})                (Eq. 16)
-        sigma = eta * math.sqrt(float((1 - ab_prev) / (1 - ab_t))) * math.sqrt(float(1 - ab_t / ab_prev))
+        sigma = eta * math.sqrt(float((1 - ab_prev) / (1 - ab_t))) * math.sqrt(max(float(1 - ab_t / ab_prev), 0.0))
         # 4. direction pointing to x_t: √(1 − ᾱ_{t−1} − σ_t²) ε_θ                        (Eq. 12, middle term)
         direction = math.sqrt(max(float(1 - ab_prev) - sigma ** 2, 0.0)) * eps
         # 5. x_{t−1} = √ᾱ_{t−1} x̂_0 + direction + σ_t z,  z ~ N(0, I)                    (Eq. 12)

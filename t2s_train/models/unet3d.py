@@ -19,6 +19,15 @@ diffusion"):
                          cross-attention to the context (B, L, context_dim), LN → GEGLU feed-forward],
                          each residual → 1³ conv, + input
 
+Two options beyond SDFusion's layout (off in the ``paper`` preset; docs/models.md "Making the
+diffusion use its condition"):
+
+    context_norm      LayerNorm(context_dim) on the present tokens before cross-attention (the touch
+                      tokens have norm ≈ 0.7 at d = 64: their keys / values vanish beside the stream)
+    pooled_context    temb += Linear(LN(mean of the present tokens)) (a zero-initialised projection;
+                      Imagen's / SD-XL's pooled text embedding): the condition reaches every ResBlock
+                      through its timestep projection, not only the attention levels
+
 The condition is a token sequence ``context`` (B, L, context_dim). For classifier-free guidance the
 model holds a learned null sequence ``null_context`` (null_tokens, context_dim); ``context=None``
 (or ``drop`` True for a row) uses it instead. Device and dtype follow the inputs; the model records
@@ -54,6 +63,8 @@ class UNet3DConfig:
     null_tokens: int = 1
     norm_groups: int = 32
     dropout: float = 0.0
+    context_norm: bool = False  # LayerNorm on the condition tokens (docstring)
+    pooled_context: bool = False  # the tokens' masked mean added to the timestep embedding (docstring)
 
     def __post_init__(self):
         object.__setattr__(self, "ch_mult", tuple(int(m) for m in self.ch_mult))
@@ -199,6 +210,13 @@ class UNet3D(nn.Module):
         ch, g, temb = cfg.model_channels, cfg.norm_groups, 4 * cfg.model_channels
         self.time_mlp = nn.Sequential(nn.Linear(ch, temb), nn.SiLU(), nn.Linear(temb, temb))
         self.null_context = nn.Parameter(torch.randn(cfg.null_tokens, cfg.context_dim) * 0.02)
+        self.context_ln = nn.LayerNorm(cfg.context_dim) if cfg.context_norm else None
+        if cfg.pooled_context:
+            self.pool_ln, self.pool_proj = nn.LayerNorm(cfg.context_dim), nn.Linear(cfg.context_dim, temb)
+            nn.init.zeros_(self.pool_proj.weight)
+            nn.init.zeros_(self.pool_proj.bias)
+        else:
+            self.pool_ln = self.pool_proj = None
         self.conv_in = nn.Conv3d(cfg.in_channels, ch, 3, padding=1)
 
         def attn(c, ds):
@@ -254,6 +272,12 @@ class UNet3D(nn.Module):
             context = torch.where(drop.to(context.device)[:, None, None], self.null(B).to(context.dtype), context)
         context = context.to(x.dtype)
         temb = self.time_mlp(timestep_embedding(t, self.config.model_channels).to(x.dtype))
+        present = (context.abs().amax(-1) > 0).to(context.dtype)[..., None]  # tokens of missing charts are 0
+        if self.pool_proj is not None:  # the masked mean of the tokens
+            pooled = (context * present).sum(1) / present.sum(1).clamp_min(1.0)
+            temb = temb + self.pool_proj(self.pool_ln(pooled))
+        if self.context_ln is not None:  # missing tokens stay zero
+            context = self.context_ln(context) * present
         h = self.conv_in(x)
         hs = [h]
         for blocks, down in zip(self.down, self.downsample):
