@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
-
+import types
+import typing
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
 
 SIMULATE_HELP = ("objects without stored grasps/charts get their 50 grasps simulated in pybullet on first use "
                  "(render-touch + charts run in memory, nothing written to the store); default: refused")
@@ -38,44 +43,182 @@ def guarded(fn):
 
 
 # ---------------------------------------------------------------------------------------------------
-# The options every `t2s-train` command shares, derived from the Trainer's config dataclass
+# The options of a `t2s-train` command, derived from its recipe config dataclass
+
+SHORT = {"store": "-s", "out": "-o"}  # short flags of every command
+TRAINING_PANEL = "Training (every recipe)"
+THREADS_HELP = "torch CPU threads (default: torch's; 1 on a busy machine)"
+
+
+@dataclasses.dataclass(frozen=True)
+class Sub:
+    """A command-line option that sets one key of a dict-valued config field (``--ch`` sets
+    ``model["ch"]``); unset, the key keeps the preset's value."""
+
+    field: str
+    key: str
+    type: type
+    help: str
+
+
+def option_type(hint: Any) -> Any:
+    """The command-line type of a config field's annotation: int, float, str, bool, Path or a fixed-size
+    tuple of int / float / str (also as ``X | None``); None for the others (dicts: set with ``--config
+    FILE.toml``)."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return option_type(args[0]) if len(args) == 1 else None
+    if origin is tuple:
+        args = typing.get_args(hint)
+        ok = args and Ellipsis not in args and all(a in (int, float, str) for a in args)
+        return tuple[args] if ok else None
+    return hint if hint in (int, float, str, bool, Path) else None
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def _shown(v: Any) -> str:
+    if isinstance(v, bool):
+        return "on" if v else "off"
+    if v is None:
+        return "none"
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, (tuple, list)):
+        return " ".join(_shown(x) for x in v)
+    return str(v)
+
+
+def default_text(values: dict[str, Any]) -> str:
+    """``default: V`` when every preset gives the same value (``values``: {preset: value}), else
+    ``default: the preset's: tiny V1, paper V2``."""
+    if len({repr(v) for v in values.values()}) == 1:
+        return f"default: {_shown(next(iter(values.values())))}"
+    return "default: the preset's: " + ", ".join(f"{p} {_shown(v)}" for p, v in values.items())
+
+
+@dataclasses.dataclass(frozen=True)
+class RecipeSpec:
+    """A ``t2s-train`` command's recipe config class, its preset names and ``Sub`` options."""
+
+    config: type
+    presets: tuple[str, ...]
+    subs: dict[str, Sub]
+
+    def fields(self) -> dict[str, dataclasses.Field]:
+        return {f.name: f for f in dataclasses.fields(self.config)}
+
+    def options(self) -> dict[str, Any]:
+        """{field name: its command-line type} of the fields that are options (all but ``preset`` and
+        the dict-valued ones)."""
+        hints = typing.get_type_hints(self.config)
+        out = {}
+        for name in self.fields():
+            t = option_type(hints[name])
+            if name != "preset" and t is not None:
+                out[name] = t
+        return out
+
+    def required(self) -> list[str]:
+        return [n for n, f in self.fields().items() if _required(f)]
+
+    def coerce(self, name: str, value: Any, where: str) -> Any:
+        """A value of field ``name`` read from a TOML file (``where``), as the field's type (a list as a
+        tuple, a string as an absolute Path, an int as a float); ConfigError when it has another type."""
+        from .errors import ConfigError
+
+        hint = typing.get_type_hints(self.config)[name]
+        t = option_type(hint)
+        if t is None:
+            dict_field = dict in (typing.get_origin(hint), hint) or any(
+                dict in (typing.get_origin(a), a) for a in typing.get_args(hint))
+            if dict_field and not isinstance(value, dict):
+                raise ConfigError(f"{where}: {name} must be a table ([{name}]), got {value!r}")
+            return value
+        if t is Path and isinstance(value, str):
+            return Path(value).expanduser().absolute()
+        if typing.get_origin(t) is tuple and isinstance(value, list):
+            kinds = typing.get_args(t)
+            items = tuple(_as(v, a) for v, a in zip(value, kinds))
+            if len(value) == len(kinds) and all(_is(v, a) for v, a in zip(items, kinds)):
+                return items
+        elif _is(_as(value, t), t):
+            return _as(value, t)
+        shown = t.__name__ if isinstance(t, type) else " ".join(a.__name__ for a in typing.get_args(t))
+        raise ConfigError(f"{where}: {name} must be {shown}, got {value!r}")
+
+
+def _is(v: Any, t: type) -> bool:
+    return isinstance(v, t) and (t is bool or not isinstance(v, bool))  # true is not an int here
+
+
+def _as(v: Any, t: type) -> Any:
+    return float(v) if t is float and _is(v, int) else v  # TOML's 1 for a float field
 
 
 class CliExtras:
-    """What ``recipe_options`` hands a command: the Trainer options given on the command line, the
-    values of a ``--config FILE.toml``, and ``--print-config``. ``finish(cfg)`` applies them."""
+    """What ``recipe_options`` hands a command: the preset, the options given on the command line, the
+    values of a ``--config FILE.toml``, ``--threads`` and ``--print-config``; ``config()`` makes the
+    recipe config of them."""
 
-    def __init__(self, training: dict, file_values: dict, explicit: set, print_config: bool, file=None):
-        self.training, self.file_values, self.explicit = training, file_values, explicit
-        self.print_config, self.file = print_config, file
+    def __init__(self, spec: RecipeSpec, preset: str, values: dict[str, Any], file_values: dict[str, Any],
+                 threads: int | None, print_config: bool):
+        self.spec, self.preset, self.values, self.file_values = spec, preset, values, file_values
+        self.threads, self.print_config = threads, print_config
 
-    def finish(self, cfg):
-        """``cfg`` with the file's values (where the option was not given on the command line) and the
-        Trainer options applied, validated; with --print-config, printed as TOML and the command ends."""
-        import dataclasses
-
+    def config(self, **extra: Any) -> Any:
+        """The recipe config: the preset's (``for_preset``), updated by the file's values, updated by the
+        command line's and ``extra`` (the command's own options as config fields; None = not given),
+        validated. Tables update a dict-valued field key by key. With --print-config it is printed as
+        TOML (a valid ``--config`` file) and the command ends; else ``--threads`` is applied."""
         import typer
 
-        from .errors import ConfigError
-
-        names = {f.name for f in dataclasses.fields(cfg)}
-        unknown = sorted(set(self.file_values) - names)
-        if unknown:
-            raise ConfigError(f"--config {self.file}: unknown option(s) {', '.join(unknown)}; "
-                              f"{type(cfg).__name__} has {', '.join(sorted(names))}")
-        now = cfg.to_dict()
-        upd = {k: ({**now[k], **v} if isinstance(v, dict) and isinstance(now.get(k), dict) else v)
-               for k, v in self.file_values.items() if k not in self.explicit}
-        upd.update(self.training)
-        if upd:
-            cfg = type(cfg).from_dict({**now, **upd})
+        over: dict[str, Any] = dict(self.file_values)
+        given = {**self.values, **{k: v for k, v in extra.items() if v is not None}}
+        for name, v in given.items():
+            sub = self.spec.subs.get(name)
+            if sub is not None:
+                over[sub.field] = {**(over.get(sub.field) or {}), sub.key: v}
+            elif isinstance(v, dict) and isinstance(over.get(name), dict):
+                over[name] = {**over[name], **v}
+            else:
+                over[name] = v
+        cfg = self.spec.config.for_preset(self.preset, **over)
         cfg.validate()
         if self.print_config:
             import sys
 
             sys.stdout.write(to_toml(cfg.to_dict()))
             raise typer.Exit(0)
+        if self.threads:
+            import torch
+
+            torch.set_num_threads(self.threads)
         return cfg
+
+
+def read_config_file(spec: RecipeSpec, file: Path) -> tuple[str | None, dict[str, Any]]:
+    """(its ``preset``, its other values as the fields' types) of a ``--config FILE.toml``."""
+    from t2s_data.pipeline.reader import tomllib
+
+    from .errors import ConfigError
+
+    try:
+        values = tomllib.loads(file.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--config {file}: cannot read it as TOML ({exc})") from None
+    preset = values.pop("preset", None)
+    if preset is not None and not isinstance(preset, str):
+        raise ConfigError(f"--config {file}: preset must be a preset name, got {preset!r}")
+    names = spec.fields()
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ConfigError(f"--config {file}: unknown option(s) {', '.join(unknown)}; "
+                          f"{spec.config.__name__} has {', '.join(sorted(names))}")
+    return preset, {k: spec.coerce(k, v, f"--config {file}") for k, v in values.items()}
 
 
 def to_toml(d: dict) -> str:
@@ -123,65 +266,96 @@ def refuse_urls(options: dict) -> None:
                               f"(for S3: `aws s3 sync {url} ./local.zarr`) and give that")
 
 
-def recipe_options(fn):
-    """Give a `t2s-train` command the Trainer's options (``--precision``, ``--ema``, ``--grad-clip``,
-    ``--grad-accum``, ``--warmup-steps``, ``--lr-decay``, ``--lr-min-ratio``, ``--keep-last``,
-    ``--loader-workers``, ``--tensorboard/--no-tensorboard``: one per field of
-    ``t2s_train.trainer.TrainingOptions``, whose defaults and help are the only copy) and
-    ``--print-config``; its ``--config`` takes a preset name or a TOML file (keys = the recipe
-    config's fields, ``preset`` = the preset; options given on the command line win). The command
-    receives them as ``cli`` (``CliExtras``)."""
-    import dataclasses
+def recipe_options(config: type, presets: Iterable[str], *, subs: dict[str, Sub] | None = None,
+                   short: dict[str, str] | None = None) -> Callable:
+    """Give a `t2s-train` command the options of its recipe config dataclass ``config``: one per field
+    whose type is a scalar, bool, Path or fixed-size tuple (``--batch-size`` for ``batch_size``; bools
+    as ``--x/--no-x``), its help the field's ``metadata["help"]`` (``t2s_train.trainer.option``) and its
+    default "not given": the config is ``config.for_preset(preset, …)`` of the options given, so a
+    default is written once, in the dataclass or the preset table; the help shows each preset's value
+    (``presets``: the preset names). Fields without a default are required options; the Trainer's
+    fields (``TrainingOptions``) are grouped in their own help panel. Besides: ``--config PRESET`` (the
+    ``preset`` field) or ``--config FILE.toml`` (keys = the config's fields, tables update dict-valued
+    fields such as ``model`` or ``unet``, ``preset`` = the preset; an option given on the command line
+    wins over the file, the file over the preset), ``subs`` (options setting one key of a dict-valued
+    field), ``--threads`` (when the config has no such field) and ``--print-config``. ``short``: short
+    flags beyond ``SHORT``. The command receives ``cli`` (``CliExtras``) and its own parameters."""
     import inspect
-    from typing import Optional
 
     import typer
 
-    from .trainer import TrainingOptions
+    from .trainer import training_fields
 
-    sig = inspect.signature(fn)
-    own = [p for p in sig.parameters.values() if p.name != "cli"]
-    fields = dataclasses.fields(TrainingOptions)
-    added = []
-    for f in fields:
-        flag = "--" + f.name.replace("_", "-")
-        decls = [f"{flag}/--no-{flag[2:]}"] if isinstance(f.default, bool) else [flag]
-        added.append(inspect.Parameter(
-            f.name, inspect.Parameter.KEYWORD_ONLY, annotation=Optional[type(f.default)],
-            default=typer.Option(None, *decls, help=f"{f.metadata['help']} (default: the preset's, else {f.default})",
-                                 rich_help_panel="Training (every recipe)")))
-    added.append(inspect.Parameter("print_config", inspect.Parameter.KEYWORD_ONLY, annotation=bool,
-                                   default=typer.Option(False, "--print-config",
-                                                        help="print the run's full config as TOML and exit",
-                                                        rich_help_panel="Training (every recipe)")))
-    kinds = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
-    defaults = {p.name: getattr(p.default, "default", p.default) for p in own}
+    spec = RecipeSpec(config, tuple(presets), dict(subs or {}))
+    shorts = {**SHORT, **(short or {})}
+    kw_only = inspect.Parameter.KEYWORD_ONLY
+    fields = spec.fields()
+    training = set(training_fields())
+    refs = {p: config.for_preset(p, **{n: Path(n.upper()) for n in spec.required()}) for p in spec.presets}
 
-    @functools.wraps(fn)
-    def wrapper(**kw):
-        refuse_urls(kw)
-        training = {f.name: kw.pop(f.name) for f in fields if f.name in kw}
-        training = {k: v for k, v in training.items() if v is not None}
-        print_config = bool(kw.pop("print_config", False))
-        # given on the command line = not the option's default (a default typed out loses to the file)
-        explicit = {n for n, v in kw.items() if n in defaults and v != defaults[n]}
-        file_values, file = {}, None
-        preset = kw.get("config")
-        if isinstance(preset, str) and preset.endswith(".toml"):
-            from pathlib import Path
+    def param(name: str, t: Any, decls: list[str], help: str, required: bool = False, panel: str | None = None):
+        tup = typing.get_args(t) if typing.get_origin(t) is tuple else ()
+        return inspect.Parameter(name, kw_only, annotation=t if required else t | None,
+                                 default=typer.Option(... if required else None, *decls, help=help,
+                                                      rich_help_panel=panel,
+                                                      metavar=" ".join(a.__name__.upper() for a in tup) or None))
 
-            from t2s_data.pipeline.reader import tomllib
+    required, recipe, train = [], [], []
+    for name, t in spec.options().items():
+        f = fields[name]
+        flag = "--" + name.replace("_", "-")
+        decls = [f"{flag}/--no-{flag[2:]}"] if t is bool else [flag]
+        decls += [shorts[name]] if name in shorts else []
+        help = f.metadata.get("help") or f"{config.__name__}.{name}"
+        shown = default_text({p: getattr(cfg, name) for p, cfg in refs.items()})
+        if _required(f):
+            required.append(param(name, t, decls, help, required=True))
+        elif name in training:
+            train.append(param(name, t, decls, f"{help} ({shown})", panel=TRAINING_PANEL))
+        else:
+            recipe.append(param(name, t, decls, f"{help} ({shown})"))
+    for name, sub in spec.subs.items():
+        shown = default_text({p: getattr(cfg, sub.field).get(sub.key) for p, cfg in refs.items()})
+        recipe.append(param(name, sub.type, ["--" + name.replace("_", "-")],
+                            f"{sub.help} ({sub.field}.{sub.key}; {shown})"))
+    preset_default = fields["preset"].default
+    choose = inspect.Parameter("config", kw_only, annotation=str, default=typer.Option(
+        preset_default, "--config", "-c", help=f"preset ({' or '.join(spec.presets)}), or a FILE.toml of the "
+        "config's fields (preset = one of those; an option given here wins over the file)"))
+    if "threads" not in fields:
+        recipe.append(param("threads", int, ["--threads"], THREADS_HELP))
+    train.append(inspect.Parameter("print_config", kw_only, annotation=bool, default=typer.Option(
+        False, "--print-config", help="print the run's full config as TOML (a --config file) and exit",
+        rich_help_panel=TRAINING_PANEL)))
+    derived = [*required, choose, *recipe, *train]
 
-            from .errors import ConfigError
+    def decorate(fn: Callable) -> Callable:
+        own = [p.replace(kind=kw_only) for p in inspect.signature(fn).parameters.values() if p.name != "cli"]
+        clash = {p.name for p in own} & {p.name for p in derived}
+        if clash:
+            raise TypeError(f"{fn.__name__}: parameters {sorted(clash)} are options of {config.__name__} already")
+        own_names = [p.name for p in own]
 
-            file = Path(preset).expanduser()
-            try:
-                file_values = tomllib.loads(file.read_text())
-            except (OSError, ValueError) as exc:
-                raise ConfigError(f"--config {file}: cannot read it as TOML ({exc})") from None
-            default = sig.parameters["config"].default
-            kw["config"] = file_values.pop("preset", getattr(default, "default", "tiny"))
-        return fn(cli=CliExtras(training, file_values, explicit, print_config, file), **kw)
+        @functools.wraps(fn)
+        def wrapper(**kw):
+            refuse_urls(kw)
+            mine = {k: kw.pop(k) for k in own_names}
+            print_config = bool(kw.pop("print_config", False))
+            threads = kw.pop("threads", None) if "threads" not in fields else None
+            preset = kw.pop("config")
+            values = {k: v.expanduser().absolute() if isinstance(v, Path) else v
+                      for k, v in kw.items() if v is not None}
+            file_values = {}
+            if preset.endswith(".toml"):
+                preset, file_values = read_config_file(spec, Path(preset).expanduser())
+                preset = preset or preset_default
+            if threads is not None and threads < 0:
+                from .errors import ConfigError
 
-    wrapper.__signature__ = sig.replace(parameters=[*kinds, *added])
-    return wrapper
+                raise ConfigError(f"--threads must be ≥ 0, got {threads}")
+            return fn(cli=CliExtras(spec, preset, values, file_values, threads, print_config), **mine)
+
+        wrapper.__signature__ = inspect.Signature([*required, choose, *recipe, *own, *train])
+        return wrapper
+
+    return decorate

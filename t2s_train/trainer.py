@@ -52,7 +52,11 @@ VOLATILE = ("ckpt_every", "val_every", "log_every", "keep_last", "loader_workers
             "preview_objects", "preview_touches")
 
 
-def _opt(default: Any, help: str) -> Any:
+def option(default: Any, help: str) -> Any:
+    """A config dataclass field with a default and its help (``metadata["help"]``), from which
+    ``t2s-train``'s options are derived (``t2s_train._cli_util.recipe_options``); a field without a
+    default (a required option) or with a ``default_factory`` gives its help as
+    ``field(metadata={"help": …})``."""
     return dataclasses.field(default=default, metadata={"help": help})
 
 
@@ -60,17 +64,17 @@ def _opt(default: Any, help: str) -> Any:
 class TrainingOptions:
     """The options of every recipe's config (``t2s-train <recipe> --precision bf16 --ema 0.999 …``)."""
 
-    precision: str = _opt("fp32", "fp32 | bf16 | fp16: autocast of the forward pass (fp16 adds a gradient scaler)")
-    ema: float = _opt(0.0, "decay of an exponential moving average of the weights (e.g. 0.999), used for sampling "
-                           "and evaluation; 0 = none")
-    grad_clip: float = _opt(0.0, "clip the global gradient norm to this; 0 = no clipping")
-    grad_accum: int = _opt(1, "micro-batches per optimiser step (each batch is split into this many)")
-    warmup_steps: int = _opt(0, "linear learning-rate warm-up over the first N steps")
-    lr_decay: str = _opt("constant", "learning rate after warm-up: constant | cosine | linear (to lr-min-ratio × lr)")
-    lr_min_ratio: float = _opt(0.0, "final learning rate of the decay, as a fraction of lr")
-    keep_last: int = _opt(0, "step checkpoints kept (the newest N; 0 = all), besides best.ckpt")
-    loader_workers: int = _opt(0, "DataLoader worker processes (pinned memory on CUDA)")
-    tensorboard: bool = _opt(True, "TensorBoard event files under OUT/tb (scalars, previews)")
+    precision: str = option("fp32", "fp32 | bf16 | fp16: autocast of the forward pass (fp16 adds a gradient scaler)")
+    ema: float = option(0.0, "decay of an exponential moving average of the weights (e.g. 0.999), used for sampling "
+                              "and evaluation; 0 = none")
+    grad_clip: float = option(0.0, "clip the global gradient norm to this; 0 = no clipping")
+    grad_accum: int = option(1, "micro-batches per optimiser step (each batch is split into this many)")
+    warmup_steps: int = option(0, "linear learning-rate warm-up over the first N steps")
+    lr_decay: str = option("constant", "learning rate after warm-up: constant | cosine | linear (to lr-min-ratio × lr)")
+    lr_min_ratio: float = option(0.0, "final learning rate of the decay, as a fraction of lr")
+    keep_last: int = option(0, "step checkpoints kept (the newest N; 0 = all), besides best.ckpt")
+    loader_workers: int = option(0, "DataLoader worker processes (pinned memory on CUDA)")
+    tensorboard: bool = option(True, "TensorBoard event files under OUT/tb (scalars, previews)")
 
     def lr_at(self, step: int) -> float:
         """Learning rate of optimiser step ``step`` (0-based) of this config's ``lr`` and ``steps``."""

@@ -238,3 +238,103 @@ def test_every_recipe_takes_the_trainer_options_a_config_file_and_print_config(c
     f.write_text('no_such_option = 1\n')
     res = CliRunner().invoke(app, [command, *COMMANDS[command], "--config", str(f), "--print-config"])
     assert res.exit_code == 2 and "no_such_option" in res.output
+
+
+RECIPES = {"vqvae": "t2s_train.recipes.vqvae:TrainConfig", "touch-cnn": "t2s_train.recipes.touchcnn:TouchTrainConfig",
+           "contrastive": "t2s_train.recipes.contrastive:ContrastiveTrainConfig",
+           "diffusion": "t2s_train.recipes.diffusion:DiffusionTrainConfig",
+           "fusion": "t2s_train.recipes.fusion:FusionTrainConfig", "policy": "t2s_train.recipes.policy:PolicyTrainConfig"}
+HAND_WRITTEN = {"config", "print_config", "threads", "simulate_missing", "touch_cnn", "ground_truth_charts"}
+
+
+def _as_read_back(v):
+    """A config dict as its --print-config TOML reads back: None values left out, tuples as lists."""
+    if isinstance(v, dict):
+        return {k: _as_read_back(x) for k, x in v.items() if x is not None}
+    return [_as_read_back(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_recipe_options_are_derived_from_the_config_so_their_defaults_are_the_presets(command, tmp_path, monkeypatch):
+    """Issue 18: a command's options are its recipe config's fields with no default of their own — every
+    scalar field is an option, every field (dicts too) is settable with --config FILE.toml, and
+    --print-config without options is ``Config.for_preset(preset, …)``, for every preset."""
+    import dataclasses
+    import importlib
+    import tomllib
+    import typing
+
+    import typer
+    from typer.testing import CliRunner
+
+    from t2s_train._cli_util import option_type
+    from t2s_train.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    module, name = RECIPES[command].split(":")
+    cls = getattr(importlib.import_module(module), name)
+    presets = list(importlib.import_module(module).DEFAULTS)
+    params = {p.name: p for p in typer.main.get_command(app).commands[command].params}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name == "preset":
+            assert params["config"].default == f.default
+            continue
+        if option_type(hints[f.name]) is None:
+            assert typing.get_origin(hints[f.name]) is dict or dict in typing.get_args(hints[f.name]) or \
+                any(typing.get_origin(a) is dict for a in typing.get_args(hints[f.name])), f.name
+            continue  # a dict: --config FILE.toml (below)
+        assert f.name in params, f"{cls.__name__}.{f.name} has no option"
+        assert "--" + f.name.replace("_", "-") in params[f.name].opts
+        assert f.metadata.get("help"), f"{cls.__name__}.{f.name} has no help"
+    for p in params.values():  # no option holds a default of its own: unset = the preset's
+        if p.name not in HAND_WRITTEN:
+            assert p.required or p.default is None, (p.name, p.default)
+    required = dict(zip(COMMANDS[command][::2], COMMANDS[command][1::2]))
+    for preset in presets:
+        ref = cls.for_preset(preset, **{k[2:]: tmp_path / v for k, v in required.items()})
+        res = CliRunner().invoke(app, [command, *COMMANDS[command], "--config", preset, "--print-config"])
+        assert res.exit_code == 0, res.output
+        assert tomllib.loads(res.stdout) == _as_read_back(ref.to_dict())
+        help = {n: params[n].help for n in params}
+        for n in params:  # the help shows the presets' values where they differ
+            values = {repr(getattr(cls.for_preset(q, **{k[2:]: tmp_path / v for k, v in required.items()}), n, None))
+                      for q in presets}
+            if n in {f.name for f in dataclasses.fields(cls)} and len(values) > 1:
+                assert "the preset's" in help[n], (n, help[n])
+        f = tmp_path / f"{preset}.toml"
+        f.write_text(res.stdout)  # every field's value, read back from a --config file
+        again = CliRunner().invoke(app, [command, *COMMANDS[command], "--config", str(f), "--print-config"])
+        assert again.exit_code == 0, again.output
+        assert again.stdout == res.stdout
+    assert not (tmp_path / "o").exists()
+
+
+def test_config_file_tables_and_options_of_dict_keys_take_the_same_precedence(tmp_path, monkeypatch):
+    """--queue (a key of the moco dict) wins over the file's [moco] table, which updates the preset's;
+    a TOML value of the wrong type is refused with the key named."""
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from t2s_train.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "cl.toml"
+    f.write_text('preset = "paper"\nmax_grasps = 3\n[moco]\nqueue_size = 64\ntemperature = 0.3\n')
+    res = CliRunner().invoke(app, ["contrastive", *COMMANDS["contrastive"], "--config", str(f), "--queue", "16",
+                                   "--max-grasps", "4", "--print-config"])
+    assert res.exit_code == 0, res.output
+    cfg = tomllib.loads(res.stdout)
+    assert (cfg["preset"], cfg["max_grasps"], cfg["moco"]["queue_size"], cfg["moco"]["temperature"]) == \
+        ("paper", 4, 16, 0.3)
+    assert cfg["moco"]["momentum"] == 0.999  # the paper preset's, kept
+    f.write_text('steps = "many"\n')
+    res = CliRunner().invoke(app, ["vqvae", *COMMANDS["vqvae"], "--config", str(f), "--print-config"])
+    assert res.exit_code == 2 and "steps must be int" in res.output, res.output
+    f.write_text('betas = [0.8, 0.95]\nsurface_band = 3\n')  # a list as the tuple, an int as the float
+    res = CliRunner().invoke(app, ["vqvae", *COMMANDS["vqvae"], "--config", str(f), "--betas", "0.7", "0.9",
+                                   "--print-config"])
+    assert res.exit_code == 0, res.output
+    cfg = tomllib.loads(res.stdout)
+    assert cfg["betas"] == [0.7, 0.9] and cfg["surface_band"] == 3.0 and isinstance(cfg["surface_band"], float)

@@ -37,7 +37,7 @@ import torch
 
 from ..data import QUERY_MODALITIES, ChartLatentDataset
 from ..errors import CheckpointError, ConfigError, StoreError
-from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
 
@@ -76,24 +76,26 @@ def view_preset(preset: str) -> dict[str, Any]:
 class ContrastiveTrainConfig(TrainingOptions):
     """Everything that determines a contrastive training run (written to config.json)."""
 
-    store: Path
-    out: Path
-    vqvae: Path
-    preset: str = "tiny"
+    store: Path = field(metadata={"help": "t2s store with latents (t2s-data encode) and charts (--modality view: "
+                                          "view/rgb, t2s-data render-view)"})
+    out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv"})
+    vqvae: Path = field(metadata={"help": "the t2s-train vqvae run (or .ckpt) that encoded the latents"})
+    preset: str = option("tiny", "preset of DEFAULTS and ENCODER_PRESETS")
     touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig (modality touch; {} for view)
     latent: dict[str, Any] = field(default_factory=dict)  # LatentEncoderConfig (in_channels/latent_size from the store)
     moco: dict[str, Any] = field(default_factory=dict)  # MoCoConfig scalars: proj_dim, queue_size, temperature, …
-    steps: int = 200
-    batch_size: int = 8
-    lr: float = 1e-3
-    seed: int = 0
-    device: str = "auto"
-    ckpt_every: int = 100
-    val_every: int = 50
-    log_every: int = 10
-    max_grasps: int = 5
-    min_grasps: int = 1
-    modality: str = "touch"  # MODALITIES; a config.json without it is a touch run
+    steps: int = option(200, "total optimiser steps")
+    batch_size: int = option(8, "objects per step (≥ 2)")
+    lr: float = option(1e-3, "Adam learning rate")
+    seed: int = option(0, "seed of initialisation, batch order and grasp subsets")
+    device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
+    ckpt_every: int = option(100, "checkpoint every N steps (and at the end)")
+    val_every: int = option(50, "validation retrieval top-1 every N steps (and at the end)")
+    log_every: int = option(10, "a metrics.csv row every N steps")
+    max_grasps: int = option(5, "a random min-grasps…N grasps' charts per object and step")
+    min_grasps: int = option(1, "the fewest grasps drawn per object")
+    modality: str = option("touch", "query encoder: touch (charts) or view (the initial RGB view; for diffusion "
+                                    "--view-encoder); a config.json without it is a touch run")
     view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig (modality view; {} for touch)
 
     @classmethod

@@ -38,7 +38,7 @@ from torch import nn
 from ..data import LatentDataset
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.latent_diffusion import CONDITIONING, MODES, TOKEN_PRESETS, LatentDiffusion, build_model
-from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
 
@@ -60,32 +60,36 @@ class DiffusionTrainConfig(TrainingOptions):
     """Everything that determines a diffusion training run (written to config.json); precision, EMA,
     the learning-rate schedule, … are the Trainer's options (``TrainingOptions``)."""
 
-    store: Path
-    out: Path
-    vqvae: Path
-    mode: str = "T"
-    preset: str = "tiny"
+    store: Path = field(metadata={"help": "t2s store with latents (t2s-data encode) and conditions"})
+    out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv"})
+    vqvae: Path = field(metadata={"help": "the t2s-train vqvae run (or .ckpt) that encoded the latents"})
+    mode: str = option("T", "condition: T (touch charts), V (initial view), TV (both)")
+    preset: str = option("tiny", "preset of DEFAULTS, the UNet (models/unet3d.py get_preset) and TOKEN_PRESETS")
     unet: dict[str, Any] = field(default_factory=dict)  # UNet3DConfig overrides of the preset
     touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig (dim = the UNet's context_dim)
     view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig
     schedule: dict[str, Any] = field(default_factory=dict)  # ScheduleConfig; {} = PROTOCOLS.md's
-    steps: int = 400
-    batch_size: int = 4
-    lr: float = 2e-4
-    betas: tuple[float, float] = (0.9, 0.999)
-    seed: int = 0
-    device: str = "auto"
-    ckpt_every: int = 200
-    log_every: int = 10
-    p_uncond: float = 0.1  # condition dropout for classifier-free guidance
-    p_modality: float = 0.5  # TV: one modality dropped with this probability (PROTOCOLS.md)
-    max_grasps: int = 5
-    min_grasps: int = 1
-    deterministic: bool = True
-    touch_encoder: Path | None = None  # `t2s-train contrastive` run whose touch encoder initialises the touch tokens
-    conditioning: str = "crossattn"  # CONDITIONING: "hybrid" adds the spatial touch grid to the UNet input
-    view_encoder: Path | None = None  # `t2s-train contrastive --modality view` run: initialises the view tokens
-    preview_objects: int = 2  # train objects sampled (DDIM from noise) and decoded into the run's preview PNG
+    steps: int = option(400, "total optimiser steps")
+    batch_size: int = option(4, "latents per step")
+    lr: float = option(2e-4, "Adam learning rate")
+    betas: tuple[float, float] = option((0.9, 0.999), "Adam betas")
+    seed: int = option(0, "seed of initialisation, batch order, noise and dropout")
+    device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
+    ckpt_every: int = option(200, "checkpoint every N steps (and at the end)")
+    log_every: int = option(10, "a metrics.csv row every N steps")
+    p_uncond: float = option(0.1, "condition dropout for classifier-free guidance")
+    p_modality: float = option(0.5, "TV: one modality dropped with this probability (PROTOCOLS.md)")
+    max_grasps: int = option(5, "touch condition: at most this many grasps per object (reconstruction and the "
+                                   "policy can use no more)")
+    min_grasps: int = option(1, "touch condition: the fewest grasps drawn per object")
+    deterministic: bool = option(True, "torch's deterministic algorithms (bit-identical reruns on CPU)")
+    touch_encoder: Path | None = field(default=None, metadata={
+        "help": "t2s-train contrastive run: initialise the touch tokens from it"})
+    conditioning: str = option("crossattn", "touch condition: crossattn (tokens, the paper) or hybrid (LDM's: also a "
+                                            "spatial touch grid concatenated to z_t)")
+    view_encoder: Path | None = field(default=None, metadata={
+        "help": "t2s-train contrastive --modality view run: initialise the view tokens from it (mode V or TV)"})
+    preview_objects: int = option(2, "train objects sampled (DDIM from noise) and decoded into the preview PNG")
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, mode: str = "T",

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from ..data import TOUCH_MODE, FusionDataset
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..runs import check_latent_compat, load_run, vqvae_for_latents
-from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
 
@@ -57,25 +57,27 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class FusionTrainConfig(TrainingOptions):
-    store: Path
-    out: Path
-    vqvae: Path
-    preset: str = "tiny"
+    store: Path = field(metadata={"help": "t2s store with latents, T-SDFs and grasps"})
+    out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv"})
+    vqvae: Path = field(metadata={"help": "the t2s-train vqvae run (or .ckpt) that encoded the latents"})
+    preset: str = option("tiny", "preset of DEFAULTS")
     fusion: dict[str, Any] = field(default_factory=dict)  # FusionConfig
-    steps: int = 300
-    batch_size: int = 2
-    lr: float = 1e-3
-    lambda_lr: float | None = None  # Adam learning rate of the λ's (None = lr): λ starts at 0 and moves ~lr per step
-    seed: int = 0
-    device: str = "auto"
-    ckpt_every: int = 100
-    val_every: int = 100
-    log_every: int = 5
-    max_grasps: int = 5
-    min_grasps: int = 1
-    latent_mix: float = 0.0  # max weight α of another train object's latent mixed into the input (0: clean latents)
-    touch_weight: float = 0.0  # L1 weight 1 + this for voxels within touch_band voxels of a touch point
-    touch_band: int = 2
+    steps: int = option(300, "total optimiser steps")
+    batch_size: int = option(2, "objects per step")
+    lr: float = option(1e-3, "Adam learning rate")
+    lambda_lr: float | None = option(None, "Adam learning rate of the λ's (none = lr): λ starts at 0 and moves ~lr "
+                                           "per step")
+    seed: int = option(0, "seed of batch order and grasp subsets")
+    device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
+    ckpt_every: int = option(100, "checkpoint every N steps (and at the end)")
+    val_every: int = option(100, "validation L1 every N steps (and at the end)")
+    log_every: int = option(5, "a metrics.csv row every N steps")
+    max_grasps: int = option(5, "a random min-grasps…N grasps' touches per object and step")
+    min_grasps: int = option(1, "the fewest grasps drawn per object")
+    latent_mix: float = option(0.0, "max weight α of another train object's latent mixed into each input latent, "
+                                    "α ~ U(0, this); 0 = clean latents")
+    touch_weight: float = option(0.0, "L1 weight 1 + this for voxels within touch-band voxels of a touch point")
+    touch_band: int = option(2, "that band, in voxels")
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, **overrides) -> "FusionTrainConfig":

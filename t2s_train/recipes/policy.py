@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, StoreError
-from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
 
@@ -50,33 +50,37 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 class PolicyTrainConfig(TrainingOptions):
     """Everything that determines a policy training run (written to config.json)."""
 
-    store: Path
-    diffusion: Path
-    out: Path
-    contrastive: Path | None = None  # state encoder (None: the pooled latent, env.PooledLatent)
-    preset: str = "tiny"
-    budget: int = 5
-    epochs: int = 3
-    envs: int = 8
-    batch_size: int = 16
-    lr: float = 1e-3
-    gamma: float = 0.9
-    eps_start: float = 1.0
-    eps_end: float = 0.1
-    eps_decay: int = 48  # episodes over which ε decays linearly (then eps_end; independent of --epochs)
-    replay_size: int = 10_000
-    updates_per_step: int = 8
-    target_every: int = 20
-    hidden: int = 128
-    action_dim: int = 16
+    store: Path = field(metadata={"help": "t2s store with latents and grasp charts (train split)"})
+    diffusion: Path = field(metadata={"help": "t2s-train diffusion run (mode T or TV) that reconstructs"})
+    out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv"})
+    contrastive: Path | None = field(default=None, metadata={
+        "help": "t2s-train contrastive run: its latent encoder gives the state (none: the latent average-pooled "
+                "to 2³)"})
+    preset: str = option("tiny", "preset of DEFAULTS")
+    budget: int = option(5, "grasps per episode")
+    epochs: int = option(3, "episodes per train object")
+    envs: int = option(8, "objects stepped together")
+    batch_size: int = option(16, "replay batch")
+    lr: float = option(1e-3, "Adam learning rate")
+    gamma: float = option(0.9, "discount γ of Eq. 6")
+    eps_start: float = option(1.0, "ε of the ε-greedy actions at the first episode")
+    eps_end: float = option(0.1, "ε after the decay")
+    eps_decay: int = option(48, "episodes over which ε decays linearly (then eps-end; independent of --epochs)")
+    replay_size: int = option(10_000, "transitions kept in the replay buffer")
+    updates_per_step: int = option(8, "DQN updates after each environment step")
+    target_every: int = option(20, "updates between copies of Q into the target network")
+    hidden: int = option(128, "hidden width of the Q network")
+    action_dim: int = option(16, "size of the action embedding")
     recon: dict[str, Any] = field(default_factory=dict)  # env.ReconSettings
     simulate: dict[str, Any] | None = None  # policy.simulate.SimulateConfig: grasps of objects the store lacks
-    reward: str = "ldiff"  # env.REWARDS: "ldiff" = Eq. 5 (the paper); "cd" = ActiveVT-style relative Chamfer drop
-    fusion: Path | None = None  # reward "cd": decode with this `t2s-train fusion` run (and the grasps' touches)
-    split: str = "train"
-    seed: int = 0
-    device: str = "auto"
-    ckpt_every: int = 1  # rounds
+    reward: str = option("ldiff", "ldiff: Eq. 5 (the diffusion loss does not increase; the paper); cd: the relative "
+                                  "Chamfer drop of the reconstruction (ActiveVT's kind; uses the train objects' GT)")
+    fusion: Path | None = field(default=None, metadata={
+        "help": "--reward cd: decode the reconstructions with this t2s-train fusion run"})
+    split: str = option("train", "objects trained on (train, val, test, all; comma list)")
+    seed: int = option(0, "seed of the Q network, ε-greedy, replay draws and x_T")
+    device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
+    ckpt_every: int = option(1, "checkpoint every N rounds (and at the end)")
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, diffusion: Path, out: Path, **overrides) -> "PolicyTrainConfig":

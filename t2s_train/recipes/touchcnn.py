@@ -33,7 +33,7 @@ from t2s_data.tactile import object_scale, require_touches, tactile_images
 
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.touchcnn import MODEL_NAME, chart_info
-from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
 
@@ -56,24 +56,25 @@ class TouchTrainConfig(TrainingOptions):
     """Everything that determines a TouchCNN training run (written to config.json); the learning-rate
     schedule (the presets: cosine to 0.1 × lr), precision, EMA … are the Trainer's (``TrainingOptions``)."""
 
-    store: Path
-    out: Path
-    preset: str = "tiny"
-    mode: str = "grasp"
-    model: dict[str, Any] = field(default_factory=dict)  # TouchCNNConfig.to_dict(); {} = the preset's
-    steps: int = 300
-    batch_size: int = 32
-    lr: float = 1e-3
-    chart_samples: int = 1000
-    seed: int = 0
-    device: str = "auto"
-    ckpt_every: int = 50
-    log_every: int = 10
-    val_every: int = 50
-    preview_touches: int = 6
-    deterministic: bool = True
-    threads: int = 0  # torch CPU threads (0 = torch's default); 1 is 3× faster on a shared, busy machine
-    cache_objects: int = 64  # objects' touches held in memory at once (the data streams from the store)
+    store: Path = field(metadata={"help": "t2s store with touches (t2s-data render-touch)"})
+    out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv, previews"})
+    preset: str = option("tiny", "preset of DEFAULTS and the model (models/touchcnn.py get_preset)")
+    mode: str = option("grasp", "touches to train on: grasp or poke")
+    model: dict[str, Any] = field(default_factory=dict,
+                                  metadata={"help": "TouchCNNConfig.to_dict(); {} = the preset's"})
+    steps: int = option(300, "total optimiser steps")
+    batch_size: int = option(32, "touches per step")
+    lr: float = option(1e-3, "Adam learning rate")
+    chart_samples: int = option(1000, "points sampled on each predicted chart for the Chamfer loss")
+    seed: int = option(0, "seed of initialisation, batch order and chart sampling")
+    device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
+    ckpt_every: int = option(50, "checkpoint every N steps (and at the end)")
+    log_every: int = option(10, "a metrics.csv row every N steps")
+    val_every: int = option(50, "validation Chamfer every N steps (and at the end)")
+    preview_touches: int = option(6, "validation touches in the preview PNG")
+    deterministic: bool = option(True, "torch's deterministic algorithms (bit-identical reruns on CPU)")
+    threads: int = option(0, "torch CPU threads (0 = torch's default; 1 is 3× faster on a shared, busy machine)")
+    cache_objects: int = option(64, "objects' touches held in memory at once (the data streams from the store)")
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, **overrides) -> "TouchTrainConfig":

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import ConfigError
-from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
+from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
 
@@ -51,35 +51,36 @@ class TrainConfig(TrainingOptions):
     """Everything that determines a training run (written to config.json); the learning-rate
     schedule, precision, EMA, … are the Trainer's options (``TrainingOptions``)."""
 
-    store: Path
-    out: Path
-    preset: str = "tiny"
-    model: dict[str, Any] = field(default_factory=dict)  # VQVAEConfig.to_dict(); {} = the preset's
-    steps: int = 600
-    batch_size: int = 4
-    lr: float = 1e-3
-    betas: tuple[float, float] = (0.5, 0.9)
-    seed: int = 0
-    device: str = "auto"
-    ckpt_every: int = 200
-    log_every: int = 10
-    val_every: int = 200
-    dead_window: int = 50
-    restart_dead: bool = True
-    preview_objects: int = 4
-    deterministic: bool = True
+    store: Path = field(metadata={"help": "t2s store with T-SDFs (t2s-data sdf)"})
+    out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv, previews"})
+    preset: str = option("tiny", "preset of DEFAULTS and the model (models/vqvae.py get_preset)")
+    model: dict[str, Any] = field(default_factory=dict, metadata={"help": "VQVAEConfig.to_dict(); {} = the preset's"})
+    steps: int = option(600, "total optimiser steps")
+    batch_size: int = option(4, "T-SDFs per step")
+    lr: float = option(1e-3, "Adam learning rate")
+    betas: tuple[float, float] = option((0.5, 0.9), "Adam betas")
+    seed: int = option(0, "seed of initialisation, batch order and code restarts")
+    device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
+    ckpt_every: int = option(200, "checkpoint every N steps (and at the end)")
+    log_every: int = option(10, "a metrics.csv row every N steps")
+    val_every: int = option(200, "validation L1 and IoU every N steps (and at the end)")
+    dead_window: int = option(50, "codes unused in a window of N steps are dead (reported; restarted with "
+                                  "--restart-dead)")
+    restart_dead: bool = option(True, "re-initialise dead codes from random encoder outputs of the batch")
+    preview_objects: int = option(4, "validation shapes in the preview PNG")
+    deterministic: bool = option(True, "torch's deterministic algorithms (bit-identical reruns on CPU)")
     # reconstruction loss: L1 with voxels where |sdf| < surface_band voxels weighted (1 + surface_weight)
-    surface_weight: float = 0.0
-    surface_band: float = 2.0
+    surface_weight: float = option(0.0, "extra L1 weight of voxels near the surface")
+    surface_band: float = option(2.0, "half-width of that band in voxels")
     # occupancy (sign) term: sign_weight × BCE(sigmoid(−x̂ / (sign_scale voxels)), [x ≤ 0]), mean over voxels
     # (the L1 of a truncated field is flat far from the surface and says little about its sign there)
-    sign_weight: float = 0.0
-    sign_scale: float = 1.0
+    sign_weight: float = option(0.0, "weight of the occupancy (sign) BCE term")
+    sign_scale: float = option(1.0, "its logit is −sdf / (SCALE voxels)")
     # training batches: random axis permutations and flips of each T-SDF, and random crops of crop³
     # voxels (0 = the whole grid) centred near the surface (the model is convolutional)
-    augment: bool = False
-    crop: int = 0
-    crop_surface: float = 1.0  # fraction of crops centred near the surface; the others anywhere
+    augment: bool = option(False, "random axis permutations and flips of the training T-SDFs")
+    crop: int = option(0, "train on random crops of N³ voxels (0 = the whole grid)")
+    crop_surface: float = option(1.0, "fraction of crops centred near the surface; the others anywhere")
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, **overrides) -> "TrainConfig":
