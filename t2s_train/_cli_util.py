@@ -186,6 +186,10 @@ class CliExtras:
                 over[name] = {**over[name], **v}
             else:
                 over[name] = v
+        tables = [k for k, v in over.items() if isinstance(v, dict)]
+        if tables:  # a table updates the preset's dict key by key, however for_preset treats that dict
+            base = self.spec.config.for_preset(self.preset, **{k: v for k, v in over.items() if k not in tables})
+            over.update({k: {**(getattr(base, k) or {}), **over[k]} for k in tables})
         cfg = self.spec.config.for_preset(self.preset, **over)
         cfg.validate()
         if self.print_config:

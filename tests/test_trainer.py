@@ -338,3 +338,22 @@ def test_config_file_tables_and_options_of_dict_keys_take_the_same_precedence(tm
     assert res.exit_code == 0, res.output
     cfg = tomllib.loads(res.stdout)
     assert cfg["betas"] == [0.7, 0.9] and cfg["surface_band"] == 3.0 and isinstance(cfg["surface_band"], float)
+
+
+def test_a_config_file_table_updates_the_presets_dict_key_by_key(tmp_path, monkeypatch):
+    """A [schedule] table (a dict the preset may set, passed whole by for_preset) keeps the preset's other keys."""
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from t2s_train.cli import app
+    from t2s_train.recipes import diffusion
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setitem(diffusion.DEFAULTS, "tiny", {**diffusion.DEFAULTS["tiny"],
+                                                    "schedule": {"num_train_timesteps": 500, "beta_end": 0.02}})
+    f = tmp_path / "d.toml"
+    f.write_text("[schedule]\nbeta_end = 0.015\n")
+    res = CliRunner().invoke(app, ["diffusion", *COMMANDS["diffusion"], "--config", str(f), "--print-config"])
+    assert res.exit_code == 0, res.output
+    assert tomllib.loads(res.stdout)["schedule"] == {"num_train_timesteps": 500, "beta_end": 0.015}
