@@ -19,8 +19,9 @@ ProgressCallback = Callable[[int], None]
 
 
 @contextmanager
-def progress_bar(description: str, total: int, enabled: bool = True) -> Iterator[ProgressCallback]:
-    """A rich progress bar with objects/s and ETA; yields the advance callback."""
+def progress_bar(description: str, total: int, enabled: bool = True, unit: str = "obj") -> Iterator[ProgressCallback]:
+    """A rich progress bar with ``unit``/s (objects by default; training passes "steps") and ETA; yields
+    the advance callback."""
     if not enabled:
         yield lambda n=1: None
         return
@@ -39,7 +40,7 @@ def progress_bar(description: str, total: int, enabled: bool = True) -> Iterator
         def advance(n: int = 1) -> None:
             prog.advance(task, n)
             speed = prog.tasks[task].speed
-            prog.update(task, rate=f"{speed:.2f} obj/s" if speed else "")
+            prog.update(task, rate=f"{speed:.2f} {unit}/s" if speed else "")
 
         yield advance
 

@@ -39,6 +39,8 @@ class ReportConfig:
     out: Path
     vqvae_eval: Path | None = None  # the JSON of `t2s-eval vqvae --out`
     curve: tuple[Path, ...] = ()  # `t2s-eval --metric cd --out DIR` folders, one per number of grasps
+    curve_label: str = ""  # what produced `curve` (e.g. "diffusion + fusion decoder")
+    curve_paper: tuple[Path, ...] = ()  # the same for the paper pipeline (diffusion → VQ-VAE decoder), if run
     ids: tuple[str, ...] = ()  # objects previewed; default: the first `previews` ok objects
     previews: int = 2
     gallery: int = 4  # objects (rows) of the reconstruction gallery
@@ -63,10 +65,13 @@ def inputs_fingerprint(cfg: ReportConfig) -> dict[str, Any]:
     if cfg.vqvae_eval is not None:
         fp["vqvae_eval"] = _fingerprint_file(Path(cfg.vqvae_eval))
     fp["curve"] = [_fingerprint_file(Path(c) / "cd_summary.json") for c in cfg.curve]
+    if cfg.curve_paper:
+        fp["curve_paper"] = [_fingerprint_file(Path(c) / "cd_summary.json") for c in cfg.curve_paper]
     if cfg.policy is not None:
         p = Path(cfg.policy)
         fp["policy"] = _fingerprint_file(p / "index.md" if p.is_dir() else p)
-    fp["options"] = {"ids": list(cfg.ids), "previews": cfg.previews, "gallery": cfg.gallery, "title": cfg.title}
+    fp["options"] = {"ids": list(cfg.ids), "previews": cfg.previews, "gallery": cfg.gallery, "title": cfg.title,
+                     **({"curve_label": cfg.curve_label} if cfg.curve_label else {})}
     return fp
 
 
@@ -255,10 +260,17 @@ def write_report(cfg: ReportConfig) -> Path:
                   f"| {s.get('objects')} | {_fmt(s.get('iou_mean'), 3)} | {_fmt(s.get('iou_min'), 3)} | "
                   f"{_fmt(s.get('chamfer_mean'))} | {_fmt(s.get('chamfer_median'))} | {s.get('chamfer_unit', '')} |", ""]
 
-    points = read_curve(tuple(cfg.curve)) if cfg.curve else []
-    if points:
-        lines += ["## Reconstruction vs grasps", "",
-                  f"Chamfer distance of the reconstructions ({points[0].unit}); degenerate (empty) predictions are "
+    curves = [(cfg.curve_label, tuple(cfg.curve), ""),
+              ("paper pipeline: diffusion → VQ-VAE decoder (no fusion, no refinement)", tuple(cfg.curve_paper),
+               "-paper")]
+    curves = [(label, dirs, suffix) for label, dirs, suffix in curves if dirs]
+    if curves:
+        lines += ["## Reconstruction vs grasps", ""]
+    for label, dirs, suffix in curves:
+        points = read_curve(dirs)
+        if len(curves) > 1 or label:
+            lines += [f"### {label or 'reconstructions'}", ""]
+        lines += [f"Chamfer distance of the reconstructions ({points[0].unit}); degenerate (empty) predictions are "
                   "scored with the documented penalty and counted.", "",
                   "| grasps | objects | degenerate | CD mean | CD median | ratio to 0 grasps |", "|---:|---:|---:|---:|---:|---:|"]
         base = next((p.mean for p in points if p.grasps == 0), None)
@@ -266,11 +278,12 @@ def write_report(cfg: ReportConfig) -> Path:
             ratio = f"{100 * p.mean / base:.1f} %" if base and math.isfinite(p.mean) else "—"
             lines.append(f"| {p.grasps} | {p.objects} | {p.degenerate} | {_fmt(p.mean)} | {_fmt(p.median)} | {ratio} |")
         lines.append("")
-        plot_curve(points, out / "cd-vs-grasps.png")
-        lines += ["![CD vs grasps](cd-vs-grasps.png)", ""]
-        gal = plot_gallery(store, points, out / "gallery.png", cfg.gallery)
+        plot_curve(points, out / f"cd-vs-grasps{suffix}.png", title=label)
+        lines += [f"![CD vs grasps](cd-vs-grasps{suffix}.png)", ""]
+        gal = plot_gallery(store, points, out / f"gallery{suffix}.png", cfg.gallery)
         if gal is not None:
-            lines += ["Reconstructions after 0… grasps (first column: ground truth):", "", "![gallery](gallery.png)", ""]
+            lines += ["Reconstructions after 0… grasps (first column: ground truth):", "",
+                      f"![gallery](gallery{suffix}.png)", ""]
 
     if cfg.policy is not None:
         p = Path(cfg.policy)

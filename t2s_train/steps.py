@@ -265,8 +265,9 @@ def _report_build(opts: dict[str, Any]) -> Any:
     from .report import ReportConfig
 
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
-    if "curve" in kw:
-        kw["curve"] = tuple(Path(p) for p in kw["curve"])
+    for key in ("curve", "curve_paper"):
+        if key in kw:
+            kw[key] = tuple(Path(p) for p in kw[key])
     cfg = ReportConfig(**kw)
     cfg.validate()
     return cfg
@@ -288,7 +289,7 @@ def _report_needs(cfg: Any) -> list[Resource]:
     out = _store(cfg, "sdf")
     if cfg.vqvae_eval is not None:
         out.append(Resource("file", Path(cfg.vqvae_eval)))
-    out += [Resource("file", Path(p) / "cd_summary.json") for p in cfg.curve]
+    out += [Resource("file", Path(p) / "cd_summary.json") for p in (*cfg.curve, *cfg.curve_paper)]
     if cfg.policy is not None:  # a `t2s-eval policy` folder (its index.md) or the Markdown file itself
         p = Path(cfg.policy)
         out.append(Resource("file", p if p.suffix == ".md" else p / "index.md"))
@@ -502,6 +503,7 @@ EVAL_METRIC = StepKind(
     _metric_build, _metric_run, _metric_needs, lambda s: [Resource("file", s.summary)], _metric_state, data=False)
 REPORT = StepKind(
     "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE and CD tables, plots",
-    lambda: {**options_from_dataclass(resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ())},
+    lambda: {**options_from_dataclass(resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ()),
+             "curve_paper": Opt("paths", ())},
     _report_build, _report_run, _report_needs,
     lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False)

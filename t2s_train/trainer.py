@@ -52,6 +52,19 @@ VOLATILE = ("ckpt_every", "val_every", "log_every", "keep_last", "loader_workers
             "preview_objects", "preview_touches")
 
 
+def _open_progress(progress: Callable[..., Any], total: int) -> Any:
+    """``progress(total, unit="steps")`` where the factory takes a unit (``t2s_data.ui.progress_bar``), else
+    ``progress(total)``: the bar counts optimiser steps."""
+    import inspect
+
+    try:
+        params = inspect.signature(progress).parameters
+    except (TypeError, ValueError):
+        params = {}
+    takes_unit = "unit" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    return progress(total, unit="steps") if takes_unit else progress(total)
+
+
 def option(default: Any, help: str) -> Any:
     """A config dataclass field with a default and its help (``metadata["help"]``), from which
     ``t2s-train``'s options are derived (``t2s_train._cli_util.recipe_options``); a field without a
@@ -487,7 +500,7 @@ class Trainer:
         if dist_ctx.is_main and self.opt("tensorboard", False) and step < self.total:
             self.tb = _tensorboard(self.out / "tb")
         r.train_mode(self)
-        progress = self.progress(self.total - step) if self.progress is not None else None
+        progress = _open_progress(self.progress, self.total - step) if self.progress is not None else None
         try:
             with (progress if progress is not None else contextlib.nullcontext(lambda n=1: None)) as advance:
                 for item in r.batches(self, step):

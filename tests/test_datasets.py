@@ -423,3 +423,54 @@ def test_procedural_meshes_watertight_and_volume():
         assert np.allclose(m.bounds.mean(axis=0), 0.0, atol=1e-9), name  # centred
     with pytest.raises(ConfigError, match="unknown procedural shape"):
         procedural_mesh("dodecahedron")
+
+
+def _superellipsoid_volume(a, e1, e2) -> float:
+    """V = 2 a1 a2 a3 ε1 ε2 B(ε1/2 + 1, ε1) B(ε2/2, ε2/2) (Jaklič et al., "Segmentation and recovery of superquadrics")."""
+    from math import gamma
+
+    def beta(x, y):
+        return gamma(x) * gamma(y) / gamma(x + y)
+
+    return 2 * a[0] * a[1] * a[2] * e1 * e2 * beta(e1 / 2 + 1, e1) * beta(e2 / 2, e2 / 2)
+
+
+def test_parametric_families_listed_seeded_watertight_and_to_their_parameters():
+    from t2s_data.datasets.demo import FAMILIES, PARAMETRIC_COUNT, parametric_mesh, parametric_params
+    from t2s_data.meshio import load_record
+
+    reader = get_reader("demo")
+    default = reader.list(DatasetConfig())
+    assert not any(r.category == "parametric" for r in default)  # asked for by name only
+    recs = reader.list(DatasetConfig(categories=("parametric",)))
+    assert len(recs) == PARAMETRIC_COUNT and len(set(_ids(recs))) == len(recs)
+    assert [r.id.split("/")[1].rsplit("-", 1)[0] for r in recs[:12]] == list(FAMILIES) * 2
+    both = reader.list(DatasetConfig(categories=("procedural", "pybullet", "random_urdfs", "parametric")))
+    assert _ids(both[: len(default)]) == _ids(default)  # appended: earlier positions (and splits) unchanged
+    rng = np.random.default_rng(0)
+    for r in [recs[i] for i in range(12)] + [recs[i] for i in rng.choice(len(recs), 6, replace=False)]:
+        v, f = parametric_mesh(r.procedural)
+        assert np.array_equal(v, parametric_mesh(r.procedural)[0])  # the name alone fixes the mesh
+        m = trimesh.Trimesh(v, f, process=False)
+        assert m.is_watertight and m.is_winding_consistent and m.volume > 0, r.id
+        p = parametric_params(r.procedural)
+        rot = np.asarray(p["rotation"])
+        assert np.allclose(rot @ rot.T, np.eye(3), atol=1e-12) and np.linalg.det(rot) == pytest.approx(1.0)
+        fam = p["family"]
+        ref = {"box": lambda: float(np.prod(p["extents"])),
+               "cylinder": lambda: math.pi * p["radius"] ** 2 * p["height"],
+               "capsule": lambda: math.pi * p["radius"] ** 2 * p["height"] + 4 / 3 * math.pi * p["radius"] ** 3,
+               "torus": lambda: 2 * math.pi ** 2 * p["major"] * p["minor"] ** 2,
+               "superquadric": lambda: _superellipsoid_volume(p["axes"], *p["exponents"])}.get(fam)
+        if ref is not None:  # tessellation error only
+            assert m.volume == pytest.approx(ref(), rel=0.04), (r.id, m.volume, ref())
+        else:  # union: between its largest part and the sum of its parts
+            parts = [4 / 3 * math.pi * q["size"][0] ** 3 if q["kind"] == "sphere" else
+                     8 * float(np.prod(q["size"])) if q["kind"] == "box" else
+                     math.pi * q["size"][0] ** 2 * 2 * q["size"][1] + 4 / 3 * math.pi * q["size"][0] ** 3
+                     for q in p["parts"]]
+            assert 0.9 * max(parts) <= m.volume <= 1.05 * sum(parts), (r.id, m.volume, parts)
+    v, f, sha = load_record(recs[3])  # the mesh loader builds them like the procedural shapes
+    assert len(f) == len(parametric_mesh(recs[3].procedural)[1]) and len(sha) == 64
+    with pytest.raises(ConfigError, match="parametric"):
+        parametric_mesh("parametric/box-0001")  # object 1 is a cylinder

@@ -43,7 +43,15 @@ PYBULLET_MESHES: tuple[str, ...] = (
     "tray/tray_textured.obj",
 )
 
-CATEGORIES = ("procedural", "pybullet", "random_urdfs")
+CATEGORIES = ("procedural", "pybullet", "random_urdfs", "parametric")
+DEFAULT_CATEGORIES = ("procedural", "pybullet", "random_urdfs")
+"""What the demo lists without ``config.categories``; ``parametric`` is asked for by name."""
+
+#: Parametric families (category ``parametric``): object i is family FAMILIES[i % 6], its dimensions
+#: and orientation drawn from a generator seeded by (PARAMETRIC_SEED, i), so an id names its mesh.
+FAMILIES = ("box", "cylinder", "capsule", "torus", "superquadric", "union")
+PARAMETRIC_COUNT = 1200
+PARAMETRIC_SEED = 15_2025
 
 
 def procedural_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -55,6 +63,8 @@ def procedural_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
     """
     import trimesh
 
+    if name.startswith("parametric/"):
+        return parametric_mesh(name)
     if name not in PROCEDURAL_SHAPES:
         raise ConfigError(
             f"unknown procedural shape {name!r}; known: {', '.join(PROCEDURAL_SHAPES)}"
@@ -86,6 +96,115 @@ def procedural_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
+def parametric_name(index: int) -> str:
+    """``parametric/<family>-<index:04d>`` of parametric object ``index`` (family FAMILIES[index % 6])."""
+    return f"parametric/{FAMILIES[index % len(FAMILIES)]}-{index:04d}"
+
+
+def parametric_params(name: str) -> dict:
+    """The family, dimensions (canonical units of order 1) and rotation (3 × 3) of a parametric object.
+
+    box: extents U(0.2, 1)³; cylinder: radius U(0.1, 0.45), height U(0.2, 1); capsule: radius
+    U(0.1, 0.35), height U(0.1, 0.8) between the hemisphere centres; torus: major U(0.25, 0.45),
+    minor U(0.06, 0.5·major); superquadric (superellipsoid): semi-axes U(0.2, 0.6)³, exponents
+    ε₁, ε₂ U(0.3, 1.8); union: 2–3 boxes / spheres / capsules at offsets U(−0.3, 0.3)³. Rotation:
+    uniform (QR of a Gaussian matrix, det +1).
+    """
+    try:
+        family, index = name.split("/", 1)[1].rsplit("-", 1)
+        index_i = int(index)
+    except (IndexError, ValueError):
+        raise ConfigError(f"bad parametric shape name {name!r}; expected parametric/<family>-<index>") from None
+    if family not in FAMILIES or FAMILIES[index_i % len(FAMILIES)] != family or index_i < 0:
+        raise ConfigError(f"unknown parametric shape {name!r}; object i is {FAMILIES}[i % {len(FAMILIES)}]")
+    rng = np.random.default_rng([PARAMETRIC_SEED, index_i])
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    rot = q * np.sign(np.diag(r))
+    if np.linalg.det(rot) < 0:
+        rot[:, 0] = -rot[:, 0]
+    p: dict = {"family": family, "rotation": rot.tolist()}
+    if family == "box":
+        p["extents"] = rng.uniform(0.2, 1.0, 3).tolist()
+    elif family == "cylinder":
+        p.update(radius=float(rng.uniform(0.1, 0.45)), height=float(rng.uniform(0.2, 1.0)))
+    elif family == "capsule":
+        p.update(radius=float(rng.uniform(0.1, 0.35)), height=float(rng.uniform(0.1, 0.8)))
+    elif family == "torus":
+        major = float(rng.uniform(0.25, 0.45))
+        p.update(major=major, minor=float(rng.uniform(0.06, 0.5 * major)))
+    elif family == "superquadric":
+        p.update(axes=rng.uniform(0.2, 0.6, 3).tolist(), exponents=rng.uniform(0.3, 1.8, 2).tolist())
+    else:
+        parts = []
+        for _ in range(int(rng.integers(2, 4))):
+            kind = str(rng.choice(["box", "sphere", "capsule"]))
+            parts.append({"kind": kind, "offset": rng.uniform(-0.3, 0.3, 3).tolist(),
+                          "size": rng.uniform(0.15, 0.4, 3).tolist()})
+        p["parts"] = parts
+    return p
+
+
+def _union_sdf(parts: list[dict], X: np.ndarray) -> np.ndarray:
+    """min over the parts of their exact signed distances at points X (…, 3)."""
+    d = np.full(X.shape[:-1], np.inf)
+    for part in parts:
+        q = X - np.asarray(part["offset"])
+        s = np.asarray(part["size"])
+        if part["kind"] == "sphere":
+            di = np.linalg.norm(q, axis=-1) - s[0]
+        elif part["kind"] == "box":
+            b = np.abs(q) - s
+            di = np.linalg.norm(np.maximum(b, 0), axis=-1) + np.minimum(b.max(-1), 0)
+        else:  # capsule along z: radius s[0], half-length s[1]
+            z = np.clip(q[..., 2], -s[1], s[1])
+            di = np.linalg.norm(q - np.stack([np.zeros_like(z), np.zeros_like(z), z], -1), axis=-1) - s[0]
+        d = np.minimum(d, di)
+    return d
+
+
+def parametric_mesh(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Watertight, outward-oriented mesh (vertices (n, 3) float64, faces (m, 3) int64) of a parametric object."""
+    import trimesh
+
+    p = parametric_params(name)
+    fam = p["family"]
+    if fam == "box":
+        mesh = trimesh.creation.box(extents=p["extents"])
+    elif fam == "cylinder":
+        mesh = trimesh.creation.cylinder(radius=p["radius"], height=p["height"], sections=64)
+    elif fam == "capsule":
+        mesh = trimesh.creation.capsule(height=p["height"], radius=p["radius"], count=[32, 32])
+    elif fam == "torus":
+        mesh = trimesh.creation.torus(major_radius=p["major"], minor_radius=p["minor"], major_sections=64,
+                                      minor_sections=32)
+    elif fam == "superquadric":  # the unit sphere's directions mapped onto the superellipsoid
+        mesh = trimesh.creation.icosphere(subdivisions=4)
+        v = np.asarray(mesh.vertices)
+        eta = np.arcsin(np.clip(v[:, 2], -1, 1))
+        omega = np.arctan2(v[:, 1], v[:, 0])
+        e1, e2 = p["exponents"]
+
+        def f(x, e):
+            return np.sign(x) * np.abs(x) ** e
+
+        a = p["axes"]
+        mesh = trimesh.Trimesh(np.stack([a[0] * f(np.cos(eta), e1) * f(np.cos(omega), e2),
+                                         a[1] * f(np.cos(eta), e1) * f(np.sin(omega), e2),
+                                         a[2] * f(np.sin(eta), e1)], -1), mesh.faces, process=False)
+    else:  # union: marching cubes of the min of the parts' signed distances
+        from skimage.measure import marching_cubes
+
+        n = 72
+        ax = np.linspace(-1.0, 1.0, n)
+        X = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1)
+        verts, faces, _, _ = marching_cubes(_union_sdf(p["parts"], X), 0.0, spacing=(ax[1] - ax[0],) * 3)
+        mesh = trimesh.Trimesh(verts - 1.0, faces[:, ::-1], process=True)
+    mesh.apply_transform(np.block([[np.asarray(p["rotation"]), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    if mesh.volume < 0:
+        mesh.invert()
+    return np.ascontiguousarray(mesh.vertices, dtype=np.float64), np.ascontiguousarray(mesh.faces, dtype=np.int64)
+
+
 def _pybullet_root() -> Path:
     try:
         import pybullet_data
@@ -106,8 +225,9 @@ class DemoReader:
     meshes, then every ``random_urdfs/<n>/<n>.obj`` sorted numerically by folder.
 
     ids ``procedural/<name>``, ``pybullet/<relative path without suffix>``,
-    ``pybullet/random_urdfs/<n>``; categories ``procedural``, ``pybullet``, ``random_urdfs``
-    (``config.categories`` keeps only those); split by position (``position_split``: 80/10/10 for
+    ``pybullet/random_urdfs/<n>``, then (only when ``config.categories`` names it) the
+    ``PARAMETRIC_COUNT`` objects ``parametric/<family>-<i>`` of ``parametric_params``; categories
+    ``procedural``, ``pybullet``, ``random_urdfs``, ``parametric`` (``config.categories`` keeps only those); split by position (``position_split``: 80/10/10 for
     any ``--limit``) or from a JSON ``config.split_file``. ``config.root`` is not used. ``random_urdfs/168/168.obj`` is an empty
     mesh and is kept: the loader fails that one object with a reason.
     """
@@ -124,7 +244,7 @@ class DemoReader:
                 f"unknown demo categor{'y' if len(unknown) == 1 else 'ies'} {', '.join(map(repr, unknown))}; "
                 f"known: {', '.join(CATEGORIES)}"
             )
-        wanted = set(config.categories or CATEGORIES)
+        wanted = set(config.categories or DEFAULT_CATEGORIES)
         splits = read_split_json(Path(config.split_file)) if config.split_file is not None else None
 
         def split_of(oid: str) -> str:  # by position below unless a split file is given
@@ -168,6 +288,11 @@ class DemoReader:
                     records.append(
                         MeshRecord(id=oid, path=path, split=split_of(oid), category="random_urdfs")
                     )
+        if "parametric" in wanted:
+            for i in range(PARAMETRIC_COUNT):
+                name = parametric_name(i)
+                records.append(MeshRecord(id=name, path=None, split=split_of(name), category="parametric",
+                                          procedural=name))
         if not records:
             raise DatasetError("the demo data set found no meshes in the pybullet_data folder")
         if splits is None:

@@ -27,6 +27,9 @@ diffusion use its condition"):
     pooled_context    temb += Linear(LN(mean of the present tokens)) (a zero-initialised projection;
                       Imagen's / SD-XL's pooled text embedding): the condition reaches every ResBlock
                       through its timestep projection, not only the attention levels
+    query_pos         tokens += Linear(pe(voxel centre)) in every SpatialTransformer (pe: NeRF-style
+                      sin / cos of the centre in [-1, 1]³, 4 octaves; zero-initialised Linear): a voxel
+                      query knows where it is, so cross-attention can match it with a touch's position
 
 The condition is a token sequence ``context`` (B, L, context_dim). For classifier-free guidance the
 model holds a learned null sequence ``null_context`` (null_tokens, context_dim); ``context=None``
@@ -65,6 +68,7 @@ class UNet3DConfig:
     dropout: float = 0.0
     context_norm: bool = False  # LayerNorm on the condition tokens (docstring)
     pooled_context: bool = False  # the tokens' masked mean added to the timestep embedding (docstring)
+    query_pos: bool = False  # positional encoding of the voxel queries in the transformers (docstring)
 
     def __post_init__(self):
         object.__setattr__(self, "ch_mult", tuple(int(m) for m in self.ch_mult))
@@ -104,7 +108,7 @@ PRESETS: dict[str, UNet3DConfig] = {
     "paper": UNet3DConfig(),
     # CPU, minutes: 32 channels, two levels of attention (8³, 4³ and the middle)
     "tiny": UNet3DConfig(model_channels=32, ch_mult=(1, 2, 2), num_res_blocks=1, attention_ds=(2, 4), num_heads=4,
-                         context_dim=64, norm_groups=8),
+                         context_dim=64, norm_groups=8, context_norm=True, pooled_context=True, query_pos=True),
 }
 
 
@@ -168,11 +172,26 @@ class Attention(nn.Module):
         return self.out(o.transpose(1, 2).reshape(B, N, C))
 
 
+POS_FREQS = 4
+
+
+def voxel_positions(X: int, Y: int, Z: int, device, dtype) -> torch.Tensor:
+    """pe of the voxel centres (X·Y·Z, 3 + 6·POS_FREQS) in x-major order, centres in [-1, 1]³."""
+    axes = [(torch.arange(n, device=device, dtype=dtype) + 0.5) / n * 2 - 1 for n in (X, Y, Z)]
+    p = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    a = p[..., None] * (2.0 ** torch.arange(POS_FREQS, device=device, dtype=dtype)) * math.pi
+    return torch.cat([p, torch.sin(a).flatten(1), torch.cos(a).flatten(1)], -1)
+
+
 class SpatialTransformer(nn.Module):
     """Self-attention over the voxels, cross-attention to the context, feed-forward (one layer)."""
 
-    def __init__(self, c: int, heads: int, context_dim: int, groups: int):
+    def __init__(self, c: int, heads: int, context_dim: int, groups: int, query_pos: bool = False):
         super().__init__()
+        self.pos = nn.Linear(3 + 6 * POS_FREQS, c) if query_pos else None
+        if self.pos is not None:
+            nn.init.zeros_(self.pos.weight)
+            nn.init.zeros_(self.pos.bias)
         self.norm = _norm(c, groups)
         self.proj_in, self.proj_out = nn.Conv3d(c, c, 1), nn.Conv3d(c, c, 1)
         self.ln1, self.attn1 = nn.LayerNorm(c), Attention(c, heads)
@@ -183,6 +202,8 @@ class SpatialTransformer(nn.Module):
     def forward(self, x, context):
         B, C, X, Y, Z = x.shape
         h = self.proj_in(self.norm(x)).flatten(2).transpose(1, 2)  # (B, r³, C)
+        if self.pos is not None:
+            h = h + self.pos(voxel_positions(X, Y, Z, h.device, h.dtype))[None]
         h = h + self.attn1(self.ln1(h))
         h = h + self.attn2(self.ln2(h), context)
         a, g = self.ff_in(self.ln3(h)).chunk(2, dim=-1)
@@ -220,7 +241,8 @@ class UNet3D(nn.Module):
         self.conv_in = nn.Conv3d(cfg.in_channels, ch, 3, padding=1)
 
         def attn(c, ds):
-            return SpatialTransformer(c, cfg.num_heads, cfg.context_dim, g) if ds in cfg.attention_ds else None
+            return (SpatialTransformer(c, cfg.num_heads, cfg.context_dim, g, cfg.query_pos) if ds in cfg.attention_ds
+                    else None)
 
         self.down = nn.ModuleList()
         self.downsample = nn.ModuleList()
@@ -237,7 +259,7 @@ class UNet3D(nn.Module):
             if not last:
                 skips.append(c)
         self.mid1 = ResBlock(c, c, temb, g, cfg.dropout)
-        self.mid_attn = SpatialTransformer(c, cfg.num_heads, cfg.context_dim, g)
+        self.mid_attn = SpatialTransformer(c, cfg.num_heads, cfg.context_dim, g, cfg.query_pos)
         self.mid2 = ResBlock(c, c, temb, g, cfg.dropout)
         self.up = nn.ModuleList()
         self.upsample = nn.ModuleList()

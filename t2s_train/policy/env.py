@@ -12,7 +12,8 @@ Notation (one object, budget b grasps, A actions of the store's grasp sphere):
                        only by their condition); z^0 uses no grasp
     L_diff(n)          ‖ε − ε_θ(√ᾱ_t z_0 + √(1 − ᾱ_t) ε, t, c_n)‖² averaged over ``loss_draws``
                        fixed (t, ε) pairs of the object (t stratified over [0, T)), z_0 its
-                       stored `latent` (Eq. 2 evaluated, not sampled)
+                       stored `latent` (Eq. 2 evaluated, not sampled); with a v-prediction
+                       schedule the target is v instead of ε (``DDIMScheduler.training_target``)
     state s_n          (g(z^0), g(z^n)): the contrastive latent encoder g (``encode_latent`` of a
                        `t2s-train contrastive` run) on the initial and current denoised latents;
                        the Q network adds an embedding of each action (agents.QNetwork)
@@ -319,7 +320,8 @@ class Reconstructor:
             ctx = self.model.context({k: torch.as_tensor(v) for k, v in self.condition(part).items()}, train=False)
             ctx = ctx.repeat_interleave(K, dim=0)
             pred = self.model(self.sched.q_sample(z0, eps, t), t.to(self.device), ctx)
-            err = ((pred - eps) ** 2).flatten(1).mean(1).view(len(part), K).mean(1)
+            target = self.sched.training_target(z0, eps, t)  # ε, or v for a v-prediction schedule
+            err = ((pred - target) ** 2).flatten(1).mean(1).view(len(part), K).mean(1)
             self.counts["loss_rows"] += len(part) * K
             for k, v in zip(part, err.cpu().tolist()):
                 self._loss[k] = float(v)

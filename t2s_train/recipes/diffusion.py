@@ -47,8 +47,10 @@ METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "seconds"]
 DEFAULTS: dict[str, dict[str, Any]] = {
     # PROTOCOLS.md, Touch2Shape training: diffusion 1M iterations, lr 1e-5, batch 12
     "paper": {"lr": 1e-5, "batch_size": 12, "steps": 1_000_000, "max_grasps": 10},
-    # CPU, minutes: a 20× larger learning rate, batch 4
-    "tiny": {"lr": 2e-4, "batch_size": 4, "steps": 400, "max_grasps": 5},
+    # CPU, minutes: a 20× larger learning rate, batch 4; v-prediction on a zero-terminal-SNR schedule
+    # with trailing DDIM timesteps (docs/models.md, "Making the diffusion use its condition")
+    "tiny": {"lr": 2e-4, "batch_size": 4, "steps": 400, "max_grasps": 5,
+             "schedule": {"prediction": "v", "zero_terminal_snr": True, "timestep_spacing": "trailing"}},
 }
 
 
@@ -101,7 +103,8 @@ class DiffusionTrainConfig(TrainingOptions):
         unet = get_preset(preset, **(overrides.pop("unet", None) or {})).to_dict()
         touch = {**TOKEN_PRESETS[preset]["touch"], **(overrides.pop("touch", None) or {})}
         view = {**TOKEN_PRESETS[preset]["view"], **(overrides.pop("view", None) or {})}
-        kw = {**DEFAULTS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+        schedule = {**DEFAULTS[preset].get("schedule", {}), **(overrides.pop("schedule", None) or {})}
+        kw = {**DEFAULTS[preset], **{k: v for k, v in overrides.items() if v is not None}, "schedule": schedule}
         return cls(store=Path(store), out=Path(out), vqvae=Path(vqvae), mode=mode, preset=preset, unet=unet,
                    touch=touch, view=view, **kw)
 
