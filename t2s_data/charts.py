@@ -109,3 +109,40 @@ def assemble(status: np.ndarray, pos: np.ndarray, valid_charts: np.ndarray) -> n
     out[status == 2, :, :3] = valid_charts
     out[..., 3] = status[..., None]
     return out
+
+
+# --- points on the charts (the touch input a robot has at test time) -------------------------------
+
+CHART_POINTS = 256
+"""Points drawn per chart by ``chart_points`` (the count of a ground-truth patch, `render-touch --patch-points`)."""
+
+
+def sample_triangles(verts: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points (n, 3) float64 uniform by area on the triangles ``faces()`` of one chart ``verts`` (25, 3).
+
+    A chart of zero area (all vertices at one place) gives its vertex position ``n`` times.
+    """
+    v = np.asarray(verts, np.float64)
+    tri = v[faces()]  # (32, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    p = area / total if total > 0 else np.full(len(tri), 1.0 / len(tri))
+    k = rng.choice(len(tri), size=n, p=p)
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)  # uniform barycentric coordinates (Osada et al. 2002)
+    t = tri[k]
+    return (1 - r1)[:, None] * t[:, 0] + (r1 * (1 - r2))[:, None] * t[:, 1] + (r1 * r2)[:, None] * t[:, 2]
+
+
+def chart_points(charts: np.ndarray, actions, per_chart: int = CHART_POINTS, seed: int = 0) -> np.ndarray:
+    """Points (P, 3) float32 sampled on the valid charts (status 2) of ``actions`` of one object.
+
+    charts : (A, F, 25, 4) one object's chunk of a `charts*` array (canonical x, y, z, status).
+    The chart of (action a, finger f) draws ``per_chart`` points from its own generator, seeded
+    ``[seed, a, f]``: the same chart always gives the same points, whatever other actions are asked.
+    P = per_chart × the number of status-2 charts among ``actions`` (0 without any).
+    """
+    ch = np.asarray(charts)
+    acts = [int(a) for a in actions]
+    out = [sample_triangles(ch[a, f, :, :3], per_chart, np.random.default_rng([int(seed), a, f]))
+           for a in acts for f in range(ch.shape[1]) if round(float(ch[a, f, 0, 3])) == 2]
+    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 3), np.float32)

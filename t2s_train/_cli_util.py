@@ -9,6 +9,9 @@ import logging
 SIMULATE_HELP = ("objects without stored grasps/charts get their 50 grasps simulated in pybullet on first use "
                  "(render-touch + charts run in memory, nothing written to the store); default: refused")
 TOUCH_CNN_HELP = "TouchCNN run predicting the charts of on-the-fly grasps (default: the store's charts checkpoint)"
+TOUCH_POINTS_HELP = ("touch points voxelised by the fusion decoder (and fitted by refinement): charts = sampled on "
+                     "the TouchCNN's predicted charts, what a robot has at test time; oracle = the ground-truth "
+                     "contact patches, an upper bound (t2s_train.data.TOUCH_POINTS)")
 
 
 def simulate_config(simulate_missing: bool, touch_cnn, ground_truth: bool) -> dict | None:

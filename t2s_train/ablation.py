@@ -16,6 +16,10 @@ run per modality and one fusion run are shared by the rows that use them. Every 
 ``out/<name>/`` and resumes (a rerun with the same options only re-samples and re-scores); the
 reconstructions are ``out/recon-<row>.zarr``; the table goes to ``out/ablation.csv`` and
 ``out/ablation.json``.
+
+The fusion rows train and decode on ``touch_points`` (``t2s_train.data.TOUCH_POINTS``): points on the
+TouchCNN's predicted charts by default. With "oracle" (the ground-truth contact patches) the fusion
+run is ``out/fusion-oracle`` and those rows are named "… (oracle contacts)" in every table.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ class AblationConfig:
     contrastive: dict[str, Any] = field(default_factory=dict)
     fusion: dict[str, Any] = field(default_factory=dict)
     rows: tuple[str, ...] = ()  # the ROWS to build and score; () = all
+    touch_points: str = "charts"  # the fusion rows' touch input (data.TOUCH_POINTS); "oracle" = GT contact patches
 
 
 def _cl_modality(spec: dict[str, Any]) -> str:
@@ -68,6 +73,7 @@ def _slug(row: str) -> str:
 
 
 def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str, Any]]:
+    from .data import check_touch_points, touch_points_label
     from .metric_eval import MetricConfig, run as run_metric
     from .reconstruct import ReconstructConfig, run as run_reconstruct
     from .recipes.contrastive import ContrastiveTrainConfig, run as run_cl
@@ -83,6 +89,8 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
         from .errors import ConfigError
 
         raise ConfigError(f"unknown ablation rows {unknown}; available: {', '.join(ROWS)}")
+    check_touch_points(cfg.touch_points)
+    oracle = cfg.touch_points == "oracle"
     selected = {k: v for k, v in ROWS.items() if not cfg.rows or k in cfg.rows}
     cl_runs: dict[str, Path] = {}
     fu_run = None
@@ -98,15 +106,17 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
         run_cl(ContrastiveTrainConfig.for_preset("tiny", cfg.store, cl_runs[modality], cfg.vqvae, steps=cfg.cl_steps,
                                                  device=cfg.device, seed=cfg.seed, modality=modality, **kw))
     if any(r["fusion"] for r in selected.values()):
-        fu_run = out / "fusion"
-        log(f"fusion → {fu_run}")
+        fu_run = out / ("fusion-oracle" if oracle else "fusion")
+        log(f"fusion ({touch_points_label(cfg.touch_points)}) → {fu_run}")
         run_fusion(FusionTrainConfig.for_preset("tiny", cfg.store, fu_run, cfg.vqvae, steps=cfg.fusion_steps,
-                                                device=cfg.device, seed=cfg.seed, **dict(cfg.fusion)))
+                                                device=cfg.device, seed=cfg.seed, touch_points=cfg.touch_points,
+                                                **dict(cfg.fusion)))
     diffusions: dict[tuple[str, bool], Path] = {}
     rows: list[dict[str, Any]] = []
     for name, spec in selected.items():
-        row = {"row": name, "mode": spec["mode"], "cl": spec["cl"], "fusion": spec["fusion"],
-               "touches": cfg.touches, "paper_cd": PAPER_CD.get(name)}
+        row = {"row": name + (" (oracle contacts)" if oracle and spec["fusion"] else ""), "mode": spec["mode"],
+               "cl": spec["cl"], "fusion": spec["fusion"], "touches": cfg.touches, "paper_cd": PAPER_CD.get(name),
+               "touch_points": cfg.touch_points if spec["fusion"] else ""}
         t0 = time.perf_counter()
         key = (spec["mode"], bool(spec["cl"]))
         if key not in diffusions:
@@ -119,20 +129,21 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
                                                           steps=cfg.diffusion_steps, device=cfg.device, seed=cfg.seed,
                                                           **enc, **dict(cfg.diffusion)))
             diffusions[key] = d
-        rec = out / f"recon-{_slug(name)}.zarr"
+        rec = out / f"recon-{_slug(name)}{'-oracle' if oracle and spec['fusion'] else ''}.zarr"
         touches = cfg.touches if "T" in spec["mode"] or spec["fusion"] else 0
-        log(f"reconstruct {name} → {rec}")
+        log(f"reconstruct {row['row']} → {rec}")
         res = run_reconstruct(ReconstructConfig(cfg.store, diffusions[key], rec, fu_run if spec["fusion"] else None,
                                                 touches=touches, split=cfg.split, steps=cfg.sample_steps,
                                                 seed=cfg.seed, previews=0, device=cfg.device, force=True,
-                                                refine_steps=0))  # the paper's rows: no test-time refinement
+                                                refine_steps=0,  # the paper's rows: no test-time refinement
+                                                touch_points=cfg.touch_points))
         m = run_metric(MetricConfig("cd", rec, Path(cfg.store), **{"jobs": 1, **cfg.metric}))
         rows.append({**row, "status": "ok", "objects": res.objects, "empty": res.failed,
                      "cd_mean": m.summary["all"]["mean"], "cd_median": m.summary["all"]["median"],
                      "diffusion": str(diffusions[key]), "reconstruction": str(rec),
                      "seconds": round(time.perf_counter() - t0, 1)})
-        log(f"{name}: CD {rows[-1]['cd_mean']:.4g} over {res.objects} objects")
-    cols = ["row", "mode", "cl", "fusion", "touches", "status", "objects", "empty", "cd_mean", "cd_median",
+        log(f"{row['row']}: CD {rows[-1]['cd_mean']:.4g} over {res.objects} objects")
+    cols = ["row", "mode", "cl", "fusion", "touch_points", "touches", "status", "objects", "empty", "cd_mean", "cd_median",
             "paper_cd", "seconds", "diffusion", "reconstruction"]
     with open(out / "ablation.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 from rich.markup import escape
 
-from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, CliExtras, guarded, recipe_options, simulate_config
+from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, TOUCH_POINTS_HELP, CliExtras, guarded, recipe_options, simulate_config
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Train Touch2Shape models on a t2s store.")
 
@@ -239,6 +239,7 @@ def fusion(
                                                help="max weight α of another train object's latent mixed into each "
                                                     "input latent, α ~ U(0, this); 0 = clean latents (default: the "
                                                     "config's)"),
+    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     seed: int = typer.Option(0, "--seed", help="seed of batch order and grasp subsets"),
     ckpt_every: int = typer.Option(100, "--ckpt-every", help="checkpoint every N steps (and at the end)"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
@@ -256,7 +257,7 @@ def fusion(
     cfg = FusionTrainConfig.for_preset(config, store.expanduser().absolute(), out.expanduser().absolute(),
                                        vqvae.expanduser().absolute(), steps=steps, batch_size=batch_size, lr=lr,
                                        lambda_lr=lambda_lr, latent_mix=latent_mix, seed=seed, device=device,
-                                       ckpt_every=ckpt_every)
+                                       ckpt_every=ckpt_every, touch_points=touch_points)
     cfg = cli.finish(cfg)
     res = run(cfg, progress=functools.partial(progress_bar, f"fusion ({config})"))
     t = Table(title=escape(f"fusion ({config}): {res.out}"))
@@ -294,6 +295,7 @@ def policy(
                                     "Chamfer drop of the reconstruction (ActiveVT's kind; uses the train objects' GT)"),
     fusion: Optional[Path] = typer.Option(None, "--fusion",
                                           help="--reward cd: decode the reconstructions with this t2s-train fusion run"),
+    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     sample_steps: Optional[int] = typer.Option(None, "--sample-steps", help="DDIM steps of each state's latent"),
     split: str = typer.Option("train", "--split", help="objects trained on (train, val, test, all; comma list)"),
     simulate_missing: bool = typer.Option(False, "--simulate-missing", help=SIMULATE_HELP),
@@ -315,6 +317,7 @@ def policy(
     if threads > 0:
         torch.set_num_threads(threads)
     recon = {"sample_steps": sample_steps} if sample_steps is not None else {}
+    recon["touch_points"] = touch_points
     cfg = PolicyTrainConfig.for_preset(config, store.expanduser().absolute(), diffusion.expanduser().absolute(),
                                        out.expanduser().absolute(),
                                        contrastive=contrastive.expanduser().absolute() if contrastive else None,

@@ -2,8 +2,8 @@
 
 ``SdfDataset`` (the VQ-VAE's T-SDFs), ``LatentDataset`` (the diffusion's latents + conditions),
 ``ChartLatentDataset`` (the contrastive encoder's latent + query pairs), ``FusionDataset`` (the
-fusion decoder's latent, T-SDF and touch points), and the store readers of the grasps' touch points
-(``touch_points``, ``grid_of``). Groups are opened lazily (also in DataLoader workers).
+fusion decoder's latent, T-SDF and touches), and the store readers of the grasps' touch points
+(``touch_points``: sampled on the predicted charts, or the ground-truth patches as an oracle; ``grid_of``). Groups are opened lazily (also in DataLoader workers).
 """
 
 from __future__ import annotations
@@ -171,24 +171,76 @@ class ChartLatentDataset(torch.utils.data.Dataset):
 
 
 TOUCH_MODE = "grasp"
-"""The touch mode whose points the fusion decoder voxelises (`touch/grasp/...`)."""
+"""The touch mode whose touches the fusion decoder voxelises (`charts` / `touch/grasp/...`)."""
+
+TOUCH_POINTS = ("charts", "oracle")
+"""Where the touch points of the fusion decoder and of the refinement come from (docs/models.md,
+"Touch-shape fusion"):
+
+- ``"charts"`` (the default): points sampled on the charts the TouchCNN predicted from the tactile
+  images (the store's `charts`, ``t2s_data.charts.chart_points``) — what a robot has at test time;
+- ``"oracle"``: the ground-truth contact patches (`touch/grasp/points`), known only in simulation.
+  Any figure made with it is an oracle figure and says so.
+"""
 
 
-def require_touch_points(g, store: Path) -> None:
-    """StoreError naming `t2s-data render-touch` unless the store holds the grasps' touch points and status."""
+def check_touch_points(source: str, option: str = "--touch-points") -> str:
+    """``source`` if it is one of ``TOUCH_POINTS``, else ConfigError naming the choices."""
+    if source not in TOUCH_POINTS:
+        raise ConfigError(f"{option} must be one of {', '.join(TOUCH_POINTS)}, got {source!r}")
+    return source
+
+
+def touch_points_label(source: str) -> str:
+    """How reports name a touch-point source: the oracle is always called one."""
+    return {"charts": "points on the predicted charts",
+            "oracle": "ORACLE: ground-truth contact patches"}[check_touch_points(source)]
+
+
+def require_touch_points(g, store: Path, source: str = "charts") -> None:
+    """StoreError naming the stage to run unless the store holds what ``source`` reads: `charts`
+    (`t2s-data charts`) or the grasps' contact points and status (`t2s-data render-touch`)."""
+    if check_touch_points(source) == "charts":
+        if "charts" not in g:
+            raise StoreError(f"store {store} has no `charts` (the TouchCNN's predicted touch charts, the fusion "
+                             f"decoder's touch input); run `t2s-data charts --store {store} --checkpoint RUN` first, "
+                             "or use the ground-truth contacts with --touch-points oracle")
+        return
     for a in (f"touch/{TOUCH_MODE}/points", f"touch/{TOUCH_MODE}/status"):
         if a not in g:
-            raise StoreError(f"store {store} has no `{a}`; run `t2s-data render-touch --store {store}` first")
+            raise StoreError(f"store {store} has no `{a}` (--touch-points oracle reads the ground-truth contact "
+                             f"patches); run `t2s-data render-touch --store {store}` first, or use the predicted "
+                             "charts (--touch-points charts)")
 
 
-def touch_points(g, index: int, actions: Sequence[int]) -> np.ndarray:
-    """Contact points (P, 3) canonical of the valid touches (status 2) of ``actions`` of object ``index``."""
+def points_of(touch: np.ndarray, actions: Sequence[int], source: str = "charts", status: np.ndarray | None = None,
+              seed: int = 0) -> np.ndarray:
+    """Touch points (P, 3) canonical of the valid touches of ``actions`` of one object.
+
+    ``source`` "charts": ``touch`` is the object's charts (A, F, 25, 4) and the points are sampled on
+    its status-2 charts (``t2s_data.charts.chart_points``, seeded by ``seed``, action and finger);
+    "oracle": ``touch`` is its contact points (A, F, K, 3) and ``status`` (A, F) the touch status.
+    """
+    from t2s_data.charts import chart_points
+
     actions = np.asarray(list(actions), np.int64)
     if not len(actions):
         return np.zeros((0, 3), np.float32)
-    pts = np.asarray(g[f"touch/{TOUCH_MODE}/points"][index])[actions]  # (n, F, K, 3)
-    st = np.asarray(g[f"touch/{TOUCH_MODE}/status"][index])[actions]  # (n, F)
+    if check_touch_points(source) == "charts":
+        return chart_points(touch, actions, seed=seed)
+    pts = np.asarray(touch)[actions]  # (n, F, K, 3)
+    st = np.asarray(status)[actions]  # (n, F)
     return pts[st == 2].reshape(-1, 3)
+
+
+def touch_points(g, index: int, actions: Sequence[int], source: str = "charts", seed: int = 0) -> np.ndarray:
+    """Touch points (P, 3) canonical of the valid touches of ``actions`` of object ``index`` (``points_of``)."""
+    if not len(list(actions)):
+        return np.zeros((0, 3), np.float32)
+    if check_touch_points(source) == "charts":
+        return points_of(np.asarray(g["charts"][index]), actions, source, seed=seed)
+    return points_of(np.asarray(g[f"touch/{TOUCH_MODE}/points"][index]), actions, source,
+                     np.asarray(g[f"touch/{TOUCH_MODE}/status"][index]))
 
 
 def grid_of(g) -> tuple[np.ndarray, float, int]:
@@ -198,31 +250,41 @@ def grid_of(g) -> tuple[np.ndarray, float, int]:
 
 
 class FusionDataset(StoreDataset):
-    """Item i = {"latent", "sdf" (R³), "points" (A, F, K, 3), "status" (A, F), "index"} of one split."""
+    """Item i = {"latent", "sdf" (R³), "touch", "status" (A, F), "index"} of one split.
 
-    def __init__(self, store: Path, split: str):
-        self.store = Path(store)
+    ``touch_points`` (``TOUCH_POINTS``): "charts" — "touch" is the object's predicted charts
+    (A, F, 25, 4) from `charts` (objects with an ok `status/charts`), "status" their status channel;
+    "oracle" — "touch" is its ground-truth contact points (A, F, K, 3), "status" `touch/grasp/status`.
+    ``points_of(item["touch"], actions, source, item["status"])`` gives the points either way.
+    """
+
+    def __init__(self, store: Path, split: str, touch_points: str = "charts"):
+        self.store, self.source = Path(store), check_touch_points(touch_points)
         g = open_store(self.store, "r")
         if "latent" not in g or "status/encode" not in g:
             raise StoreError(f"store {store} has no latents (array `latent`); run `t2s-data encode --store {store} "
                              "--checkpoint RUN` first")
-        require_touch_points(g, self.store)
+        require_touch_points(g, self.store, self.source)
         ok = (g["status/encode"][:] == OK) & (g["status/sdf"][:] == OK)
-        if f"status/touch-{TOUCH_MODE}" in g:
-            ok &= g[f"status/touch-{TOUCH_MODE}"][:] == OK
+        stage = "charts" if self.source == "charts" else f"touch-{TOUCH_MODE}"
+        if f"status/{stage}" in g:
+            ok &= g[f"status/{stage}"][:] == OK
         names = np.asarray([str(x) for x in g["split"][:]])
         ok &= np.isin(names, SPLITS[split]) if split != "all" else True
         self.indices = np.flatnonzero(ok).astype(np.int64)
         self.latent_shape, self.latent_attrs = tuple(g["latent"].shape[1:]), dict(g["latent"].attrs)
         self.origin, self.voxel, self.resolution = grid_of(g)
-        self.actions = int(g[f"touch/{TOUCH_MODE}/status"].shape[1])
+        self.actions = int((g["charts"] if self.source == "charts" else g[f"touch/{TOUCH_MODE}/status"]).shape[1])
         self._g = None
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         j, g = int(self.indices[i]), self.group()
+        if self.source == "charts":
+            touch = np.asarray(g["charts"][j], np.float32)
+            status = np.rint(touch[..., 0, 3]).astype(np.uint8)
+        else:
+            touch = np.asarray(g[f"touch/{TOUCH_MODE}/points"][j], np.float32)
+            status = np.asarray(g[f"touch/{TOUCH_MODE}/status"][j], np.uint8)
         return {"latent": torch.from_numpy(np.asarray(g["latent"][j], np.float32)),
                 "sdf": torch.from_numpy(np.asarray(g["sdf"][j], np.float32)),
-                "points": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/points"][j], np.float32)),
-                "status": torch.from_numpy(np.asarray(g[f"touch/{TOUCH_MODE}/status"][j], np.uint8)), "index": j}
-
-
+                "touch": torch.from_numpy(touch), "status": torch.from_numpy(status), "index": j}

@@ -8,7 +8,13 @@ from typing import Optional
 import typer
 from rich.markup import escape
 
-from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, guarded, simulate_config
+from ._cli_util import (
+    SIMULATE_HELP,
+    TOUCH_CNN_HELP,
+    TOUCH_POINTS_HELP,
+    guarded,
+    simulate_config,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
@@ -141,6 +147,7 @@ def ablation(
     cl_steps: int = typer.Option(200, "--cl-steps", help="optimiser steps of the contrastive encoder (tiny)"),
     fusion_steps: int = typer.Option(300, "--fusion-steps", help="optimiser steps of the fusion decoder (tiny)"),
     sample_steps: int = typer.Option(50, "--sample-steps", help="DDIM steps"),
+    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
@@ -156,8 +163,10 @@ def ablation(
         torch.set_num_threads(threads)
     rows = run(AblationConfig(store.expanduser().absolute(), vqvae.expanduser().absolute(),
                               out.expanduser().absolute(), touches, split, diffusion_steps, cl_steps, fusion_steps,
-                              sample_steps, device), log=lambda s: console.print(f"[dim]{s}[/]"))
-    t = Table(title=escape(f"ablation ({touches} grasps, {split}): {out}"))
+                              sample_steps, device, touch_points=touch_points),
+               log=lambda s: console.print(f"[dim]{s}[/]"))
+    oracle = " — fusion rows on ORACLE (ground-truth) contacts" if touch_points == "oracle" else ""
+    t = Table(title=escape(f"ablation ({touches} grasps, {split}): {out}{oracle}"))
     for col in ("row", "objects", "empty", "CD mean", "CD median", "paper (ABC)", "note"):
         t.add_column(col, justify="right")
     f = lambda v: "—" if v in (None, "") else f"{v:.4g}"  # noqa: E731
@@ -184,6 +193,7 @@ def policy(
     fusion: Optional[Path] = typer.Option(None, "--fusion",
                                           help="t2s-train fusion run: decode every reconstruction with its grasps' "
                                                "touches (Eq. 4; default: the VQ-VAE decoder)"),
+    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
     sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
@@ -216,7 +226,8 @@ def policy(
                            budget, policy_run.expanduser().absolute() if policy_run else None,
                            contrastive.expanduser().absolute() if contrastive else None,
                            vqvae.expanduser().absolute() if vqvae else None, split, limit,
-                           {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed}, seed,
+                           {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed,
+                            "touch_points": touch_points}, seed,
                            gallery, device, simulate_config(simulate_missing, touch_cnn, ground_truth_charts),
                            fusion.expanduser().absolute() if fusion else None)
     res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))

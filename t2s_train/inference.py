@@ -6,6 +6,7 @@ In the spirit of diffusers' pipelines, one object holds what a reconstruction ne
     scheduler   DDIMScheduler of the diffusion's checkpoint
     vqvae       the VQ-VAE whose latents the diffusion samples (None: latents only)
     fusion      optional FusionDecoder (Eq. 4), fine-tuned from that VQ-VAE on the same latents
+                (``fusion_touch_points``: the touch points it was trained on, "charts" or "oracle")
 
 ``Touch2ShapePipeline.from_runs(diffusion, fusion=None, vqvae=None, device=...)`` builds it from run
 folders (``t2s_train.runs.load_run``), checking that the parts fit each other. A call
@@ -15,8 +16,11 @@ folders (``t2s_train.runs.load_run``), checking that the parts fit each other. A
 conditions on the charts (B, A, F, 25, 4) of the chosen actions (and ``view`` (B, H, W, 3) uint8 for
 modes V / TV), samples latents by DDIM (η = 0 by default) with classifier-free guidance, optionally
 refines them against the touch points (``refine``, our extension) and decodes them through the fusion
-decoder (with the touch points voxelised) or the VQ-VAE. It returns a ``Touch2ShapeOutput``: latents
-(B, C, r, r, r) float32 in the store's latent units and T-SDFs (B, R, R, R) float32 (canonical units).
+decoder (with the touch points voxelised) or the VQ-VAE. The touch points are ``touch_points`` when
+given; otherwise, with a fusion decoder or refinement, they are sampled on the charts of the call
+(``t2s_data.charts.chart_points`` on the chosen actions' valid charts) — the test-time input;
+pass the ground-truth contact patches as ``touch_points`` only for an oracle figure. It returns a
+``Touch2ShapeOutput``: latents (B, C, r, r, r) float32 in the store's latent units and T-SDFs (B, R, R, R) float32 (canonical units).
 
 Draws: ``seed`` seeds one CPU generator that draws x_T (B, C, r, r, r) for the whole batch (and the
 DDIM noise when η > 0), exactly as ``t2s-reconstruct`` does; ``x_T`` instead gives the initial noise
@@ -219,7 +223,8 @@ def refine_latent(decoder, z: torch.Tensor, points: Sequence[Any], grid_origin=(
 
 def load_matching_fusion(fusion: Path, vqvae, vq_path, diffusion: Path, diffusion_payload: dict[str, Any],
                          device):
-    """A `t2s-train fusion` decoder that can decode the diffusion's samples (same VQ-VAE, same latents), eval mode."""
+    """(decoder, checkpoint payload) of a `t2s-train fusion` run that can decode the diffusion's samples
+    (same VQ-VAE, same latents), eval mode."""
     from .runs import load_run
 
     run = load_run(fusion, device, kind="fusion")
@@ -230,7 +235,7 @@ def load_matching_fusion(fusion: Path, vqvae, vq_path, diffusion: Path, diffusio
     if fpay.get("latent_sha256") and want and fpay["latent_sha256"] != want:
         raise CheckpointError(f"--fusion {fusion} and --diffusion {diffusion} were trained on latents of different "
                               "VQ-VAE checkpoints")
-    return model
+    return model, fpay
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -265,11 +270,12 @@ class Touch2ShapePipeline:
     """
 
     def __init__(self, diffusion, scheduler, vqvae=None, fusion=None, diffusion_payload: dict[str, Any] | None = None,
-                 vqvae_path: Path | None = None):
+                 vqvae_path: Path | None = None, fusion_payload: dict[str, Any] | None = None):
         if fusion is not None and vqvae is None:
             raise ConfigError("a fusion decoder needs the pipeline's VQ-VAE")
         self.diffusion, self.scheduler, self.vqvae, self.fusion = diffusion, scheduler, vqvae, fusion
         self.diffusion_payload = dict(diffusion_payload or {})
+        self.fusion_payload = dict(fusion_payload or {})
         self.vqvae_path = vqvae_path
 
     @classmethod
@@ -293,13 +299,13 @@ class Touch2ShapePipeline:
                                       "run that encoded its latents with --vqvae")
             vq = load_run(vq_path, device, kind="vqvae")
             vq_model, vq_path = vq.model, vq.path
-        fu = None
+        fu, fpay = None, None
         if fusion is not None:
             if vq_model is None:
                 raise ConfigError("a fusion decoder needs the pipeline's VQ-VAE (decoder=True)")
-            fu = load_matching_fusion(Path(fusion), vq_model, vq_path, d.path if diffusion is d else Path(diffusion),
-                                      d.payload, device)
-        return cls(d.model, d.scheduler, vq_model, fu, d.payload, vq_path)
+            fu, fpay = load_matching_fusion(Path(fusion), vq_model, vq_path,
+                                            d.path if diffusion is d else Path(diffusion), d.payload, device)
+        return cls(d.model, d.scheduler, vq_model, fu, d.payload, vq_path, fpay)
 
     # -------------------------------------------------------------- what the parts are
     @property
@@ -329,6 +335,14 @@ class Touch2ShapePipeline:
         """(C, r, r, r) of the sampled latents (the diffusion checkpoint's, else the UNet's)."""
         u = self.diffusion.unet.config
         return tuple(self.diffusion_payload.get("latent_shape") or (u.out_channels,) + (u.latent_size,) * 3)
+
+    @property
+    def fusion_touch_points(self) -> str | None:
+        """The touch points the fusion decoder was trained on (``t2s_train.data.TOUCH_POINTS``; runs from
+        before the choice existed were trained on the ground-truth patches: "oracle"); None without one."""
+        if self.fusion is None:
+            return None
+        return str(self.fusion_payload.get("touch_points", "oracle"))
 
     @property
     def decoder(self):
@@ -392,6 +406,16 @@ class Touch2ShapePipeline:
         return sample(self.diffusion, self.scheduler, cond, steps=steps, guidance=guidance, eta=eta, seed=seed,
                       generator=generator, x_T=x_T)
 
+    @staticmethod
+    def chart_points(charts, actions, seed: int = 0) -> list[np.ndarray]:
+        """Per row the touch points (P_b, 3) canonical sampled on the valid charts of its actions
+        (``t2s_data.charts.chart_points``); charts (B, A, F, 25, 4), actions one list or one per row."""
+        from t2s_data.charts import chart_points
+
+        per_row = len(actions) > 0 and not np.isscalar(actions[0])
+        return [chart_points(np.asarray(c), list(actions[b]) if per_row else list(actions), seed=seed)
+                for b, c in enumerate(charts)]
+
     def occupancy(self, touch_points: Sequence[np.ndarray], grid: tuple[Any, float] | None = None) -> torch.Tensor:
         """The fusion decoder's touch voxels (B, 1, R, R, R) of per-row canonical points (P_b, 3), on the device."""
         from .models.fusion import voxelize_points
@@ -434,6 +458,9 @@ class Touch2ShapePipeline:
                         generator=generator, x_T=x_T)
         if not decode:
             return Touch2ShapeOutput(z)
+        uses_points = self.fusion is not None or (refine is not None and refine.steps > 0)
+        if touch_points is None and uses_points and charts is not None and actions is not None:
+            touch_points = self.chart_points(charts, actions)
         occ = self.occupancy(touch_points, grid) if self.fusion is not None and touch_points is not None else None
         sdf = self.decode(z, touch_points, grid, refine, refine_seed, occupancy=occ)
         return Touch2ShapeOutput(z, sdf, occ)

@@ -7,7 +7,10 @@ Per object of ``split`` (issue 6, "Reconstruction"):
 2. a latent sampled by DDIM (``steps``, η = 0) with classifier-free guidance ``guidance``
    (``t2s_train.inference.Touch2ShapePipeline``), seeded per batch by its first object;
 3. decoded by the VQ-VAE the diffusion was trained with, or by the fusion decoder (Eq. 4) with the
-   union of the same grasps' valid touch points voxelised;
+   union of the same grasps' valid touch points voxelised. ``touch_points`` (``TOUCH_POINTS``) says
+   which points the fusion decoder and the refinement get: "charts" (the default) samples them on the
+   TouchCNN's predicted charts, what a robot has; "oracle" takes the ground-truth contact patches, and
+   the store's ``method`` attribute and previews then say "oracle";
 4. written to the reconstruction store of docs/stores.md (`ids`, `sdf`, `status/reconstruct`,
    `errors/reconstruct`, `actions`); a T-SDF without a zero crossing (empty mesh) is kept with
    status 2 and its reason, not dropped. PNG previews of the first objects go next to the store.
@@ -17,6 +20,7 @@ Per object of ``split`` (issue 6, "Reconstruction"):
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,8 +30,10 @@ import numpy as np
 import torch
 import typer
 
-from ._cli_util import guarded
+from ._cli_util import TOUCH_POINTS_HELP, guarded
 from .errors import ConfigError, StoreError
+
+log = logging.getLogger(__name__)
 
 ACTION_CHOICES = ("first", "spread")
 
@@ -53,8 +59,12 @@ class ReconstructConfig:
     refine_steps: int = 0  # touch-consistency refinement of the sampled latent (``refine_latent``); 0 = off
     refine_lr: float = 0.05
     refine_prior: float = 1.0
+    touch_points: str = "charts"  # data.TOUCH_POINTS: fusion / refinement input; "oracle" = GT contact patches
 
     def validate(self) -> None:
+        from .data import check_touch_points
+
+        check_touch_points(self.touch_points)
         if self.refine_steps < 0 or self.refine_lr <= 0 or self.refine_prior < 0:
             raise ConfigError(f"--refine-steps ≥ 0, --refine-lr > 0 and --refine-prior ≥ 0 expected, got "
                               f"{self.refine_steps}, {self.refine_lr}, {self.refine_prior}")
@@ -94,7 +104,13 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     from t2s_data.store import OK, open_store
 
     from .checkpoint import resolve_device
-    from .data import grid_of, require_touch_points, split_mask, touch_points
+    from .data import (
+        grid_of,
+        require_touch_points,
+        split_mask,
+        touch_points,
+        touch_points_label,
+    )
     from .inference import RefineSettings, Touch2ShapePipeline
 
     cfg.validate()
@@ -110,8 +126,13 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     mode, sources, max_grasps, fusion, vq_path = pipe.mode, pipe.sources, pipe.max_grasps, pipe.fusion, pipe.vqvae_path
     origin, voxel, R = grid_of(g)
     pipe.check_store(g, cfg.store)
-    if fusion is not None or cfg.refine_steps > 0:
-        require_touch_points(g, cfg.store)
+    uses_points = fusion is not None or cfg.refine_steps > 0
+    if uses_points:
+        require_touch_points(g, cfg.store, cfg.touch_points)
+    trained_on = pipe.fusion_touch_points
+    if fusion is not None and trained_on != cfg.touch_points:
+        log.warning("the fusion decoder %s was trained on %s; this reconstruction gives it %s", cfg.fusion,
+                    touch_points_label(trained_on), touch_points_label(cfg.touch_points))
     if "touch" in sources and cfg.touches > max_grasps:
         raise ConfigError(f"--touches {cfg.touches}: the diffusion was trained with at most {max_grasps} grasps")
     n_actions = int(g["charts"].shape[1]) if "charts" in g else int(g["touch/grasp/status"].shape[1]) \
@@ -124,6 +145,10 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     for s, st in (("touch", "charts"), ("view", "view")):
         if s in sources and f"status/{st}" in g:
             sel &= g[f"status/{st}"][:] == OK
+    if uses_points and acts:  # the objects whose touch points are read
+        st = "charts" if cfg.touch_points == "charts" else "touch-grasp"
+        if f"status/{st}" in g:
+            sel &= g[f"status/{st}"][:] == OK
     idx = np.flatnonzero(sel)[: cfg.limit]
     if not len(idx):
         raise StoreError(f"store {cfg.store} has no ok object in split {cfg.split!r} with the mode's conditions")
@@ -134,7 +159,9 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     root = zarr.open_group(str(out), mode="w")
     root.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "gt_store": str(cfg.store),
                        "method": f"touch2shape-{mode}" + ("+fusion" if fusion is not None else "")
-                       + (f"+refine{cfg.refine_steps}" if cfg.refine_steps > 0 else ""),
+                       + (f"+refine{cfg.refine_steps}" if cfg.refine_steps > 0 else "")
+                       + ("+oracle-contacts" if uses_points and cfg.touch_points == "oracle" else ""),
+                       "touch_points": cfg.touch_points if uses_points else None,
                        "settings": {**cfg.to_dict(), "mode": mode, "actions_used": acts,
                                     "vqvae": str(vq_path)}})
     ids_arr = root.create_array("ids", shape=(M,), dtype=str, chunks=(M,), dimension_names=["object"], fill_value="")
@@ -157,7 +184,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
             charts = [g["charts"][int(idx[r])] for r in rows] if "touch" in sources else None
             view = np.stack([np.asarray(g["view/rgb"][int(idx[r])]) for r in rows]) if "view" in sources else None
             need_pts = fusion is not None or (cfg.refine_steps > 0 and acts)
-            pts = [touch_points(g, int(idx[r]), acts) for r in rows] if need_pts else None
+            pts = [touch_points(g, int(idx[r]), acts, cfg.touch_points) for r in rows] if need_pts else None
             sdf = pipe(charts=charts, view=view, actions=acts, steps=cfg.steps, guidance=cfg.guidance,
                        seed=cfg.seed * 1_000_003 + int(idx[rows[0]]), touch_points=pts, grid=(origin, voxel),
                        refine=refine, refine_seed=cfg.seed + int(idx[rows[0]])).sdf
@@ -176,7 +203,9 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                                              out.with_name(f"{out.stem}-{ids_all[idx[r]].replace('/', '_')}.png"),
                                              f"{ids_all[idx[r]]}: {mode}, {len(acts)} grasps"
                                              + (" + fusion" if fusion is not None else "")
-                                             + (" + refined" if cfg.refine_steps > 0 and acts else "")))
+                                             + (" + refined" if cfg.refine_steps > 0 and acts else "")
+                                             + (" (ORACLE contacts)" if need_pts and cfg.touch_points == "oracle"
+                                                else "")))
                 advance(1)
     root.create_array("status/reconstruct", shape=(M,), dtype="uint8", chunks=(M,), dimension_names=["object"],
                       attributes={"codes": {"1": "ok", "2": "failed"}})[:] = status
@@ -223,6 +252,7 @@ def reconstruct(
                                      "sampled latent (our extension; 0 = off, the paper's pipeline)"),
     refine_lr: float = typer.Option(0.05, "--refine-lr", help="refinement Adam learning rate (latent units)"),
     refine_prior: float = typer.Option(1.0, "--refine-prior", help="weight of the stay-near-the-sample term"),
+    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
 ) -> None:
     """Reconstruct shapes from touches (and the view): DDIM latent sampling, VQ-VAE or fusion decoding."""
     from t2s_data.ui import console, progress_bar
@@ -233,7 +263,7 @@ def reconstruct(
                             out.expanduser().absolute(), fusion.expanduser().absolute() if fusion else None,
                             vqvae.expanduser().absolute() if vqvae else None, touches, actions, split, steps,
                             guidance, seed, batch_size, previews, limit, device, force, refine_steps, refine_lr,
-                            refine_prior)
+                            refine_prior, touch_points)
     import functools
 
     res = run(cfg, progress=functools.partial(progress_bar, "reconstruct"))

@@ -8,7 +8,9 @@ Written by the pipeline's ``report`` step (pipelines/demo.toml) from what the ea
 - the VQ-VAE evaluation (``t2s-eval vqvae --out``: IoU, Chamfer in ActiveVT units);
 - the reconstruction curve: one ``t2s-eval --metric cd --out DIR`` folder per number of grasps
   (``curve``), each scoring a reconstruction store whose attrs say how many grasps it used: a table,
-  the CD-vs-grasps plot and a gallery (ground truth + the reconstruction after each number of grasps);
+  the CD-vs-grasps plot and a gallery (ground truth + the reconstruction after each number of grasps).
+  The table names the touch points each reconstruction's fusion decoder / refinement got
+  (``touch_input``): points on the predicted charts, or ORACLE ground-truth contact patches;
 - optionally a policy report (``t2s-eval policy``), linked.
 
 Nothing is recomputed here except the pictures; every number comes from a file an earlier step wrote.
@@ -82,6 +84,16 @@ class CurvePoint:
     median: float
     unit: str
     pred: Path
+    touch_points: str | None = None  # ``touch_input`` of the reconstruction store
+
+
+def touch_input(attrs: dict[str, Any]) -> str | None:
+    """The touch points a reconstruction store's fusion decoder / refinement got ("charts" or "oracle";
+    None when neither ran). Stores from before the choice existed used the ground-truth patches."""
+    method = str(attrs.get("method", ""))
+    if "+fusion" not in method and "+refine" not in method:
+        return None
+    return str(attrs.get("touch_points") or attrs.get("settings", {}).get("touch_points") or "oracle")
 
 
 def read_curve(dirs: tuple[Path, ...]) -> list[CurvePoint]:
@@ -98,7 +110,8 @@ def read_curve(dirs: tuple[Path, ...]) -> list[CurvePoint]:
         s = doc["summary"]
         pred = Path(s["pred"])
         try:
-            settings = dict(zarr.open_group(str(pred), mode="r").attrs.get("settings", {}))
+            attrs = dict(zarr.open_group(str(pred), mode="r").attrs)
+            settings = dict(attrs.get("settings", {}))
         except (FileNotFoundError, ValueError, OSError):
             raise StoreError(f"report: {path} scores {pred}, which is not a reconstruction store") from None
         if "touches" not in settings:
@@ -106,7 +119,8 @@ def read_curve(dirs: tuple[Path, ...]) -> list[CurvePoint]:
         a = s["all"]
         pts.append(CurvePoint(int(settings["touches"]), int(s["objects"]), len(s.get("degenerate", [])),
                               float("nan") if a["mean"] is None else float(a["mean"]),
-                              float("nan") if a["median"] is None else float(a["median"]), s["unit"], pred))
+                              float("nan") if a["median"] is None else float(a["median"]), s["unit"], pred,
+                              touch_input(attrs)))
     return sorted(pts, key=lambda p: p.grasps)
 
 
@@ -260,12 +274,18 @@ def write_report(cfg: ReportConfig) -> Path:
         lines += ["## Reconstruction vs grasps", "",
                   f"Chamfer distance of the reconstructions ({points[0].unit}); degenerate (empty) predictions are "
                   "scored with the documented penalty and counted.", "",
-                  "| grasps | objects | degenerate | CD mean | CD median | ratio to 0 grasps |", "|---:|---:|---:|---:|---:|---:|"]
+                  "| grasps | objects | degenerate | CD mean | CD median | ratio to 0 grasps | touch points |",
+                  "|---:|---:|---:|---:|---:|---:|---|"]
         base = next((p.mean for p in points if p.grasps == 0), None)
         for p in points:
             ratio = f"{100 * p.mean / base:.1f} %" if base and math.isfinite(p.mean) else "—"
-            lines.append(f"| {p.grasps} | {p.objects} | {p.degenerate} | {_fmt(p.mean)} | {_fmt(p.median)} | {ratio} |")
+            lines.append(f"| {p.grasps} | {p.objects} | {p.degenerate} | {_fmt(p.mean)} | {_fmt(p.median)} | {ratio} | "
+                         f"{_TOUCH_LABEL.get(p.touch_points, '—')} |")
         lines.append("")
+        if any(p.touch_points == "oracle" for p in points):
+            lines += [("**Oracle figures:** rows marked ORACLE gave the fusion decoder / refinement the ground-truth "
+                       "contact patches, which a robot does not have (an upper bound, not a test-time result); "
+                       "`t2s-reconstruct --touch-points charts` gives the test-time figures."), ""]
         plot_curve(points, out / "cd-vs-grasps.png")
         lines += ["![CD vs grasps](cd-vs-grasps.png)", ""]
         gal = plot_gallery(store, points, out / "gallery.png", cfg.gallery)
@@ -285,6 +305,9 @@ def write_report(cfg: ReportConfig) -> Path:
                                                  "seconds": time.perf_counter() - t0}, indent=2) + "\n")
     log.info("report written to %s", index)
     return index
+
+
+_TOUCH_LABEL = {"charts": "predicted charts", "oracle": "**ORACLE** (ground-truth contacts)"}
 
 
 def _slug(oid: str) -> str:

@@ -126,6 +126,11 @@ def _touch(cfg: Any, mode: str = "grasp") -> list[Resource]:
     return _store(cfg, "touch-grasp|import-activevt" if mode == "grasp" else f"touch-{mode}")
 
 
+def _fusion_touch(cfg: Any) -> list[Resource]:
+    """The fusion decoder's touch input: the predicted `charts`, or the grasps themselves for the oracle."""
+    return _store(cfg, "charts") if getattr(cfg, "touch_points", "charts") == "charts" else _touch(cfg)
+
+
 def _diffusion_needs(cfg: Any) -> list[Resource]:
     from .recipes.diffusion import MODES
 
@@ -179,7 +184,8 @@ def _arrays(path: Path) -> set[str]:
 
 
 def _reconstruct_needs(cfg: Any) -> list[Resource]:
-    return _store(cfg, "sdf") + _run(cfg.diffusion) + _run(cfg.fusion) + _run(cfg.vqvae)
+    points = _fusion_touch(cfg) if cfg.fusion is not None or cfg.refine_steps > 0 else []
+    return _store(cfg, "sdf") + points + _run(cfg.diffusion) + _run(cfg.fusion) + _run(cfg.vqvae)
 
 
 def _reconstruct_run(cfg: Any, execution: Any, progress: Any) -> Any:
@@ -474,7 +480,7 @@ TRAIN_DIFFUSION = training_kind(
 TRAIN_FUSION = training_kind(
     "train-fusion", "touch-shape fusion decoder, Eq. 4 (t2s-train fusion)",
     "t2s_train.recipes.fusion:FusionTrainConfig", "t2s_train.recipes.fusion:run",
-    positional=("store", "out", "vqvae"), needs=lambda cfg: _store(cfg, "encode") + _touch(cfg) + _run(cfg.vqvae))
+    positional=("store", "out", "vqvae"), needs=lambda cfg: _store(cfg, "encode") + _fusion_touch(cfg) + _run(cfg.vqvae))
 TRAIN_POLICY = training_kind(
     "train-policy", "DQN grasp policy, Eq. 5-6 (t2s-train policy)",
     "t2s_train.recipes.policy:PolicyTrainConfig", "t2s_train.recipes.policy:run",

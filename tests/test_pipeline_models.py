@@ -104,14 +104,14 @@ gallery = 2
 """
 
 
-def _recon(path: Path, gt: Path, touches: int, offset: float) -> Path:
+def _recon(path: Path, gt: Path, touches: int, offset: float, **attrs) -> Path:
     """A reconstruction store holding the ground truth's T-SDF shifted by ``offset`` (0: exact)."""
     import zarr
 
     g = zarr.open_group(str(gt), mode="r")
     ids = [str(x) for x in g["ids"][:]]
     r = zarr.open_group(str(path), mode="w")
-    r.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "settings": {"touches": touches}})
+    r.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "settings": {"touches": touches}, **attrs})
     r.create_array("ids", shape=(len(ids),), dtype=str, chunks=(len(ids),), fill_value="")[:] = \
         np.asarray(ids, dtype=object)
     sdf = np.asarray(g["sdf"][:], np.float32) + offset
@@ -127,8 +127,9 @@ def test_eval_and_report_steps(tmp_path):
 
     store = tmp_path / "demo.zarr"
     run_sdf(SdfConfig(data=DatasetConfig(limit=3), dataset="demo", store=store, resolution=32))
-    r0 = _recon(tmp_path / "g0.zarr", store, 0, 0.04)
-    r1 = _recon(tmp_path / "g1.zarr", store, 1, 0.0)
+    r0 = _recon(tmp_path / "g0.zarr", store, 0, 0.04, method="touch2shape-T+fusion", touch_points="charts")
+    r1 = _recon(tmp_path / "g1.zarr", store, 1, 0.0, method="touch2shape-T+fusion+oracle-contacts",
+                touch_points="oracle")
     f = tmp_path / "r.toml"
     f.write_text(REPORT.format(store=store, r0=r0, r1=r1))
     res = run(load(f))
@@ -142,6 +143,9 @@ def test_eval_and_report_steps(tmp_path):
     assert rows[0].split("|")[4].strip() == f"{s0['all']['mean']:.4g}"  # sorted by grasps, numbers from the JSON
     assert rows[1].split("|")[4].strip() == f"{s1['all']['mean']:.4g}"
     assert "| sdf | 3 | 0 | 0 |" in text
+    # the touch input of each row is named; an oracle row makes the report say what it is
+    assert rows[0].rstrip(" |").endswith("predicted charts") and "**ORACLE**" in rows[1]
+    assert "**Oracle figures:**" in text
     for png in ("cd-vs-grasps.png", "gallery.png"):
         assert (w / "report" / png).stat().st_size > 5000 and f"]({png})" in text
     assert [o.action for o in run(load(f)).outcomes] == ["skipped"] * 3

@@ -216,6 +216,11 @@ def test_cd_reward_and_fusion_decoder(env, tmp_path):
         want = decode_with(r.fusion, z, occ).numpy()
     assert np.array_equal(r.sdfs([(1, (4,))]), want)
     assert not np.array_equal(r.sdfs([(1, (4,))]), r.sdfs([(1, (0,))]))  # other touches, other shape
+    # by default the points are sampled on the predicted charts; the ground-truth patches only as the oracle
+    assert np.array_equal(r.touch_points(1, [4]), touch_points(r.g, 1, [4], "charts"))
+    ro = _recon(env, fusion=fu, settings={"touch_points": "oracle"})
+    assert np.array_equal(ro.touch_points(1, [4]), touch_points(r.g, 1, [4], "oracle"))
+    assert not np.array_equal(ro.sdfs([(1, (4,))]), r.sdfs([(1, (4,))]))
     with pytest.raises(ConfigError, match="decoder"):
         GraspEnv(Reconstructor(env["store"], env["diff"], need_decoder=False, device="cpu"), BUDGET, reward="cd")
     with pytest.raises(ConfigError, match="--reward cd"):
@@ -259,6 +264,7 @@ def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
     assert len(zero) == 1  # CD with no grasp is shared by every policy
     md = (rep / "index.md").read_text()
     assert "| oracle |" in md and "gallery.png" in md and "L2 Chamfer" in md
+    assert "- decoder: the VQ-VAE" in md
     trained = json.loads((rep / "report.json").read_text())["summary"]["policy_trained_on"]
     assert trained["reward"] == "ldiff" and trained["fusion"] is None and trained["mode"] == "T"
     assert "'reward': 'ldiff'" in md  # the report says which reward the RL policy learnt from

@@ -26,8 +26,9 @@ def _sphere_points(rng, c, r, n):
     return c + r * d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _make_store(path: Path, vq_dir: Path, charts: bool = True, fingers: int = FINGERS) -> Path:
-    """A t2s store of N_OBJ spheres: 16³ T-SDFs, latents of a micro VQ-VAE (saved in vq_dir), charts, touch points."""
+def _make_store(path: Path, vq_dir: Path, charts: bool = True, fingers: int = FINGERS, points: bool = True) -> Path:
+    """A t2s store of N_OBJ spheres: 16³ T-SDFs, latents of a micro VQ-VAE (saved in vq_dir), charts, and
+    (``points``) the ground-truth touch points and status of `touch/grasp`."""
     from t2s_data.store import OK, ObjectTable, create_or_check_objects, ensure_stage_arrays
     from t2s_train.checkpoint import save_checkpoint, sha256_file
     from t2s_train.models.vqvae import VQVAE, get_preset
@@ -80,10 +81,11 @@ def _make_store(path: Path, vq_dir: Path, charts: bool = True, fingers: int = FI
                 ch[i, a_, f, :, 3] = 2.0
     pts[st != 2] = 0
     ch[:, 1, 0] = 0
-    g.create_array("touch/grasp/points", shape=pts.shape, dtype="float32", chunks=(1,) + pts.shape[1:])[:] = pts
-    g.create_array("touch/grasp/status", shape=st.shape, dtype="uint8", chunks=(1,) + st.shape[1:])[:] = st
-    ensure_stage_arrays(g, "touch-grasp", N_OBJ)
-    g["status/touch-grasp"][:] = OK
+    if points:
+        g.create_array("touch/grasp/points", shape=pts.shape, dtype="float32", chunks=(1,) + pts.shape[1:])[:] = pts
+        g.create_array("touch/grasp/status", shape=st.shape, dtype="uint8", chunks=(1,) + st.shape[1:])[:] = st
+        ensure_stage_arrays(g, "touch-grasp", N_OBJ)
+        g["status/touch-grasp"][:] = OK
     g.create_array("view/rgb", shape=(N_OBJ, 64, 64, 3), dtype="uint8", chunks=(1, 64, 64, 3))[:] = \
         rng.integers(0, 256, (N_OBJ, 64, 64, 3), dtype=np.uint8)
     ensure_stage_arrays(g, "view", N_OBJ)
@@ -242,21 +244,50 @@ def test_contrastive_names_missing_latents(tmp_path, env):
 
 
 # ------------------------------------------------------------------------------------------ fusion
-def test_fusion_weighting_and_voxelisation():
-    from t2s_train.models.fusion import ChannelSoftmaxFusion, FusionDecoder, level_shapes, voxelize_points
-    from t2s_train.models.vqvae import VQVAE, get_preset
+def test_eq4_block_is_the_formula_written_out():
+    """Eq. 4 on random tensors against the formula evaluated element by element:
+    M(c, k, j, i) = λ · F₃ᵉ(c, k, j, i) · exp(F₁ᵈ(c, k, j, i)) / Σ_c′ exp(F₁ᵈ(c′, k, j, i)); the block returns F₁ᵈ + M."""
+    import math
 
-    f = ChannelSoftmaxFusion(6)
-    d, t = torch.randn(2, 6, 4, 4, 4), torch.randn(2, 6, 4, 4, 4)
-    a = f.weights(d, t)
-    assert a.shape == d.shape and torch.allclose(a.sum(1), torch.ones(2, 4, 4, 4), atol=1e-6) and (a > 0).all()
+    from t2s_train.models.fusion import Eq4Fusion
+
+    rng = np.random.default_rng(4)
+    B, C, D, H, W = 2, 5, 3, 4, 2
+    fd = 3.0 * rng.normal(size=(B, C, D, H, W))  # decoder feature F₁ᵈ (large values: the softmax is not flat)
+    fe = rng.normal(size=(B, C, D, H, W))  # touch-voxel encoder feature F₃ᵉ
+    lam = 0.7
+    want = np.empty_like(fd)
+    for b in range(B):
+        for c in range(C):
+            for k in range(D):
+                for j in range(H):
+                    for i in range(W):
+                        den = sum(math.exp(fd[b, c2, k, j, i]) for c2 in range(C))
+                        want[b, c, k, j, i] = lam * fe[b, c, k, j, i] * math.exp(fd[b, c, k, j, i]) / den
+    f = Eq4Fusion(C).double()
     assert isinstance(f.lam, torch.nn.Parameter) and float(f.lam.detach()) == 0.0
-    assert torch.equal(f(d, t), d)  # λ = 0: the decoder feature unchanged
+    assert list(dict(f.named_parameters())) == ["lam"]  # λ is the block's only parameter
+    d, e = torch.from_numpy(fd), torch.from_numpy(fe)
+    assert torch.equal(f(d, e), d)  # λ = 0: the decoder feature unchanged
     with torch.no_grad():
-        f.lam.fill_(0.5)
-    assert torch.allclose(f(d, t), d + 0.5 * 6 * a * t)
-    f(d, t).sum().backward()
-    assert f.lam.grad is not None and f.lam.grad != 0
+        f.lam.fill_(lam)
+    np.testing.assert_allclose(f.fusion_feature(d, e).detach().numpy(), want, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(f(d, e).detach().numpy(), fd + want, rtol=1e-12, atol=1e-14)
+    d.requires_grad_(True)
+    e.requires_grad_(True)
+    f(d, e).square().sum().backward()
+    assert f.lam.grad != 0 and e.grad.abs().sum() > 0 and d.grad is not None
+
+
+def test_fusion_decoder_adds_m_at_every_level_and_voxelisation():
+    from t2s_train.errors import CheckpointError
+    from t2s_train.models.fusion import (
+        Eq4Fusion,
+        FusionDecoder,
+        level_shapes,
+        voxelize_points,
+    )
+    from t2s_train.models.vqvae import VQVAE, get_preset
 
     occ = voxelize_points(np.array([[-1, -1, -1], [1, 1, 1], [0.01, 0, 0], [3, 0, 0]]), 5)
     assert occ.sum() == 3 and occ[0, 0, 0] == occ[4, 4, 4] == occ[2, 2, 2] == 1
@@ -265,14 +296,64 @@ def test_fusion_weighting_and_voxelisation():
     assert level_shapes(cfg) == [(8, 8), (8, 16)]
     vq = VQVAE(cfg).eval()
     fd = FusionDecoder.from_vqvae(vq).eval()
+    assert fd.model_config()["fusion"]["block"] == "eq4" and all(isinstance(f, Eq4Fusion) for f in fd.fuse)
     z = torch.randn(2, *cfg.latent_shape)
     occ = (torch.rand(2, 1, R, R, R) < 0.05).float()
     with torch.no_grad():
         assert torch.allclose(fd(z, occ), vq.decode(z), atol=1e-5)  # starts as the VQ-VAE decoder
     feats = fd.voxel_encoder(occ)
     assert [tuple(x.shape[1:]) for x in feats] == [(8, 8, 8, 8), (8, 16, 16, 16)]
+    # where M enters: added to the decoder feature at the input of each decoder level
+    with torch.no_grad():
+        for k, f in enumerate(fd.fuse):
+            f.lam.fill_(0.5 + k)
+        dec = fd.decoder
+        h = dec.mid(dec.conv_in(fd.post_quant_conv(fd.quantize.lookup(fd.quantize.codes(z)))))
+        for k, level in enumerate(dec.up):
+            h = level(h + (0.5 + k) * feats[k] * torch.softmax(h, dim=1))
+        want = dec.conv_out(torch.nn.functional.silu(dec.norm_out(h))) / cfg.input_scale
+        torch.testing.assert_close(fd(z, occ), want)
+        assert not torch.allclose(fd(z, occ), vq.decode(z), atol=1e-4)
     with pytest.raises(ValueError, match="latent"):
         fd(torch.randn(1, 3, 4, 4, 4), occ[:1])
+
+    # a checkpoint of the earlier softmax gate (its model_config has no `block`) is refused by name
+    again = FusionDecoder.from_config(fd.model_config())
+    again.load_state_dict(fd.state_dict())
+    with pytest.raises(CheckpointError, match="softmax-gate.*t2s-train fusion"):
+        FusionDecoder.from_config({**fd.model_config(), "fusion": {"width": 8}})
+
+
+def test_chart_points_sample_the_valid_charts_deterministically():
+    from t2s_data.charts import chart_points, faces, template
+    from t2s_train.data import points_of
+    from t2s_train.errors import ConfigError
+
+    A, F = 4, 3
+    charts = np.zeros((A, F, 25, 4), np.float32)
+    rng = np.random.default_rng(1)
+    for a in range(A):
+        for f in range(F):
+            charts[a, f, :, :3] = template() * 10 + rng.normal(size=3)  # flat charts, z = the shift
+            charts[a, f, :, 3] = 2
+    charts[1, 0, :, :3], charts[1, 0, :, 3] = 0.3, 1  # no touch: every vertex at the sensor
+    charts[2, 2] = 0  # no intersection
+    p = chart_points(charts, [0, 1, 2], per_chart=50)
+    assert p.shape == ((3 + 2 + 2) * 50, 3) and p.dtype == np.float32  # 7 valid charts among the 9
+    np.testing.assert_array_equal(p, chart_points(charts, [0, 1, 2], per_chart=50))  # deterministic
+    # a chart's points do not depend on the other actions asked, and lie on that chart's triangles
+    q = chart_points(charts, [2], per_chart=50)
+    np.testing.assert_array_equal(q, p[-100:])
+    for k, f in enumerate((0, 1)):
+        v = charts[2, f, :, :3].astype(np.float64)
+        pts = q[50 * k:50 * (k + 1)]
+        np.testing.assert_allclose(pts[:, 2], v[0, 2], atol=1e-5)  # in the chart's plane
+        assert (pts[:, :2] >= v[:, :2].min(0) - 1e-5).all() and (pts[:, :2] <= v[:, :2].max(0) + 1e-5).all()
+    assert not np.array_equal(chart_points(charts, [0], 50, seed=1), chart_points(charts, [0], 50, seed=0))
+    assert chart_points(charts, [], 50).shape == (0, 3) and faces().shape == (32, 3)
+    np.testing.assert_array_equal(points_of(charts, [0, 1, 2], "charts"), chart_points(charts, [0, 1, 2]))
+    with pytest.raises(ConfigError, match="touch-points"):
+        points_of(charts, [0], "gt")
 
 
 def test_fusion_training_reduces_loss(env, tmp_path):
@@ -281,10 +362,12 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     from t2s_train.recipes.fusion import FusionTrainConfig, evaluate, run
     from t2s_train.runs import load_run
 
-    cfg = FusionTrainConfig.for_preset("tiny", env["store"], tmp_path / "fu", env["vq"], steps=12, batch_size=2,
-                                       lr=3e-3, device="cpu", val_every=12, ckpt_every=6, log_every=1)
+    # 24 steps: Eq. 4's touch term is λ · T · softmax(D), about λ T / C, so λ needs more steps than the
+    # earlier softmax gate's λ · C · a ⊙ T did (12)
+    cfg = FusionTrainConfig.for_preset("tiny", env["store"], tmp_path / "fu", env["vq"], steps=24, batch_size=2,
+                                       lr=3e-3, device="cpu", val_every=24, ckpt_every=12, log_every=1)
     res = run(cfg)
-    assert res.step == 12 and (tmp_path / "fu" / "step-000000006.ckpt").is_file()
+    assert res.step == 24 and (tmp_path / "fu" / "step-000000012.ckpt").is_file()
     run_ = load_run(tmp_path / "fu")
     model, payload = run_.model, run_.payload
     vq = load_run(env["vq"], kind="vqvae").model
@@ -296,6 +379,7 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     assert m["val_near_touch"] < m["val_near_none"], m
     assert any(lam != 0 for lam in model.lambdas)  # λ learnt
     assert np.isfinite(res.metrics["val_l1"]) and payload["latent_shape"] == [3, 8, 8, 8]
+    assert payload["touch_points"] == "charts" and payload["model_config"]["fusion"]["block"] == "eq4"
     env["fusion"] = tmp_path / "fu"
 
 
@@ -369,6 +453,75 @@ def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, fu_run, 
     assert r.exit_code == 2 and "--force" in r.output
 
 
+def test_fusion_on_predicted_charts_needs_no_ground_truth_points(env, diff_run, tmp_path):
+    """A store without `touch/grasp/points` (charts only, as a robot has) trains the fusion decoder and
+    reconstructs with it; the ground-truth contacts are only the named oracle, refused there."""
+    import zarr
+
+    from t2s_train.errors import StoreError
+    from t2s_train.inference import Touch2ShapePipeline
+    from t2s_train.recipes.fusion import FusionTrainConfig
+    from t2s_train.recipes.fusion import run as run_fusion
+    from t2s_train.reconstruct import ReconstructConfig, run
+    from t2s_train.runs import load_run
+
+    store = _make_store(tmp_path / "charts-only.zarr", env["vq"], points=False)
+    assert "touch/grasp/points" not in zarr.open_group(str(store), mode="r")
+    fu = tmp_path / "fu"
+    run_fusion(FusionTrainConfig.for_preset("tiny", store, fu, env["vq"], steps=2, batch_size=2, device="cpu",
+                                            val_every=2, ckpt_every=2))
+    assert load_run(fu).payload["touch_points"] == "charts"
+    out = tmp_path / "r.zarr"
+    res = run(ReconstructConfig(store, diff_run, out, fusion=fu, touches=2, split="all", steps=2, previews=1,
+                                device="cpu"))
+    assert res.objects == N_OBJ
+    r = zarr.open_group(str(out), mode="r")
+    assert r.attrs["method"] == "touch2shape-T+fusion" and r.attrs["touch_points"] == "charts"
+    assert r.attrs["settings"]["touch_points"] == "charts" and np.isfinite(r["sdf"][:]).all()
+    # the fusion decoder saw the touches: the voxels of the points on the charts of actions 0 and 1
+    pipe = Touch2ShapePipeline.from_runs(diff_run, fusion=fu)
+    g = zarr.open_group(str(store), mode="r")
+    out_ = pipe(charts=g["charts"][:1], actions=[0, 1], steps=2, seed=0)
+    assert pipe.fusion_touch_points == "charts" and float(out_.occupancy.sum()) > 0
+    with pytest.raises(StoreError, match="render-touch"):
+        run(ReconstructConfig(store, diff_run, tmp_path / "o.zarr", fusion=fu, touches=2, steps=2, device="cpu",
+                              touch_points="oracle"))
+    with pytest.raises(StoreError, match="render-touch"):
+        run_fusion(FusionTrainConfig.for_preset("tiny", store, tmp_path / "fo", env["vq"], steps=1, device="cpu",
+                                                touch_points="oracle"))
+
+
+def test_oracle_contacts_are_explicit_and_labelled(env, diff_run, tmp_path, caplog):
+    """--touch-points oracle: a fusion run on the ground-truth patches, recorded as such; the reconstruction
+    store and the report name it; the test-time default on an oracle-trained decoder warns."""
+    import zarr
+
+    from t2s_train.recipes.fusion import FusionTrainConfig
+    from t2s_train.recipes.fusion import run as run_fusion
+    from t2s_train.reconstruct import ReconstructConfig, run
+    from t2s_train.report import touch_input
+    from t2s_train.runs import load_run
+
+    fu = tmp_path / "fo"
+    run_fusion(FusionTrainConfig.for_preset("tiny", env["store"], fu, env["vq"], steps=1, batch_size=2, device="cpu",
+                                            touch_points="oracle"))
+    assert load_run(fu).payload["touch_points"] == "oracle"
+
+    def recon(name, **kw):
+        run(ReconstructConfig(env["store"], diff_run, tmp_path / name, fusion=fu, touches=2, split="all", steps=2,
+                              previews=0, device="cpu", limit=2, **kw))
+        return zarr.open_group(str(tmp_path / name), mode="r")
+
+    o = recon("o.zarr", touch_points="oracle")
+    assert o.attrs["method"] == "touch2shape-T+fusion+oracle-contacts" and touch_input(dict(o.attrs)) == "oracle"
+    with caplog.at_level("WARNING", logger="t2s_train.reconstruct"):
+        c = recon("c.zarr")
+    assert "ORACLE" in caplog.text and touch_input(dict(c.attrs)) == "charts"
+    assert not np.array_equal(o["sdf"][:], c["sdf"][:])  # the same samples, other touch voxels
+    assert touch_input({"method": "touch2shape-T+fusion"}) == "oracle"  # stores from before the choice: GT points
+    assert touch_input({"method": "touch2shape-T"}) is None
+
+
 def test_load_run_gives_each_run_its_type(env, cl_run, diff_run, fu_run):
     from t2s_train.diffusion import DDIMScheduler
     from t2s_train.errors import CheckpointError
@@ -413,6 +566,10 @@ def test_pipeline_reproduces_t2s_reconstruct(env, diff_run, fu_run, tmp_path):
         res = pipe(charts=g["charts"][obj:obj + 1], actions=[0, 1, 2], steps=3, seed=seed * 1_000_003 + obj,
                    touch_points=[touch_points(g, obj, [0, 1, 2])], grid=(origin, voxel))
         np.testing.assert_array_equal(res.sdf[0], want)
+        # without touch_points the pipeline samples them on the given charts, as reconstruct does by default
+        dflt = pipe(charts=g["charts"][obj:obj + 1], actions=[0, 1, 2], steps=3, seed=seed * 1_000_003 + obj,
+                    grid=(origin, voxel))
+        np.testing.assert_array_equal(dflt.sdf[0], want)
         assert res.latents.shape == (1, 3, 8, 8, 8) and (res.occupancy is None) == (fusion is None)
         if fusion is None:  # the latents are those reconstruct decoded through the VQ-VAE
             with torch.no_grad():
@@ -508,6 +665,14 @@ def test_ablation_trains_every_row_and_writes_the_table(env, tmp_path):
     assert load_checkpoint(tmp_path / "abl" / "diff-tv-cl")["touch_encoder"] == str(tmp_path / "abl" / "cl")
     assert (tmp_path / "abl" / "ablation.csv").read_text().count("\n") == 7
     assert json.loads((tmp_path / "abl" / "ablation.json").read_text())["rows"][0]["row"] == "T"
+    assert [r["touch_points"] for r in rows] == ["", "", "charts", "", "", "charts"]
+    # the oracle contacts: their own fusion run, and the rows say so
+    from dataclasses import replace
+
+    orc = run(replace(cfg, touch_points="oracle", rows=("T + CL + F",)), log=lambda s: None)
+    assert [r["row"] for r in orc] == ["T + CL + F (oracle contacts)"] and orc[0]["touch_points"] == "oracle"
+    assert (tmp_path / "abl" / "fusion-oracle").is_dir() and (tmp_path / "abl" / "recon-t-cl-f-oracle.zarr").is_dir()
+    assert "T + CL + F (oracle contacts),T,True,True,oracle" in (tmp_path / "abl" / "ablation.csv").read_text()
 
 
 def test_split_mask_takes_comma_lists():

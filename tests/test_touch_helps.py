@@ -193,7 +193,10 @@ def test_refine_latent_mechanics():
 
 def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
     """The touch-shape fusion decoder (Eq. 4), trained by `t2s-train fusion`'s recipe on mixed latents, decodes a
-    latent that knows nothing of a held-out shape closer to it the more grasps' touches it is given."""
+    latent that knows nothing of a held-out shape closer to it the more grasps' touches it is given.
+
+    The store has no TouchCNN charts, so training and decoding use the ground-truth contact points
+    (``touch_points="oracle"``): this tests the fusion mechanism with perfect touches, not the TouchCNN."""
     from t2s_data.store import OK, ObjectTable, create_or_check_objects, ensure_stage_arrays
     from t2s_train.checkpoint import save_checkpoint, sha256_file
     from t2s_train.metrics import sample_surface
@@ -230,7 +233,7 @@ def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
         ensure_stage_arrays(g, stage, n)
         g[f"status/{stage}"][:] = OK
     run(FusionTrainConfig.for_preset("tiny", store, tmp_path / "fu", ck.parent, steps=200, val_every=200,
-                                     max_grasps=5, device="cpu", fusion={"width": 4}))
+                                     max_grasps=5, device="cpu", fusion={"width": 4}, touch_points="oracle"))
     fusion = load_run(tmp_path / "fu").model
     # a plausible train shape that knows nothing of the held-out object stands in for a 0-grasp sample
     z = torch.from_numpy(lat[: len(train) - 2]).mean(0, keepdim=True)

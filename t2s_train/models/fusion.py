@@ -1,19 +1,22 @@
-"""Touch-shape fusion (issue 6, paper Eq. 4): the VQ-VAE decoder with touch-point voxel features fused per level.
+"""Touch-shape fusion (paper Eq. 4): the VQ-VAE decoder with touch-voxel features fused at every level.
 
-The union of all touch points of an object (valid touches, canonical frame) is voxelised onto the
-T-SDF grid (occupancy, ``voxelize_points``). A voxel encoder turns it into features at every
-resolution the decoder works at (r, 2r, …, R); at the input of decoder level ℓ (after the middle
-block for ℓ = 0, after each upsampling otherwise) the decoder feature D_ℓ (C_ℓ channels) and the
-touch feature T_ℓ (projected to C_ℓ) are fused by a channel-softmax weighting:
+The touch points of an object's grasps so far (sampled on the TouchCNN's predicted charts by
+default, ``t2s_train.data.TOUCH_POINTS``) are voxelised onto the T-SDF grid (occupancy,
+``voxelize_points``). A voxel encoder turns that grid into features at every resolution the decoder
+works at (R, R/2, …, r), returned coarse to fine and projected to the decoder's channel count C_ℓ.
+At the input of decoder level ℓ (after the middle block for ℓ = 0, after each upsampling otherwise)
+the decoder feature D_ℓ = F_ℓᵈ and the touch feature T_ℓ = Fᵉ of the same resolution meet in the
+fusion block of the paper's Eq. 4 as written (``Eq4Fusion``)::
 
-    a_ℓ  = softmax_c( W_ℓ [D_ℓ ; T_ℓ] )          per voxel, over the C_ℓ channels (W_ℓ a 1³ conv)
-    D'_ℓ = D_ℓ + λ_ℓ · C_ℓ · a_ℓ ⊙ T_ℓ           λ_ℓ learnable, initialised to 0                 (Eq. 4, our reading)
+    M_ℓ(c, x)  = λ_ℓ · T_ℓ(c, x) · exp(D_ℓ(c, x)) / Σ_c′ exp(D_ℓ(c′, x))     (softmax over channels of D_ℓ)
+    D'_ℓ       = D_ℓ + M_ℓ                                                 λ_ℓ learnable, 0 at the start
 
-C_ℓ · a_ℓ has mean 1 over the channels, so λ_ℓ is the gain of the touch branch. λ = 0 makes the
-model exactly the VQ-VAE decoder it starts from (``FusionDecoder.from_vqvae`` copies
-post_quant_conv, the decoder and the codebook); fine-tuning then learns λ, the encoder and the
-decoder together. The paper's own formula was not at hand when this was written: the weighting
-above is our reading of "channel softmax with a learnable λ", documented in docs/models.md.
+Where M enters the decoder is in the paper's figure of the module, which its source does not hold:
+we add it to the decoder feature (docs/models.md, "Touch-shape fusion", says why). At λ = 0 the
+model is exactly the VQ-VAE decoder it is copied from (``FusionDecoder.from_vqvae``:
+post_quant_conv, the decoder and the codebook); fine-tuning then trains λ, the voxel encoder and
+the decoder together (t2s_train/recipes/fusion.py). Our earlier reading (D + λ · C · softmax_c(W [D; T])
+⊙ T) measured worse on the predicted charts and was removed; its checkpoints are refused by name.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import ConfigError
+from ..errors import CheckpointError, ConfigError
 from .vqvae import Decoder, VectorQuantizer, VQVAEConfig
 
 
@@ -101,21 +104,25 @@ class VoxelEncoder(nn.Module):
         return [self.proj[k](feats[L - 1 - k]) for k in range(L)]
 
 
-class ChannelSoftmaxFusion(nn.Module):
-    """D' = D + λ · C · softmax_c(W [D; T]) ⊙ T (module docstring); λ a learnable scalar, 0 at the start."""
+class Eq4Fusion(nn.Module):
+    """Paper Eq. 4: M = λ · T · softmax_c(D) (per voxel, over the C channels of the decoder feature D);
+    the block returns D + M. λ a learnable scalar, 0 at the start (the decoder unchanged)."""
 
     def __init__(self, channels: int, lam: float = 0.0):
         super().__init__()
         self.channels = channels
-        self.weight = nn.Conv3d(2 * channels, channels, 1)
         self.lam = nn.Parameter(torch.tensor(float(lam)))
 
     def weights(self, d: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """a (B, C, …): per voxel a softmax over the C channels (sums to 1)."""
-        return torch.softmax(self.weight(torch.cat([d, t], dim=1)), dim=1)
+        """softmax_c(D) (B, C, …): per voxel a softmax over the C channels of the decoder feature (sums to 1)."""
+        return torch.softmax(d, dim=1)
+
+    def fusion_feature(self, d: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """M (B, C, …) of Eq. 4."""
+        return self.lam * t * self.weights(d, t)
 
     def forward(self, d: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return d + self.lam * self.channels * self.weights(d, t) * t
+        return d + self.fusion_feature(d, t)
 
 
 class FusionDecoder(nn.Module):
@@ -130,14 +137,18 @@ class FusionDecoder(nn.Module):
         self.post_quant_conv = nn.Conv3d(vq_config.z_channels, vq_config.z_channels, 1)
         self.decoder = Decoder(vq_config)
         self.voxel_encoder = VoxelEncoder(vq_config, self.config)
-        self.fuse = nn.ModuleList(ChannelSoftmaxFusion(c) for c, _ in level_shapes(vq_config))
-
-    def model_config(self) -> dict[str, Any]:
-        return {"vqvae": self.vq_config.to_dict(), "fusion": self.config.to_dict()}
+        self.fuse = nn.ModuleList(Eq4Fusion(c) for c, _ in level_shapes(vq_config))
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "FusionDecoder":
+        """The decoder of a checkpoint's ``model_config`` (CheckpointError for one of the removed softmax gate)."""
+        if d["fusion"].get("block", "softmax-gate") != "eq4":
+            raise CheckpointError("this fusion checkpoint holds the earlier softmax-gate block (D + λ·C·softmax(W[D; T])"
+                                  "·T), which was replaced by the paper's Eq. 4; retrain it with `t2s-train fusion`")
         return cls(VQVAEConfig.from_dict(d["vqvae"]), FusionConfig.from_dict(d["fusion"]))
+
+    def model_config(self) -> dict[str, Any]:
+        return {"vqvae": self.vq_config.to_dict(), "fusion": {**self.config.to_dict(), "block": "eq4"}}
 
     @classmethod
     def from_vqvae(cls, vqvae, config: FusionConfig | None = None) -> "FusionDecoder":

@@ -18,8 +18,11 @@ Notation (one object, budget b grasps, A actions of the store's grasp sphere):
                        the Q network adds an embedding of each action (agents.QNetwork)
     reward (Eq. 5)     R_n = 1 if L_diff(n − 1) − L_diff(n) ≥ 0 else 0
     mask               tried actions cannot be chosen again
-    CD(n)              Chamfer of the VQ-VAE-decoded z^n against the ground truth (ActiveVT units
-                       when the store has its sim transforms, else L2 in the canonical frame)
+    CD(n)              Chamfer of the decoded z^n against the ground truth (ActiveVT units
+                       when the store has its sim transforms, else L2 in the canonical frame); the
+                       decoder is the VQ-VAE, or the fusion decoder fed the touch points of the grasp
+                       set (``ReconSettings.touch_points``: sampled on the predicted charts by
+                       default, the ground-truth contact patches only as the named oracle)
 
 Everything an object and a grasp set determine is cached in ``Reconstructor`` (latent, loss,
 feature, CD), keyed by (object index, sorted actions). Rows of different objects and sets are
@@ -68,8 +71,12 @@ class ReconSettings:
     refine_steps: int = 0  # touch-consistency refinement before decoding (t2s_train.inference.refine_latent)
     refine_lr: float = 0.05
     refine_prior: float = 1.0
+    touch_points: str = "charts"  # fusion / refinement input (t2s_train.data.TOUCH_POINTS); "oracle" = GT patches
 
     def validate(self) -> None:
+        from ..data import check_touch_points
+
+        check_touch_points(self.touch_points)
         if self.refine_steps < 0:
             raise ConfigError(f"--refine-steps must be ≥ 0, got {self.refine_steps}")
         for k in ("sample_steps", "loss_draws", "points", "draws", "batch_size"):
@@ -185,11 +192,14 @@ class Reconstructor:
         if fusion is not None and not need_decoder:
             raise ConfigError("a fusion decoder needs the Reconstructor's VQ-VAE (need_decoder=True)")
         if need_decoder:  # the same diffusion with its VQ-VAE and optional fusion decoder (Eq. 4)
-            from ..data import require_touch_points
+            from ..data import require_touch_points, touch_points_label
 
             pipe = Touch2ShapePipeline.from_runs(d_run, fusion=fusion, vqvae=vqvae, device=self.device)
-            if pipe.fusion is not None and simulate is None:
-                require_touch_points(g, self.store)
+            if (pipe.fusion is not None or self.settings.refine_steps > 0) and simulate is None:
+                require_touch_points(g, self.store, self.settings.touch_points)
+            if pipe.fusion is not None and pipe.fusion_touch_points != self.settings.touch_points:
+                log.warning("the fusion decoder %s was trained on %s; the reconstructions give it %s", fusion,
+                            touch_points_label(pipe.fusion_touch_points), touch_points_label(self.settings.touch_points))
         self.pipeline = pipe
         self.vqvae, self.fusion = pipe.vqvae, pipe.fusion
         self._gt: dict[int, tuple[list[np.ndarray], Any]] = {}
@@ -250,14 +260,17 @@ class Reconstructor:
         return self._charts[index]
 
     def touch_points(self, index: int, actions: Sequence[int]) -> np.ndarray:
-        """Contact points (P, 3) canonical of the valid touches of ``actions`` (stored or simulated)."""
-        from ..data import touch_points
+        """Touch points (P, 3) canonical of the valid touches of ``actions`` (stored or simulated): sampled on
+        the predicted charts, or with ``touch_points`` "oracle" the ground-truth contact points."""
+        from ..data import points_of, touch_points
 
+        source = self.settings.touch_points
+        if source == "charts":
+            return points_of(self._object_charts(index), actions, source)
         if self.stored_grasps[index]:
-            return touch_points(self.g, index, actions)
+            return touch_points(self.g, index, actions, source)
         s = self._grasps(index)
-        a = np.asarray(list(actions), np.int64)
-        return s.points[a][s.status[a] == 2].reshape(-1, 3) if len(a) else np.zeros((0, 3), np.float32)
+        return points_of(s.points, actions, source, s.status)
 
     def condition(self, rows: Sequence[Key]) -> dict[str, Any]:
         """The raw condition of rows (object, sorted actions) (``Touch2ShapePipeline.condition``)."""

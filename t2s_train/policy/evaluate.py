@@ -307,6 +307,18 @@ def gallery(path: Path, recon, objs, rows, policies, budget: int) -> None:
     plt.close(fig)
 
 
+def decoder_description(cfg: PolicyEvalConfig, settings: dict[str, Any]) -> str:
+    """What decodes the reconstructions and which touch points it is given (the oracle named as one)."""
+    from ..data import touch_points_label
+
+    refine = int(settings.get("refine_steps", 0))
+    if cfg.fusion is None and refine == 0:
+        return "the VQ-VAE"
+    what = (f"the fusion decoder `{cfg.fusion}`" if cfg.fusion is not None else "the VQ-VAE") + \
+        (f" after {refine} refinement steps" if refine else "")
+    return f"{what}, fed the grasp set's touch points: {touch_points_label(settings.get('touch_points', 'charts'))}"
+
+
 def markdown(cfg: PolicyEvalConfig, summary, table, files) -> str:
     modes, b = summary["modes"], cfg.budget
     s = summary["settings"]
@@ -315,6 +327,7 @@ def markdown(cfg: PolicyEvalConfig, summary, table, files) -> str:
              "- diffusion: " + ", ".join(f"`{d}` (mode {m})" for d, m in zip(cfg.diffusion, modes)),
              f"- reconstruction: DDIM {s['sample_steps']} steps (η = 0, guidance {s['guidance']}), x_T seeded per "
              f"object (seed {s['seed']}): every policy and candidate of an object starts from the same noise",
+             f"- decoder: {decoder_description(cfg, s)}",
              f"- Chamfer: {summary['unit']}; {s['points']} surface samples per shape, {s['draws']} draw(s); an empty "
              "mesh scores metric_eval's penalty (a prediction at the frame's origin)",
              f"- policies: {', '.join(cfg.policies)} (seed {cfg.seed})"]

@@ -1,10 +1,13 @@
-"""Training recipe of the touch-shape fusion decoder (issue 6, paper Eq. 4): config, loop, checkpoints, resume.
+"""Training recipe of the touch-shape fusion decoder (paper Eq. 4): config, loop, checkpoints, resume.
 
 Steps of one iteration (``t2s_train.models.fusion``):
 
-1. a batch of train objects with an ok latent, T-SDF and grasps (``StepBatchSampler``); per object
-   a random 1…max_grasps grasps are kept and the contact points of their valid touches
-   (`touch/grasp/points` where `touch/grasp/status` = 2, canonical) are voxelised onto the T-SDF grid;
+1. a batch of train objects with an ok latent, T-SDF and touches (``StepBatchSampler``); per object
+   a random 1…max_grasps grasps are kept and the touch points of their valid touches are voxelised
+   onto the T-SDF grid. ``touch_points`` says which points (``t2s_train.data.TOUCH_POINTS``):
+   "charts" (the default) samples them on the TouchCNN's predicted charts (`charts`, status 2), the
+   input a robot has at test time; "oracle" takes the ground-truth contact patches
+   (`touch/grasp/points` where `touch/grasp/status` = 2), an upper bound recorded as such;
 2. the input latent: the object's encoded latent, or with ``latent_mix`` > 0 the mix
    (1 − α) z + α z_o with another train object's latent z_o, α ~ U(0, latent_mix) (``mix_latents``);
 3. T-SDF = FusionDecoder(latent, occupancy) (the latent snapped to the codebook, as the VQ-VAE
@@ -34,7 +37,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..data import TOUCH_MODE, FusionDataset
+from ..data import TOUCH_MODE, FusionDataset, check_touch_points, points_of
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..runs import check_latent_compat, load_run, vqvae_for_latents
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of
@@ -76,6 +79,7 @@ class FusionTrainConfig(TrainingOptions):
     latent_mix: float = 0.0  # max weight α of another train object's latent mixed into the input (0: clean latents)
     touch_weight: float = 0.0  # L1 weight 1 + this for voxels within touch_band voxels of a touch point
     touch_band: int = 2
+    touch_points: str = "charts"  # data.TOUCH_POINTS: "charts" (predicted, test-time) or "oracle" (GT contacts)
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, **overrides) -> "FusionTrainConfig":
@@ -99,6 +103,10 @@ class FusionTrainConfig(TrainingOptions):
             raise ConfigError(f"--latent-mix must be in [0, 1], got {self.latent_mix}")
         if self.touch_weight < 0 or self.touch_band < 0:
             raise ConfigError(f"touch_weight and touch_band must be ≥ 0, got {self.touch_weight}, {self.touch_band}")
+        check_touch_points(self.touch_points)
+        from ..models.fusion import FusionConfig
+
+        FusionConfig.from_dict(self.fusion).validate()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -134,16 +142,17 @@ class FusionResult:
     parameters: int
 
 
-def occupancy_batch(points: torch.Tensor, status: torch.Tensor, actions: list[Sequence[int]], resolution: int,
-                    origin, voxel: float) -> torch.Tensor:
-    """Per object the union of the valid touches' points of its actions, voxelised → (B, 1, R, R, R)."""
+def occupancy_batch(touch: torch.Tensor, status: torch.Tensor, actions: list[Sequence[int]], resolution: int,
+                    origin, voxel: float, source: str = "charts") -> torch.Tensor:
+    """Per object the union of the touch points of its actions' valid touches, voxelised → (B, 1, R, R, R).
+
+    touch, status: a ``FusionDataset`` batch's (charts (B, A, F, 25, 4) for "charts", contact points
+    (B, A, F, K, 3) for "oracle"; status (B, A, F)); points as ``t2s_train.data.points_of``.
+    """
     from ..models.fusion import voxelize_points
 
-    occ = []
-    for b, acts in enumerate(actions):
-        a = np.asarray(list(acts), np.int64)
-        p = points[b].numpy()[a][status[b].numpy()[a] == 2].reshape(-1, 3) if len(a) else np.zeros((0, 3))
-        occ.append(voxelize_points(p, resolution, origin, voxel))
+    occ = [voxelize_points(points_of(touch[b].numpy(), acts, source, status[b].numpy()), resolution, origin, voxel)
+           for b, acts in enumerate(actions)]
     return torch.from_numpy(np.stack(occ))[:, None]
 
 
@@ -191,8 +200,8 @@ def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device, band: int
     out: dict[str, list[float]] = {k: [] for k in keys}
     for i in range(len(ds)):
         it = ds[i]
-        occ = occupancy_batch(it["points"][None], it["status"][None], [range(max_grasps)], ds.resolution,
-                              ds.origin, ds.voxel).to(device)
+        occ = occupancy_batch(it["touch"][None], it["status"][None], [range(max_grasps)], ds.resolution,
+                              ds.origin, ds.voxel, ds.source).to(device)
         z = it["latent"][None].to(device)
         out["val_l1"].append(float((model(z, occ)[0, 0].cpu() - it["sdf"]).abs().mean()))
         out["val_l1_vqvae"].append(float((vqvae.decode(z)[0, 0].cpu() - it["sdf"]).abs().mean()))
@@ -209,7 +218,7 @@ def evaluate(model, vqvae, ds: FusionDataset, max_grasps: int, device, band: int
 def save_preview(model, vqvae, ds: FusionDataset, device, path: Path, grasps: int, n: int = 3,
                  title: str = "") -> Path | None:
     """PNG: for the first ``n`` objects of ``ds``, the stored T-SDF, the VQ-VAE's decoding of the latent and
-    the fusion decoder's with the touches of the first ``grasps`` grasps (their contact points in black)."""
+    the fusion decoder's with the touches of the first ``grasps`` grasps (their touch points in black)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -225,14 +234,16 @@ def save_preview(model, vqvae, ds: FusionDataset, device, path: Path, grasps: in
     acts = list(range(min(grasps, ds.actions)))
     for j in range(n):
         it = ds[j]
-        occ = occupancy_batch(it["points"][None], it["status"][None], [acts], ds.resolution, ds.origin, ds.voxel)
+        occ = occupancy_batch(it["touch"][None], it["status"][None], [acts], ds.resolution, ds.origin, ds.voxel,
+                              ds.source)
         with torch.no_grad():
             z = it["latent"][None].to(device)
             fused = model(z, occ.to(device))[0, 0].cpu().numpy()
             plain = vqvae.decode(z.to(next(vqvae.parameters()).device))[0, 0].float().cpu().numpy()
-        pts = it["points"][acts][it["status"][acts] == 2].reshape(-1, 3).numpy() if len(acts) else np.zeros((0, 3))
+        pts = points_of(it["touch"].numpy(), acts, ds.source, it["status"].numpy())
         for col, (sdf, label) in enumerate(((it["sdf"].numpy(), "stored T-SDF"), (plain, "VQ-VAE decoder"),
-                                            (fused, f"fusion, {len(acts)} grasps"))):
+                                            (fused, f"fusion, {len(acts)} grasps"
+                                                    + (" (ORACLE contacts)" if ds.source == "oracle" else "")))):
             ax = fig.add_subplot(n, 3, 3 * j + col + 1, projection="3d")
             try:
                 v, f = marching_cubes_mesh(sdf, ds.origin, ds.voxel)
@@ -255,16 +266,20 @@ class FusionRecipe(Recipe):
 
     name = MODEL_NAME
     columns = METRIC_COLUMNS
-    reads = ("encode", "sdf", "touch-grasp", "import-activevt")
     best = ("val_l1", "min")
+
+    def __init__(self, cfg: FusionTrainConfig):
+        super().__init__(cfg)
+        self.reads = ("encode", "sdf") + (("charts",) if cfg.touch_points == "charts"
+                                          else ("touch-grasp", "import-activevt"))
 
     def prepare(self, t: Trainer) -> None:
         cfg = self.cfg
-        ds = self.ds = FusionDataset(cfg.store, "train")
-        self.val = FusionDataset(cfg.store, "val")
+        ds = self.ds = FusionDataset(cfg.store, "train", cfg.touch_points)
+        self.val = FusionDataset(cfg.store, "val", cfg.touch_points)
         if len(ds) == 0:
-            raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and grasps; see "
-                             "`t2s-data info`")
+            raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and "
+                             f"{'charts' if cfg.touch_points == 'charts' else 'grasps'}; see `t2s-data info`")
         if cfg.max_grasps > ds.actions:
             raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.actions} actions")
         vq_run = load_run(vqvae_for_latents(cfg.vqvae, ds.latent_attrs), t.device, kind="vqvae")
@@ -295,7 +310,8 @@ class FusionRecipe(Recipe):
 
     def payload(self, t: Trainer) -> dict[str, Any]:
         return {"vqvae_checkpoint": str(self.vq_ckpt), "latent_sha256": self.ds.latent_attrs.get("checkpoint_sha256"),
-                "latent_shape": list(self.ds.latent_shape), "touch_mode": TOUCH_MODE}
+                "latent_shape": list(self.ds.latent_shape), "touch_mode": TOUCH_MODE,
+                "touch_points": self.cfg.touch_points}
 
     def batches(self, t: Trainer, start_step: int):
         yield from t.loader(self.ds, t.batches_of(len(self.ds), start_step))
@@ -308,7 +324,7 @@ class FusionRecipe(Recipe):
         B = batch["latent"].shape[0]
         counts = torch.randint(cfg.min_grasps, cfg.max_grasps + 1, (B,), generator=gen)
         acts = [torch.randperm(ds.actions, generator=gen)[: int(c)].tolist() for c in counts]
-        occ = occupancy_batch(batch["points"], batch["status"], acts, ds.resolution, ds.origin, ds.voxel)
+        occ = occupancy_batch(batch["touch"], batch["status"], acts, ds.resolution, ds.origin, ds.voxel, ds.source)
         z = mix_latents(ds, batch, cfg.latent_mix, gen) if cfg.latent_mix > 0 else batch["latent"]
         pred = self.net(z.to(device), occ.to(device))[:, 0]
         err = (pred - batch["sdf"].to(device)).abs()
@@ -330,7 +346,8 @@ class FusionRecipe(Recipe):
     def preview(self, t: Trainer, step: int) -> Path | None:
         return save_preview(t.model, self.vqvae, self.val if len(self.val) else self.ds, t.device,
                             t.out / f"preview-step-{step:09d}.png", self.cfg.max_grasps,
-                            title=f"fusion ({self.cfg.preset}) step {step}")
+                            title=f"fusion ({self.cfg.preset}) step {step}"
+                            + (", ORACLE contacts" if self.cfg.touch_points == "oracle" else ""))
 
 
 def run(cfg: FusionTrainConfig, progress: Callable[[int], Any] | None = None) -> FusionResult:
