@@ -13,7 +13,7 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, CliExtras, Sub, guarded, recipe_options, simulate_config
+from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, TOUCH_POINTS_HELP, CliExtras, Sub, guarded, recipe_options, simulate_config
 from .recipes import contrastive as _contrastive
 from .recipes import diffusion as _diffusion
 from .recipes import fusion as _fusion
@@ -145,7 +145,8 @@ def fusion(cli: CliExtras) -> None:
 @app.command()
 @guarded
 @recipe_options(_policy.PolicyTrainConfig, _policy.DEFAULTS,
-                subs={"sample_steps": Sub("recon", "sample_steps", int, "DDIM steps of each state's latent")})
+                subs={"sample_steps": Sub("recon", "sample_steps", int, "DDIM steps of each state's latent"),
+                      "touch_points": Sub("recon", "touch_points", str, TOUCH_POINTS_HELP)})
 def policy(
     cli: CliExtras,
     simulate_missing: bool = typer.Option(False, "--simulate-missing", help=SIMULATE_HELP),
