@@ -158,7 +158,7 @@ def test_unet_presets_build_and_count():
     from t2s_train.models.unet3d import UNet3D, get_preset, parameter_count
 
     tiny = UNet3D(get_preset("tiny"))
-    assert parameter_count(tiny) == 3_496_931
+    assert parameter_count(tiny) == 3_518_051
     with torch.device("meta"):  # paper: 0.95 B parameters; built and run forward/backward on the meta device
         paper = UNet3D(get_preset("paper"))
         y = paper(torch.randn(1, 3, 16, 16, 16), torch.tensor([5]), torch.randn(1, 4, 768))
@@ -251,17 +251,18 @@ def _cfg(store, out, vq, mode="TV", steps=6, **kw):
                                            touch=MICRO_TOUCH, view=MICRO_VIEW, **kw)
 
 
-def _fixed_loss(model, store) -> float:
-    """Mean ε-loss over every train object at fixed t, ε and conditions (no dropout)."""
-    from t2s_train.diffusion import DDIMScheduler
+def _fixed_loss(run, store) -> float:
+    """Mean loss (the run's parametrisation, ε or v) over every train object at fixed t, ε and conditions
+    (no dropout)."""
     from t2s_train.data import LatentDataset
     from t2s_train.recipes.diffusion import MODES, diffusion_loss
 
+    model = run.model
     ds = LatentDataset(store, "train", MODES[model.mode])
     batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
     model.eval()
     with torch.no_grad():
-        return float(np.mean([diffusion_loss(model, DDIMScheduler(), batch, torch.Generator().manual_seed(k))
+        return float(np.mean([diffusion_loss(model, run.scheduler, batch, torch.Generator().manual_seed(k))
                               for k in range(4)]))
 
 
@@ -271,13 +272,16 @@ def test_training_reduces_loss_and_sampling(store, vq, tmp_path):
     from t2s_train.runs import load_run
 
     out = tmp_path / "run"
-    r1 = run(_cfg(store, out, vq, mode="T", steps=1, ckpt_every=1))
-    before = _fixed_loss(load_run(out).model, store)
-    r2 = run(_cfg(store, out, vq, mode="T", steps=40, ckpt_every=20))
+    # the paper's ε-prediction schedule: its loss scale is the one the 0.8 below was set for (the tiny
+    # preset's v-prediction is held to its own bars in tests/test_diffusion_learns.py)
+    eps = {"prediction": "eps", "zero_terminal_snr": False, "timestep_spacing": "leading"}
+    r1 = run(_cfg(store, out, vq, mode="T", steps=1, ckpt_every=1, schedule=eps))
+    before = _fixed_loss(load_run(out), store)
+    r2 = run(_cfg(store, out, vq, mode="T", steps=40, ckpt_every=20, schedule=eps))
     assert r1.step == 1 and r2.resumed_from == 1 and r2.step == 40
     d = load_run(out)
     model, sched, payload = d.model, d.scheduler, d.payload
-    after = _fixed_loss(model, store)
+    after = _fixed_loss(d, store)
     assert after < 0.8 * before, (before, after)
     assert (out / "config.json").is_file() and (out / "metrics.csv").read_text().count("\n") == 41
     assert payload["model_config"]["unet"]["null_tokens"] == 3 * FINGERS

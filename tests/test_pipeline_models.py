@@ -20,10 +20,30 @@ def test_demo_pipeline_declares_every_stage(tmp_path):
     for k in ("sdf", "render-touch", "charts", "train-touch-cnn", "train-vqvae", "encode", "train-fusion", "train-diffusion",
               "reconstruct", "eval-metric", "report"):
         assert k in kinds, k
-    assert kinds.count("reconstruct") == kinds.count("eval-metric") == 6  # 0…5 grasps
-    assert kinds[-1] == "report" and len(p.steps[-1].config.curve) == 6
+    # 0…5 grasps with the fusion decoder, 0 / 1 / 3 / 5 through the paper pipeline (no fusion)
+    assert kinds.count("reconstruct") == kinds.count("eval-metric") == 6 + 4
+    assert kinds[-1] == "report" and len(p.steps[-1].config.curve) == 6 and len(p.steps[-1].config.curve_paper) == 4
+    recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
+    assert sum(c.fusion is None for c in recon) == 4
     assert {st.state for _, st in status(p)} == {"pending"}
     assert not (tmp_path / "demo.zarr").exists()  # checking runs nothing
+
+
+def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
+    """pipelines/cpu-protocol.toml (issue 15): ≥ 1,000 objects with the parametric families, predicted charts,
+    T and TV diffusion, fusion, paper-pipeline curves, policies, report."""
+    p = load(Path(__file__).parent.parent / "pipelines" / "cpu-protocol.toml", {"workdir": str(tmp_path)})
+    kinds = [s.kind.name for s in p.steps]
+    for k in ("sdf", "render-touch", "render-view", "train-touch-cnn", "charts", "train-vqvae", "encode",
+              "train-contrastive", "train-fusion", "reconstruct", "eval-metric", "train-policy", "eval-policy", "report"):
+        assert k in kinds, k
+    sdf = p.steps[0].config
+    assert "parametric" in sdf.data.categories and sdf.data.limit >= 1000
+    modes = sorted(s.config.mode for s in p.steps if s.kind.name == "train-diffusion")
+    assert modes == ["T", "TV"]
+    recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
+    assert sum(c.fusion is None for c in recon) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
+    assert {st.state for _, st in status(p)} == {"pending"}
 
 
 TRAIN = """\
