@@ -227,9 +227,18 @@ def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_
         run(dcfg(tmp_path / "v", mode="V", touch_encoder=cl_run))
     with pytest.raises(Exception, match="t2s-train contrastive"):
         run(dcfg(tmp_path / "m", mode="T", touch_encoder=tmp_path / "missing"))
-    # through the recipe: the run records it and trains from it
-    res = run(dcfg(tmp_path / "t", mode="T", touch_encoder=cl_run))
-    assert res.step == 1 and load_checkpoint(res.checkpoint)["touch_encoder"] == str(cl_run)
+    # through the recipe: the run records it and trains from it, the encoder fixed (the paper's Fig. 2)
+    res = run(dcfg(tmp_path / "t", mode="T", touch_encoder=cl_run, steps=3, lr=1e-2))
+    assert res.step == 3 and load_checkpoint(res.checkpoint)["touch_encoder"] == str(cl_run)
+    trained = load_run(tmp_path / "t").model
+    for k, v in cl.touch.state_dict().items():  # bit-identical after 3 steps
+        assert torch.equal(trained.encoders["touch"].state_dict()[k], v), k
+    first = load_checkpoint(tmp_path / "t" / "step-000000001.ckpt")["model"]
+    assert not torch.equal(first["unet.conv_out.weight"], trained.state_dict()["unet.conv_out.weight"])  # UNet trains
+    tuned = run(dcfg(tmp_path / "f", mode="T", touch_encoder=cl_run, steps=3, lr=1e-2, finetune_encoder=True))
+    assert tuned.step == 3
+    moved = load_run(tmp_path / "f").model.encoders["touch"].state_dict()
+    assert any(not torch.equal(moved[k], v) for k, v in cl.touch.state_dict().items())  # --finetune-encoder
 
 
 def test_contrastive_names_missing_latents(tmp_path, env):

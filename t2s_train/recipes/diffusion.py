@@ -92,6 +92,8 @@ class DiffusionTrainConfig(TrainingOptions):
     view_encoder: Path | None = field(default=None, metadata={
         "help": "t2s-train contrastive --modality view run: initialise the view tokens from it (mode V or TV)"})
     preview_objects: int = option(2, "train objects sampled (DDIM from noise) and decoded into the preview PNG")
+    finetune_encoder: bool = option(False, "train the touch / view tokens initialised from --touch-encoder / "
+                                           "--view-encoder too (default: they stay fixed, the paper's Fig. 2)")
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, mode: str = "T",
@@ -255,6 +257,11 @@ class DiffusionRecipe(Recipe):
                                    ds.latent_attrs.get("checkpoint_sha256"))
             if cfg.view_encoder is not None:
                 init_view_encoder(t.model, cfg.view_encoder, ds.latent_shape, ds.latent_attrs.get("checkpoint_sha256"))
+        # pretrained condition encoders stay fixed while the diffusion trains (the paper's Fig. 2 caption),
+        # on resume too; their parameters get no gradient, so Adam and the EMA leave them bit-identical
+        for name, path in (("touch", cfg.touch_encoder), ("view", cfg.view_encoder)):
+            if path is not None and not cfg.finetune_encoder:
+                t.model.encoders[name].requires_grad_(False)
         self.model = t.model
         self.loss_fn = ddp.wrap(_LossModule(t.model, self.scheduler, cfg.p_uncond, cfg.p_modality, t.device), t.dist,
                                 t.device)
