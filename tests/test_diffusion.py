@@ -344,3 +344,20 @@ def test_cli_diffusion(store, vq, tmp_path):
     r = CliRunner().invoke(app, ["diffusion", "--store", str(bare), "--vqvae", str(vq), "--mode", "T",
                                  "--out", str(tmp_path / "cli2")])
     assert r.exit_code == 2 and "t2s-data charts" in r.output
+
+
+def test_paper_unet_heads_follow_num_head_channels():
+    """SDFusion's img2shape UNet (PROTOCOLS.md): num_head_channels 32 → 14 heads at 448 channels (ds 2), 28 at
+    896 (ds 4 and the middle); the tiny preset keeps its fixed head count."""
+    from t2s_train.models.unet3d import UNet3D, get_preset
+
+    with torch.device("meta"):
+        paper = UNet3D(get_preset("paper"))
+    heads = {b.attn.attn2.q.in_features: b.attn.attn2.heads for blocks in paper.down for b in blocks if b.attn}
+    assert heads == {448: 14, 896: 28} and paper.mid_attn.attn1.heads == 28
+    tiny = UNet3D(get_preset("tiny"))
+    assert {b.attn.attn1.heads for blocks in tiny.down for b in blocks if b.attn} == {4}
+    from t2s_train.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="num_head_channels"):
+        get_preset("tiny", num_head_channels=24).validate()

@@ -62,6 +62,7 @@ class UNet3DConfig:
     num_res_blocks: int = 2
     attention_ds: tuple[int, ...] = (2, 4)  # LDM's attention_resolutions: the downsampling factors with attention
     num_heads: int = 8
+    num_head_channels: int = 0  # > 0: heads = channels // this at every level (LDM's num_head_channels), else num_heads
     context_dim: int = 768
     null_tokens: int = 1
     norm_groups: int = 32
@@ -85,7 +86,11 @@ class UNet3DConfig:
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
         for m in self.ch_mult:
-            if (self.model_channels * m) % self.num_heads:
+            per = self.num_head_channels or None
+            if per is not None and ((self.model_channels * m) % per or per < 1):
+                raise ConfigError(f"model_channels × ch_mult ({self.model_channels * m}) must be divisible by "
+                                  f"num_head_channels {per}")
+            if per is None and (self.model_channels * m) % self.num_heads:
                 raise ConfigError(f"model_channels × ch_mult ({self.model_channels * m}) must be divisible by "
                                   f"num_heads {self.num_heads}")
         if not 0 <= self.dropout < 1:
@@ -103,9 +108,9 @@ class UNet3DConfig:
 
 
 PRESETS: dict[str, UNet3DConfig] = {
-    # SDFusion's UNet (model_channels 224, [1, 2, 4, 4], 2 res blocks, attention at ds 2 and 4,
-    # 8 heads, one transformer layer, context 768)
-    "paper": UNet3DConfig(),
+    # SDFusion's UNet, its img2shape config (PROTOCOLS.md): model_channels 224, [1, 2, 4, 4], 2 res blocks,
+    # attention at ds 2 and 4, num_head_channels 32 (7 / 14 / 28 heads), one transformer layer, context 768
+    "paper": UNet3DConfig(num_head_channels=32),
     # CPU, minutes: 32 channels, two levels of attention (8³, 4³ and the middle)
     "tiny": UNet3DConfig(model_channels=32, ch_mult=(1, 2, 2), num_res_blocks=1, attention_ds=(2, 4), num_heads=4,
                          context_dim=64, norm_groups=8, context_norm=True, pooled_context=True, query_pos=True),
@@ -240,8 +245,11 @@ class UNet3D(nn.Module):
             self.pool_ln = self.pool_proj = None
         self.conv_in = nn.Conv3d(cfg.in_channels, ch, 3, padding=1)
 
+        def heads(c):
+            return c // cfg.num_head_channels if cfg.num_head_channels else cfg.num_heads
+
         def attn(c, ds):
-            return (SpatialTransformer(c, cfg.num_heads, cfg.context_dim, g, cfg.query_pos) if ds in cfg.attention_ds
+            return (SpatialTransformer(c, heads(c), cfg.context_dim, g, cfg.query_pos) if ds in cfg.attention_ds
                     else None)
 
         self.down = nn.ModuleList()
@@ -259,7 +267,7 @@ class UNet3D(nn.Module):
             if not last:
                 skips.append(c)
         self.mid1 = ResBlock(c, c, temb, g, cfg.dropout)
-        self.mid_attn = SpatialTransformer(c, cfg.num_heads, cfg.context_dim, g, cfg.query_pos)
+        self.mid_attn = SpatialTransformer(c, heads(c), cfg.context_dim, g, cfg.query_pos)
         self.mid2 = ResBlock(c, c, temb, g, cfg.dropout)
         self.up = nn.ModuleList()
         self.upsample = nn.ModuleList()
