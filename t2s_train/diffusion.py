@@ -205,12 +205,31 @@ def classifier_free_guidance(eps_uncond: torch.Tensor, eps_cond: torch.Tensor, s
     return eps_uncond + scale * (eps_cond - eps_uncond)
 
 
+def start_timestep(scheduler: DDIMScheduler, num_inference_steps: int, start_t: int | None) -> int:
+    """The first DDIM timestep of a chain of ``num_inference_steps`` that starts at or below ``start_t``
+    (None: the chain's first, T − 1 with trailing spacing)."""
+    ts = scheduler.timesteps(num_inference_steps).tolist()
+    if start_t is None:
+        return ts[0]
+    kept = [t for t in ts if t <= start_t]
+    if not kept:
+        raise ValueError(f"no DDIM timestep of {num_inference_steps} steps is ≤ start_t {start_t}")
+    return kept[0]
+
+
 def ddim_sample(eps_fn, shape, scheduler: DDIMScheduler, num_inference_steps: int = 100, eta: float = 0.0,
                 generator: torch.Generator | None = None, x_T: torch.Tensor | None = None,
-                device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Run the DDIM chain from x_T ~ N(0, I) (or the given x_T) to x_0 with ``eps_fn(x_t, t (B,) int64)``."""
+                device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+                start_t: int | None = None) -> torch.Tensor:
+    """Run the DDIM chain from x_T ~ N(0, I) (or the given x_T) to x_0 with ``eps_fn(x_t, t (B,) int64)``.
+
+    ``start_t``: begin at ``start_timestep(…, start_t)`` instead (SDEdit-style partial denoising), x_T
+    then being x at that timestep (e.g. ``q_sample`` of a known latent)."""
     x = torch.randn(shape, generator=generator, dtype=dtype).to(device) if x_T is None else x_T
     ts = scheduler.timesteps(num_inference_steps).tolist()
+    if start_t is not None:
+        first = start_timestep(scheduler, num_inference_steps, start_t)
+        ts = [t for t in ts if t <= first]
     for i, t in enumerate(ts):
         prev = ts[i + 1] if i + 1 < len(ts) else -1
         tt = torch.full((x.shape[0],), t, dtype=torch.int64, device=x.device)

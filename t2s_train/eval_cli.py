@@ -197,6 +197,10 @@ def policy(
     split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
     sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
+    start: str = typer.Option("noise", "--start",
+                              help="where each reconstruction's denoising starts: noise (the target is unknown at test "
+                                   "time) or target (its stored latent noised to --start-t, as the policy trains)"),
+    start_t: int = typer.Option(600, "--start-t", help="with --start target: the timestep of the noised latent"),
     points: int = typer.Option(2000, "--points", help="surface samples per shape for the Chamfer"),
     draws: int = typer.Option(1, "--draws", help="Chamfer averaged over this many seeded draws"),
     seed: int = typer.Option(0, "--seed", help="seed of x_T, CD samples and the Random / Even draws"),
@@ -227,7 +231,7 @@ def policy(
                            contrastive.expanduser().absolute() if contrastive else None,
                            vqvae.expanduser().absolute() if vqvae else None, split, limit,
                            {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed,
-                            "touch_points": touch_points}, seed,
+                            "touch_points": touch_points, "start": start, "start_t": start_t}, seed,
                            gallery, device, simulate_config(simulate_missing, touch_cnn, ground_truth_charts),
                            fusion.expanduser().absolute() if fusion else None)
     res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))

@@ -78,7 +78,7 @@ def touch_fingers(model_config: dict[str, Any]) -> int | None:
 @torch.no_grad()
 def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, steps: int = 100,
            guidance: float = 1.0, eta: float = 0.0, seed: int | None = 0, generator: torch.Generator | None = None,
-           x_T: torch.Tensor | None = None) -> torch.Tensor:
+           x_T: torch.Tensor | None = None, start_t: int | None = None) -> torch.Tensor:
     """DDIM samples (B, C, r, r, r) float32 in the VQ-VAE's latent units (the store's `latent`), on the model's device.
 
     cond : {source: batch} of the model's mode (touch: (B, K, 25, 4) token-ready charts, e.g. from
@@ -86,7 +86,9 @@ def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, 
     unconditional samples (then give n). Guidance ε = ε_u + s (ε_c − ε_u) with s = ``guidance``
     (s = 1: conditional only; PROTOCOLS.md); ``steps`` DDIM steps with η = ``eta`` (PROTOCOLS.md:
     100–200, η = 0). Draws come from ``generator``, else from a CPU generator seeded with ``seed``
-    (None: no generator); ``x_T`` (B, C, r, r, r), when given, is the initial noise (not drawn).
+    (None: no generator); ``x_T`` (B, C, r, r, r), when given, is the initial noise (not drawn), in the
+    model's scaled units; with ``start_t`` it is x at ``diffusion.start_timestep(…, start_t)`` and the
+    chain starts there (partial denoising of a noised latent).
     """
     from .diffusion import classifier_free_guidance, ddim_sample
 
@@ -110,7 +112,7 @@ def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, 
         return classifier_free_guidance(model(x, t, None), e_c, guidance)
 
     z = ddim_sample(eps_fn, shape, scheduler, steps, eta=eta, generator=gen, device=p.device, dtype=p.dtype,
-                    x_T=None if x_T is None else x_T.to(p.device))
+                    x_T=None if x_T is None else x_T.to(p.device), start_t=start_t)
     return (z / model.latent_scale).float()
 
 
@@ -401,10 +403,10 @@ class Touch2ShapePipeline:
 
     def sample(self, cond: dict[str, Any], steps: int = 50, guidance: float = 1.0, eta: float = 0.0,
                seed: int | None = 0, generator: torch.Generator | None = None,
-               x_T: torch.Tensor | None = None) -> torch.Tensor:
+               x_T: torch.Tensor | None = None, start_t: int | None = None) -> torch.Tensor:
         """DDIM latents (B, C, r, r, r) of a raw condition (``sample``)."""
         return sample(self.diffusion, self.scheduler, cond, steps=steps, guidance=guidance, eta=eta, seed=seed,
-                      generator=generator, x_T=x_T)
+                      generator=generator, x_T=x_T, start_t=start_t)
 
     @staticmethod
     def chart_points(charts, actions, seed: int = 0) -> list[np.ndarray]:

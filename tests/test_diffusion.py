@@ -361,3 +361,29 @@ def test_paper_unet_heads_follow_num_head_channels():
 
     with pytest.raises(ConfigError, match="num_head_channels"):
         get_preset("tiny", num_head_channels=24).validate()
+
+
+def test_ddim_from_a_noised_latent_starts_at_start_t():
+    """start_t: the chain begins at the first DDIM timestep ≤ start_t; with the true ε from a latent noised to
+    exactly that timestep it lands on the latent (both parametrisations)."""
+    from t2s_train.diffusion import start_timestep
+
+    g = torch.Generator().manual_seed(5)
+    for cfg in (ScheduleConfig(), ScheduleConfig(prediction="v", zero_terminal_snr=True, timestep_spacing="trailing")):
+        s = DDIMScheduler(cfg)
+        first = start_timestep(s, 25, 600)
+        assert first <= 600 and first in s.timesteps(25).tolist()
+        assert all(t > 600 for t in s.timesteps(25).tolist() if t > first)
+        x0 = torch.randn(3, 2, 4, dtype=torch.float64, generator=g)
+        eps = torch.randn(x0.shape, dtype=torch.float64, generator=g)
+        xt = s.q_sample(x0, eps, torch.full((3,), first))
+        seen = []
+
+        def out_fn(x, t):
+            seen.append(int(t[0]))
+            return s.training_target(x0, eps, t)
+
+        z = ddim_sample(out_fn, x0.shape, s, 25, x_T=xt, start_t=600, dtype=torch.float64)
+        assert seen[0] == first and torch.allclose(z, x0, atol=1e-8)
+    with pytest.raises(ValueError, match="start_t"):
+        start_timestep(DDIMScheduler(), 25, -5)

@@ -128,6 +128,17 @@ def test_env_state_mask_reward_and_shared_noise(env, tmp_path):
     assert torch.allclose(za, zb, atol=1e-5)
     with pytest.raises(ConfigError, match="at most 3"):
         GraspEnv(r, 4)
+    # the paper's training state: the target's latent noised to start_t and denoised (the less noise, the closer)
+    import zarr
+
+    z0 = torch.from_numpy(np.asarray(zarr.open_group(str(env["store"]), mode="r")["latent"][0]))
+    dist = {t: float((_recon(env, settings={"start": "target", "start_t": t, "sample_steps": 10}).latents([(0, (2,))])[0]
+                      - z0).norm())
+            for t in (100, 999)}
+    far = float((_recon(env, settings={"sample_steps": 10}).latents([(0, (2,))])[0] - z0).norm())  # from noise
+    assert dist[100] < 0.5 * dist[999] and dist[100] < 0.5 * far, (dist, far)
+    with pytest.raises(ConfigError, match="start"):
+        _recon(env, settings={"start": "prior"})
     nocharts = _make_store(tmp_path / "nc.zarr", env["vq"], charts=False)
     with pytest.raises(StoreError, match="--simulate-missing"):
         _recon({**env, "store": nocharts})

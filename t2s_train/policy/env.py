@@ -54,6 +54,11 @@ log = logging.getLogger(__name__)
 Key = tuple[int, tuple[int, ...]]
 
 
+STARTS = ("noise", "target")
+"""Where z^n's denoising starts: pure noise (evaluation: the target is unknown) or the target's latent
+noised to ``start_t`` (the paper's training, Sec. 3.3: z noised and denoised under the touch condition)."""
+
+
 def key_of(index: int, actions: Iterable[int]) -> Key:
     return int(index), tuple(sorted(int(a) for a in actions))
 
@@ -73,11 +78,17 @@ class ReconSettings:
     refine_lr: float = 0.05
     refine_prior: float = 1.0
     touch_points: str = "charts"  # fusion / refinement input (t2s_train.data.TOUCH_POINTS); "oracle" = GT patches
+    start: str = "noise"  # z^n from: "noise" (x_T, the target unknown) or "target" (its latent noised to start_t)
+    start_t: int = 600  # "target": the timestep the target's latent is noised to before the denoising
 
     def validate(self) -> None:
         from ..data import check_touch_points
 
         check_touch_points(self.touch_points)
+        if self.start not in STARTS:
+            raise ConfigError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
+        if self.start_t < 0:
+            raise ConfigError(f"start_t must be ≥ 0, got {self.start_t}")
         if self.refine_steps < 0:
             raise ConfigError(f"--refine-steps must be ≥ 0, got {self.refine_steps}")
         for k in ("sample_steps", "loss_draws", "points", "draws", "batch_size"):
@@ -286,11 +297,22 @@ class Reconstructor:
 
     # ------------------------------------------------------------------ latents z^n
     def _sample(self, rows: Sequence[Key]) -> torch.Tensor:
-        """z^n of rows: DDIM from each object's own x_T (seeded by its id), no other draw."""
+        """z^n of rows: DDIM from each object's own x_T (seeded by its id), no other draw; with ``start``
+        "target", x_T is the object's stored latent noised (by that same draw) to ``start_t`` and the
+        chain starts there."""
         s = self.settings
         x_T = torch.cat([torch.randn((1,) + self.latent_shape, generator=torch.Generator().manual_seed(self._seed(i, 1)))
                          for i, _ in rows]).to(self.device)
-        z = self.pipeline.sample(self.condition(rows), steps=s.sample_steps, guidance=s.guidance, seed=None, x_T=x_T)
+        start_t = None
+        if s.start == "target":
+            from ..diffusion import start_timestep
+
+            start_t = start_timestep(self.sched, s.sample_steps, s.start_t)
+            z0 = torch.stack([torch.from_numpy(np.asarray(self.g["latent"][i], np.float32)) for i, _ in rows])
+            z0 = z0.to(self.device) * self.model.latent_scale
+            x_T = self.sched.q_sample(z0, x_T, torch.full((len(rows),), start_t, dtype=torch.int64))
+        z = self.pipeline.sample(self.condition(rows), steps=s.sample_steps, guidance=s.guidance, seed=None, x_T=x_T,
+                                 start_t=start_t)
         self.counts["samples"] += len(rows)
         return z
 

@@ -39,10 +39,10 @@ METRIC_COLUMNS = ["step", "epoch", "episodes", "epsilon", "loss", "reward", "ret
 DEFAULTS: dict[str, dict[str, Any]] = {
     # PROTOCOLS.md, Touch2Shape training: policy 200 epochs, lr 3e-4, batch 16
     "paper": {"epochs": 200, "lr": 3e-4, "batch_size": 16, "envs": 16, "updates_per_step": 4, "eps_decay": 100_000,
-              "recon": {"sample_steps": 50, "loss_draws": 8}},
+              "recon": {"sample_steps": 50, "loss_draws": 8, "start": "target"}},
     # CPU, minutes, ~24 demo train objects: every env step costs one 10-step DDIM sample per object
     "tiny": {"epochs": 3, "lr": 1e-3, "batch_size": 16, "envs": 8, "updates_per_step": 8, "eps_decay": 48,
-             "recon": {"sample_steps": 10, "loss_draws": 4}},
+             "recon": {"sample_steps": 10, "loss_draws": 4, "start": "target"}},
 }
 
 
