@@ -222,8 +222,16 @@ def info(
         sys.stdout.write(json.dumps(data, indent=2) + "\n")
         return
     ds = data["dataset"]
-    console.print(f"[bold]{escape(str(store))}[/]  data set [cyan]{escape(str(ds.get('name')))}[/]  "
-                  f"{data['objects']} objects  splits {escape(str(data['splits']))}")
+    if data.get("kind") == "reconstruction":
+        grid = data["grid"]
+        console.print(f"[bold]{escape(str(store))}[/]  reconstruction store  method "
+                      f"[cyan]{escape(str(data.get('method')))}[/]  {data['objects']} objects  "
+                      f"grid {grid['resolution']}³ ({grid['frame']} frame)")
+        console.print(f"  ground truth {escape(str(data.get('gt_store')))}  grasp actions "
+                      f"{escape(str(data.get('actions_used')))}  touch points {escape(str(data.get('touch_points')))}")
+    else:
+        console.print(f"[bold]{escape(str(store))}[/]  data set [cyan]{escape(str(ds.get('name')))}[/]  "
+                      f"{data['objects']} objects  splits {escape(str(data['splits']))}")
     t = Table()
     for col in ("stage", "ok", "failed", "pending", "stale", "damaged"):
         t.add_column(col, justify="right" if col != "stage" else "left")

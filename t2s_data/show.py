@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import StoreError
-from .store import OK, find_object, open_store
+from .store import OK, find_object, is_reconstruction, open_store, reconstruction_status
 
 log = logging.getLogger(__name__)
 
@@ -17,6 +17,8 @@ def show_object(store: Path, object_id: str | None, out: Path) -> Path:
     from .preview import render_sdf_preview
 
     g = open_store(store, "r")
+    if is_reconstruction(g):
+        return _show_reconstruction(g, store, object_id, out)
     if "status/sdf" not in g:
         raise StoreError(f"store {store} has no T-SDFs yet; run `t2s-data sdf --store {store} ...` first")
     status = g["status/sdf"][:]
@@ -38,6 +40,56 @@ def show_object(store: Path, object_id: str | None, out: Path) -> Path:
     mesh = _normalised_input(g, index)
     return render_sdf_preview(sdf, np.asarray(arr.attrs["grid_origin"]), float(arr.attrs["voxel_size"]),
                               float(arr.attrs["truncation"]), Path(out), title=oid, mesh=mesh)
+
+
+def _show_reconstruction(g, store, object_id: str | None, out: Path) -> Path:
+    """Preview of a reconstruction store's object: its T-SDF (canonical frame) and, in the fourth panel, the
+    ground truth's marching-cubes mesh when the store's `gt_store` still opens and holds the object."""
+    from .integrity import read_object
+    from .preview import render_sdf_preview
+
+    status, errors = reconstruction_status(g)
+    if object_id is None:
+        done = np.flatnonzero(status == OK)
+        if not len(done):
+            raise StoreError(f"no object of the reconstruction store {store} was reconstructed (see `t2s-data info "
+                             f"{store}`)")
+        index = int(done[0])
+    else:
+        index = find_object(g, object_id)
+    oid = str(g["ids"][index])
+    sdf = np.asarray(read_object(g, "sdf", index), dtype=np.float32)
+    origin, voxel = grid_of(g["sdf"])
+    title = f"{oid}: {g.attrs.get('method', 'reconstruction')}"
+    if status[index] != OK:
+        title += f" (status {int(status[index])}{': ' + errors[index] if errors[index] else ''})"
+    return render_sdf_preview(sdf, origin, voxel, float(g["sdf"].attrs.get("truncation", 0.2)), Path(out),
+                              title=title + " (4th panel: ground truth)", mesh=_ground_truth_mesh(g, oid))
+
+
+def grid_of(arr) -> tuple[np.ndarray, float]:
+    """(grid_origin, voxel_size) of a T-SDF array, with the reconstruction store's defaults."""
+    r = int(arr.shape[1])
+    return (np.asarray(arr.attrs.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64),
+            float(arr.attrs.get("voxel_size", 2.0 / (r - 1))))
+
+
+def _ground_truth_mesh(g, oid: str):
+    """The marching-cubes mesh of ``oid`` in the reconstruction store's `gt_store` (None when unavailable)."""
+    from .preview import marching_cubes_mesh
+
+    gt_path = g.attrs.get("gt_store")
+    if not gt_path:
+        return None
+    try:
+        gt = open_store(gt_path, "r")
+        i = find_object(gt, oid)
+        if "status/sdf" in gt and gt["status/sdf"][i] != OK:
+            return None
+        return marching_cubes_mesh(np.asarray(gt["sdf"][i], np.float32), *grid_of(gt["sdf"]))
+    except (StoreError, ValueError, KeyError) as exc:
+        log.warning("ground truth not shown: %s", exc)
+        return None
 
 
 def _normalised_input(g, index: int):
@@ -70,6 +122,9 @@ def show_touch(store: Path, object_id: str | None, out: Path, mode: str | None =
 
         raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
     g = open_store(store, "r")
+    if is_reconstruction(g):
+        raise StoreError(f"{store} is a reconstruction store: it holds T-SDFs only; show its touches from its "
+                         f"ground-truth store ({g.attrs.get('gt_store', 'see `t2s-data info`')})")
     modes = [m for m in MODES if f"touch/{m}/status" in g]
     if mode is None:
         if not modes:
@@ -135,6 +190,9 @@ def charts_figure(store: Path, object_id: str | None, out: Path, array: str = "c
     from .charts import faces
 
     g = open_store(store, "r")
+    if array not in g and is_reconstruction(g):
+        raise StoreError(f"{store} is a reconstruction store: it holds T-SDFs only; show the charts of its "
+                         f"ground-truth store ({g.attrs.get('gt_store', 'see `t2s-data info`')})")
     if array not in g:
         raise StoreError(f"store {store} has no `{array}`; run `t2s-data charts --store {store} ...` first")
     i = find_object(g, object_id) if object_id is not None else 0

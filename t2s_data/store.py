@@ -351,11 +351,55 @@ def stage_summary(g, stage: str) -> dict[str, Any]:
     }
 
 
+def is_reconstruction(g) -> bool:
+    """A reconstruction store (docs/stores.md, "Reconstruction store"): `kind: "reconstruction"`, or the
+    minimal layout (`ids`, `sdf`) without a data store's `objects` count."""
+    return g.attrs.get("kind") == "reconstruction" or ("objects" not in g.attrs and "ids" in g and "sdf" in g)
+
+
+def reconstruction_status(g) -> tuple[np.ndarray, list[str]]:
+    """status/reconstruct (missing = all ok) and errors/reconstruct ("" where missing) of a reconstruction store."""
+    n = int(g["ids"].shape[0])
+    st = np.asarray(g["status/reconstruct"][:], np.uint8) if "status/reconstruct" in g else np.full(n, OK, np.uint8)
+    errs = [str(e) for e in g["errors/reconstruct"][:]] if "errors/reconstruct" in g else [""] * n
+    return st, errs
+
+
+def reconstruction_info(g, path: StoreLocation) -> dict[str, Any]:
+    """`t2s-data info --json` of a reconstruction store: its method, ground truth, grid and one stage."""
+    ids = [str(x) for x in g["ids"][:]]
+    st, errs = reconstruction_status(g)
+    failed = np.flatnonzero(st == FAILED)
+    settings = g.attrs.get("settings", {}) or {}
+    a = g["sdf"].attrs
+    r = int(g["sdf"].shape[1])
+    return {
+        "store": str(path),
+        "schema_version": g.attrs["t2s_schema_version"],
+        "kind": "reconstruction",
+        "method": g.attrs.get("method"),
+        "gt_store": g.attrs.get("gt_store"),
+        "touch_points": g.attrs.get("touch_points"),
+        "actions_used": settings.get("actions_used"),
+        "grid": {"resolution": r, "grid_origin": list(a.get("grid_origin", [-1.0, -1.0, -1.0])),
+                 "voxel_size": float(a.get("voxel_size", 2.0 / (r - 1))), "frame": "canonical"},
+        "dataset": {},
+        "objects": len(ids),
+        "splits": {},
+        "stages": {"reconstruct": {
+            "ok": int((st == OK).sum()), "failed": len(failed), "pending": int((st == PENDING).sum()),
+            "stale": 0, "failures": [{"id": ids[i], "error": errs[i]} for i in failed], "stale_ids": [],
+            "damaged": 0, "damaged_objects": []}},
+    }
+
+
 def store_info(path: StoreLocation) -> dict[str, Any]:
-    """The machine-readable summary of `t2s-data info --json`."""
+    """The machine-readable summary of `t2s-data info --json` (a reconstruction store: ``reconstruction_info``)."""
     from .integrity import damaged_objects
 
     g = open_store(path, "r")
+    if is_reconstruction(g):
+        return reconstruction_info(g, path)
     stages = {name: stage_summary(g, name) for name in g.attrs.get("stages", {})}
     ids = g["ids"][:] if int(g.attrs["objects"]) else []
     for d in damaged_objects(g, read=False):  # missing chunks of finished objects, unreadable status chunks

@@ -27,6 +27,10 @@ def root(
     gt: Optional[Path] = typer.Option(None, "--gt", help="t2s store with T-SDFs, or folder of meshes / point clouds"),
     points: Optional[int] = typer.Option(None, "--points", "-n", help="samples per shape and draw [cd 30000, emd 2048]"),
     frame: Optional[str] = typer.Option(None, "--frame", help="canonical, sim or none [sim for cd activevt, else canonical]"),
+    pred_frame: str | None = typer.Option(None, "--pred-frame",
+                                             help="frame of --pred mesh / point-cloud files against a store --gt: "
+                                                  "canonical, sim (simulator metres) or source (the input mesh "
+                                                  "files' units), mapped with the GT store's norm_* / sim_* [canonical]"),
     units: Optional[str] = typer.Option(None, "--units", help="cd: activevt (9000 × squared, sim metres) or l2 [activevt]"),
     draws: Optional[int] = typer.Option(None, "--draws", help="seeded sampling draws averaged [cd 3, emd 1]"),
     seed: int = typer.Option(0, "--seed", help="sampling seed"),
@@ -43,13 +47,15 @@ def root(
             console.print(f"[bold red]error:[/] --metric goes alone, not with the subcommand {escape(repr(ctx.invoked_subcommand))}")
             raise typer.Exit(2)
         return
-    _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out)
+    _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out, pred_frame)
 
 
 @guarded
-def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out) -> None:
+def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out,
+            pred_frame=None) -> None:
     from rich.table import Table
 
+    from t2s_data.cli_common import setup_logging
     from t2s_data.ui import console, progress_bar
 
     from .errors import ConfigError
@@ -60,7 +66,8 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
                           "--gt demo.zarr), or a subcommand (t2s-eval --help)")
     cfg = MetricConfig(metric=metric, pred=pred.expanduser().absolute(), gt=gt.expanduser().absolute(), points=points,
                        frame=frame, units=units, draws=draws, seed=seed, fscore_threshold=fscore_threshold,
-                       approx_eps=approx, limit=limit).resolved()
+                       approx_eps=approx, limit=limit, pred_frame=pred_frame).resolved()
+    setup_logging(False)  # the library's warnings (a prediction in another frame) on the console
     state: dict = {}
 
     def start(total: int) -> None:
@@ -82,7 +89,11 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
     t.add_row("[bold]all[/]", f"[bold]{a['count']}[/]", f"[bold]{a['mean']:.5g}[/]" if a["count"] else "-",
               f"[bold]{a['median']:.5g}[/]" if a["count"] else "-")
     console.print(t)
-    console.print(f"unit: [bold]{cfg.unit}[/]; {cfg.points} points per shape, {cfg.draws} draw(s), seed {cfg.seed}")
+    console.print(f"unit: [bold]{cfg.unit}[/]; {cfg.points} points per shape, {cfg.draws} draw(s), seed {cfg.seed}; "
+                  f"predictions read in {escape(s['pred_frame'])}")
+    if s["frame_warnings"]:
+        console.print(f"[yellow]{len(s['frame_warnings'])} prediction(s) look to be in another frame[/] than the ground "
+                      "truth (warnings above); check --pred-frame")
     if s["degenerate"]:
         o = s["ok_only"]
         console.print(f"[yellow]{len(s['degenerate'])} degenerate prediction(s)[/] scored with the penalty (a prediction "

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 import time
 import zlib
@@ -22,8 +23,13 @@ import numpy as np
 
 from .errors import ConfigError, StoreError
 
+log = logging.getLogger(__name__)
+
 METRICS = ("cd", "emd")
 FRAMES = ("canonical", "sim", "none")
+PRED_FRAMES = ("canonical", "sim", "source")  # the frame of mesh / point-cloud files given as --pred
+SIZE_RATIO_WARNING = 2.0  # a prediction whose bounding-box diagonal differs from the GT's by more is flagged
+GRID_TOLERANCE = 0.05  # … or that leaves the ground truth's grid box by more than this share of its side
 CD_UNITS = ("activevt", "l2")
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
 CLOUD_SUFFIXES = (".npy", ".xyz")
@@ -97,6 +103,27 @@ class StoreSource:
         r = g["sdf"].shape[1]
         self.origin = np.asarray(a.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64)
         self.voxel = float(a.get("voxel_size", 2.0 / (r - 1)))
+        self.grid_box = (self.origin, self.origin + self.voxel * (r - 1))
+
+    def require_frame_arrays(self, pred_frame: str) -> None:
+        """--pred-frame sim / source map files with this (ground-truth) store's per-object transforms."""
+        need = ("norm_center", "norm_scale") + (("sim_center", "sim_scale") if pred_frame == "sim" else ())
+        missing = [k for k in need if k not in self.g]
+        if missing:
+            raise StoreError(f"{self.path} lacks {', '.join(missing)}: --pred-frame {pred_frame} needs a t2s store "
+                             "written by `t2s-data sdf` as --gt")
+
+    def to_canonical(self, oid: str, pred_frame: str) -> Callable[[np.ndarray], np.ndarray]:
+        """``pred_frame`` → this object's canonical frame (docs/conventions.md, "Frames"):
+        source: canonical = (p − norm_center) × norm_scale; sim: original = p / sim_scale + sim_center first."""
+        if pred_frame == "canonical":
+            return lambda p: p
+        i = self.index[oid]
+        nc, ns = np.asarray(self.g["norm_center"][i], np.float64), float(self.g["norm_scale"][i])
+        if pred_frame == "source":
+            return lambda p: (np.asarray(p, np.float64) - nc) * ns
+        sc, ss = np.asarray(self.g["sim_center"][i], np.float64), float(self.g["sim_scale"][i])
+        return lambda p: (np.asarray(p, np.float64) / ss + sc - nc) * ns
 
     def load(self, oid: str) -> Shape:
         from t2s_data.preview import marching_cubes_mesh
@@ -179,6 +206,8 @@ class FolderSource:
             raise Degenerate(str(exc)) from None
         return Shape(v, f)
 
+    grid_box = None  # files have no grid
+
     def transform(self, oid: str, shape: Shape, frame: str) -> Callable[[np.ndarray], np.ndarray]:
         """From the files' frame: canonical = unit-cube preset of the GT (bbox centre → 0, longest
         half-extent → 0.9); sim = ActiveVT (bbox centre → 0, longest side → 1/3.1 m); none = as is."""
@@ -219,6 +248,7 @@ class MetricConfig:
     approx_eps: float | None = None
     limit: int | None = None
     jobs: int | None = None  # worker processes for objects; default: min(2, CPUs) from 4 objects on
+    pred_frame: str | None = None  # frame of --pred files (PRED_FRAMES); None: canonical (store GT) / the GT files'
 
     def resolved(self) -> "MetricConfig":
         m = self.metric
@@ -251,8 +281,10 @@ class MetricConfig:
             raise ConfigError(f"--limit must be ≥ 1, got {self.limit}")
         if self.jobs is not None and self.jobs < 1:
             raise ConfigError(f"jobs must be ≥ 1, got {self.jobs}")
+        if self.pred_frame is not None and self.pred_frame not in PRED_FRAMES:
+            raise ConfigError(f"--pred-frame {self.pred_frame!r} is not known; available: {', '.join(PRED_FRAMES)}")
         return MetricConfig(m, self.pred, self.gt, points, frame, units, draws, self.seed,
-                            self.fscore_threshold, self.approx_eps, self.limit, self.jobs)
+                            self.fscore_threshold, self.approx_eps, self.limit, self.jobs, self.pred_frame)
 
     @property
     def unit(self) -> str:
@@ -318,6 +350,11 @@ def evaluate_object(cfg: MetricConfig, oid: str, pred_src, gt_src) -> dict[str, 
         pred = pred_src.load(oid)
     except Degenerate as exc:
         pred, row["status"], row["note"] = None, "degenerate", f"prediction: {exc}"
+    if pred is not None:
+        pf = cfg.pred_frame or "canonical"
+        if pred_src.kind == "folder" and gt_src.kind == "store" and pf != "canonical":
+            pred = Shape(gt_src.to_canonical(oid, pf)(pred.vertices), pred.faces)
+        row["frame_warning"] = frame_warning(pred.vertices, gt.vertices, gt_src.grid_box)
     if pred is not None and pred.sdf is not None and gt.sdf is not None and pred.sdf.shape == gt.sdf.shape:
         from .shape_metrics import tsdf_iou
 
@@ -356,6 +393,28 @@ def evaluate_object(cfg: MetricConfig, oid: str, pred_src, gt_src) -> dict[str, 
     if row["status"] == "degenerate":
         row["note"] += "; penalty: the metric of a prediction at the frame's origin (F-score 0)"
     return row
+
+
+def frame_warning(pred: np.ndarray, gt: np.ndarray, grid_box: tuple[np.ndarray, np.ndarray] | None = None) -> str:
+    """Why a prediction looks like it is in another frame than the ground truth ("" when it does not):
+    its bounding-box diagonal differs from the GT's by more than ``SIZE_RATIO_WARNING``× either way, or
+    its bounding box leaves the GT's grid box (stores) by more than ``GRID_TOLERANCE`` of the box's side.
+    Both point sets are in the frame the ground truth is read in (canonical for stores)."""
+    if not len(pred) or not len(gt):
+        return ""
+    lo, hi = pred.min(axis=0), pred.max(axis=0)
+    dp, dg = float(np.linalg.norm(hi - lo)), float(np.linalg.norm(gt.max(axis=0) - gt.min(axis=0)))
+    notes = []
+    ratio = math.inf if min(dp, dg) <= 0 else max(dp / dg, dg / dp)
+    if ratio > SIZE_RATIO_WARNING:
+        notes.append(f"bounding-box diagonal {dp:.4g} vs the ground truth's {dg:.4g} ({ratio:.3g}× apart)")
+    if grid_box is not None:
+        g0, g1 = grid_box
+        tol = GRID_TOLERANCE * (g1 - g0)
+        if (lo < g0 - tol).any() or (hi > g1 + tol).any():
+            fmt = lambda a: "(" + ", ".join(f"{x:.3g}" for x in a) + ")"
+            notes.append(f"bounding box {fmt(lo)}–{fmt(hi)} leaves the grid {fmt(g0)}–{fmt(g1)}")
+    return "; ".join(notes)
 
 
 _POOL_STATE: tuple | None = None  # (cfg, pred_src, gt_src) of a worker process, opened by _init_worker
@@ -404,6 +463,16 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         on_start: Callable[[int], None] | None = None) -> MetricResult:
     cfg = cfg.resolved()
     pred_src, gt_src = open_source(cfg.pred), open_source(cfg.gt)
+    pf = cfg.pred_frame
+    if pf is not None and gt_src.kind != "store":
+        raise ConfigError(f"--pred-frame {pf} maps predictions with a t2s store's per-object transforms; --gt "
+                          f"{cfg.gt} is a folder, whose files' own frame the predictions are read in: drop --pred-frame")
+    if pf not in (None, "canonical"):
+        if pred_src.kind != "folder":
+            raise ConfigError(f"--pred-frame {pf}: --pred {cfg.pred} is a store, whose T-SDFs are in the canonical "
+                              "frame; drop --pred-frame")
+        gt_src.require_frame_arrays(pf)
+    pred_frame = (pf or "canonical") if gt_src.kind == "store" else "the ground-truth files' frame"
     gt_ids, pred_ids = set(gt_src.ids), set(pred_src.ids)
     missing_in_pred = [i for i in gt_src.ids if i not in pred_ids]
     missing_in_gt = [i for i in pred_src.ids if i not in gt_ids]
@@ -421,6 +490,12 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         rows.append(row)
         if progress:
             progress(1)
+    warned = [r for r in rows if r.get("frame_warning")]
+    for r in warned[:10]:
+        log.warning("prediction %s does not look like it is in the ground truth's frame (--pred-frame %s): %s",
+                    r["id"], pred_frame, r["frame_warning"])
+    if len(warned) > 10:
+        log.warning("… and %d more predictions with such a warning (frame_warning column)", len(warned) - 10)
     scored = [r for r in rows if r["status"] != "gt_error"]
     ok = [r for r in scored if r["status"] == "ok"]
     cats = sorted({r["category"] for r in scored})
@@ -435,6 +510,7 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         "gt_error": [r["id"] for r in rows if r["status"] == "gt_error"],
         "per_category": {c: _stats([r["value"] for r in scored if r["category"] == c]) for c in cats},
         "missing_in_pred": missing_in_pred, "missing_in_gt": missing_in_gt,
+        "pred_frame": pred_frame, "frame_warnings": [r["id"] for r in warned],
         "penalty": "a degenerate prediction (no surface / no area / unreadable / failed status) is scored as a "
                    "prediction of N copies of the frame's origin; counted in `all`, excluded from `ok_only`",
         "seconds": time.perf_counter() - t0,
@@ -460,6 +536,7 @@ def write(result: MetricResult, out: Path) -> list[Path]:
     csv_path, json_path, png_path = out / f"{m}_per_object.csv", out / f"{m}_summary.json", out / f"{m}_hist.png"
     cols = ["id", "category", "value", "unit", "status", "note"]
     extra = [c for c in ("iou", "fscore", "precision", "recall", "bound") if any(c in r for r in result.rows)]
+    extra += ["frame_warning"] if any(r.get("frame_warning") for r in result.rows) else []
     with open(csv_path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols + extra, extrasaction="ignore")
         w.writeheader()

@@ -282,3 +282,67 @@ def test_cli_subcommands_kept(tmp_path):
     assert r.exit_code == 2 and "does not exist" in text
     r, text = _invoke(["--metric", "iou", "--pred", str(tmp_path), "--gt", str(tmp_path)])
     assert r.exit_code == 2 and "not known" in text
+
+
+# ----------------------------------------------------------------------------- --pred-frame (issue 20)
+
+
+@pytest.fixture()
+def offset_gt(tmp_path):
+    """A GT store of one ball whose source mesh sits at (5, 0, 0) with radius 0.125 (norm_scale 4), and whose
+    simulator frame is the source frame shifted by (4, 0, 0) and scaled 0.5."""
+    import zarr
+
+    path = tmp_path / "gt.zarr"
+    _write_store(path, ["procedural/ball"], [_sdf_sphere(0.5)])
+    g = zarr.open_group(str(path), mode="r+")
+    g["norm_center"][:] = np.array([[5.0, 0.0, 0.0]])
+    g["norm_scale"][:] = np.array([4.0])
+    g["sim_center"][:] = np.array([[4.0, 0.0, 0.0]])
+    g["sim_scale"][:] = np.array([0.5])
+    return path
+
+
+def _cd_l2(tmp_path, pred, gt, *extra):
+    out = tmp_path / f"rep{len(list(tmp_path.glob('rep*')))}"
+    r, text = _invoke(["--metric", "cd", "--units", "l2", "--frame", "canonical", "--points", "5000", "--draws", "1",
+                       "--pred", str(pred), "--gt", str(gt), "--out", str(out), *extra])
+    assert r.exit_code == 0, text
+    with open(out / "cd_per_object.csv") as fh:
+        row = next(csv.DictReader(fh))
+    return float(row["value"]), row.get("frame_warning") or "", text, json.loads((out / "cd_summary.json").read_text())
+
+
+def test_pred_frame_source_and_sim(offset_gt, tmp_path):
+    v, f = _icosphere(0.125)
+    src = v + np.array([5.0, 0.0, 0.0])  # the ball in its source mesh's units
+    _obj(tmp_path / "mine" / "procedural" / "ball.obj", src, f)
+    good, warn, text, s = _cd_l2(tmp_path, tmp_path / "mine", offset_gt, "--pred-frame", "source")
+    assert good < 1e-3 and not warn and s["summary"]["pred_frame"] == "source"  # sampling + marching cubes at R = 24
+    assert "another frame" not in text
+    bad, warn, text, s = _cd_l2(tmp_path, tmp_path / "mine", offset_gt)  # read as canonical: far off the grid
+    assert bad > 10 and "leaves the grid" in warn and s["summary"]["frame_warnings"] == ["procedural/ball"]
+    flat = " ".join(text.split())  # the log handler wraps lines
+    assert "does not look like it is in the ground truth's frame" in flat and "another frame" in flat
+    _obj(tmp_path / "sim" / "procedural" / "ball.obj", (src - [4.0, 0.0, 0.0]) * 0.5, f)  # sim = (orig − sc) × ss
+    sim, warn, _, _ = _cd_l2(tmp_path, tmp_path / "sim", offset_gt, "--pred-frame", "sim")
+    assert sim == pytest.approx(good, rel=0.05) and not warn
+
+
+def test_pred_frame_size_warning_and_refusals(stores, tmp_path):
+    rec, gt = stores
+    v, f = _icosphere(0.2)  # the GT ball has radius 0.5: 2.5× larger, inside the grid
+    _obj(tmp_path / "small" / "procedural" / "ball.obj", v, f)
+    value, warn, _, _ = _cd_l2(tmp_path, tmp_path / "small", gt)
+    assert "bounding-box diagonal" in warn and "leaves the grid" not in warn
+    assert value == pytest.approx(2 * 0.3 ** 2, rel=0.15)
+    _obj(tmp_path / "close" / "procedural" / "ball.obj", v * 2.2, f)  # radius 0.44: within 2×, no warning
+    _, warn, _, _ = _cd_l2(tmp_path, tmp_path / "close", gt)
+    assert warn == ""
+    r, text = _invoke(["--metric", "emd", "--pred", str(rec), "--gt", str(gt), "--pred-frame", "source"])
+    assert r.exit_code == 2 and "drop --pred-frame" in text
+    r, text = _invoke(["--metric", "emd", "--pred", str(tmp_path / "small"), "--gt", str(gt), "--pred-frame", "metres"])
+    assert r.exit_code == 2 and "not known" in text
+    r, text = _invoke(["--metric", "emd", "--pred", str(tmp_path / "small"), "--gt", str(tmp_path / "close"),
+                       "--pred-frame", "source"])
+    assert r.exit_code == 2 and "is a folder" in text
