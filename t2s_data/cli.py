@@ -6,7 +6,7 @@ import functools
 import json
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 from rich.markup import escape
@@ -313,6 +313,31 @@ def show(
     else:
         path = show_touch(store, object_id, out, mode) if touch else show_object(store, object_id, out)
     console.print(f"wrote [green]{escape(str(path))}[/]")
+
+
+@app.command()
+@cli_boundary("files already written are kept")
+def export(
+    store: Annotated[str, typer.Option("--store", "-s", help=STORE_HELP)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder: meshes/, contacts/, charts/, export.json")],
+    ids: Annotated[list[str] | None,
+                   typer.Option("--ids", help="object ids (repeatable or comma list; default: all ok)")] = None,
+    fmt: Annotated[str, typer.Option("--format", help="mesh format: obj, ply or glb")] = "obj",
+    frame: Annotated[str, typer.Option("--frame", help="canonical, sim (simulator metres) or source (input mesh "
+                                                       "units)")] = "canonical",
+) -> None:
+    """Meshes (marching cubes of the T-SDFs, level 0) and contact points / charts (.ply point clouds) of a data
+    or reconstruction store's objects, in a chosen frame."""
+    from .export import FRAME_UNITS, ExportConfig
+    from .export import export as run_export
+
+    setup_logging(False)
+    chosen = tuple(i.strip() for x in ids for i in x.split(",") if i.strip()) if ids else None
+    res = run_export(ExportConfig(store=store, out=out.expanduser().absolute(), ids=chosen, format=fmt, frame=frame))
+    console.print(f"{len(res.meshes)} meshes and {len(res.clouds)} point clouds in [green]{escape(str(res.out))}[/] "
+                  f"({escape(frame)} frame, {escape(FRAME_UNITS[frame])}); manifest {escape(str(res.manifest))}")
+    for oid, why in res.skipped:
+        console.print(f"  [yellow]skipped[/] {escape(oid)}: {escape(why)}")
 
 
 def _unavailable(name: str, value: str, exc: Exception):

@@ -24,7 +24,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Annotated, Any, Callable, Optional
 
 import numpy as np
 import torch
@@ -253,9 +253,21 @@ def reconstruct(
     refine_lr: float = typer.Option(0.05, "--refine-lr", help="refinement Adam learning rate (latent units)"),
     refine_prior: float = typer.Option(1.0, "--refine-prior", help="weight of the stay-near-the-sample term"),
     touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    export_meshes: Annotated[Path | None, typer.Option(
+        "--export-meshes", help="also write the reconstructions as meshes (and the given grasps' contact points / "
+                                "charts) to this folder, as `t2s-data export` does")] = None,
+    export_format: str = typer.Option("obj", "--export-format", help="with --export-meshes: obj, ply or glb"),
+    export_frame: str = typer.Option("canonical", "--export-frame",
+                                     help="with --export-meshes: canonical, sim or source"),
 ) -> None:
     """Reconstruct shapes from touches (and the view): DDIM latent sampling, VQ-VAE or fusion decoding."""
+    from rich.markup import escape
+
+    from t2s_data.export import ExportConfig, export
     from t2s_data.ui import console, progress_bar
+
+    if export_meshes is not None:  # bad export options stop before the reconstruction, not after it
+        ExportConfig(store="", out=export_meshes, format=export_format, frame=export_frame).validate()
 
     if threads > 0:
         torch.set_num_threads(threads)
@@ -271,6 +283,11 @@ def reconstruct(
                   f"{res.failed} empty/failed" + (f"; previews {', '.join(str(p) for p in res.previews)}"
                                                   if res.previews else ""))
     console.print(f"score with: t2s-eval --metric cd --pred {res.out} --gt {cfg.store}")
+    if export_meshes is not None:
+        ex = export(ExportConfig(store=str(res.out), out=export_meshes.expanduser().absolute(), format=export_format,
+                                 frame=export_frame))
+        console.print(f"{len(ex.meshes)} meshes, {len(ex.clouds)} point clouds in [green]{escape(str(ex.out))}[/] "
+                      f"({escape(export_frame)} frame); {len(ex.skipped)} skipped (empty/failed)")
     if res.failed:
         raise typer.Exit(1)
 

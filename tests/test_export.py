@@ -103,3 +103,72 @@ def test_info_and_show_on_a_reconstruction_store(stores, tmp_path):
     for flag in ("--touch", "--charts"):
         r = runner.invoke(app, ["show", str(rec), flag, "--out", str(tmp_path / "t.png")])
         assert r.exit_code == 2 and "reconstruction store" in r.output and "t2s-data sdf" not in r.output
+
+
+def _bbox(path):
+    import trimesh
+
+    m = trimesh.load(path, force="mesh")
+    return np.asarray(m.bounds)
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply", "glb"])
+def test_export_round_trip_in_each_frame(stores, tmp_path, fmt):
+    import trimesh
+
+    gt, _ = stores
+    h = 0.5  # the ball's radius, canonical (marching cubes at R = 24: within ~1/3 voxel)
+    tol = 0.35 * 2 / (R - 1)
+    for frame, centre, scale in (("canonical", np.zeros(3), 1.0),
+                                 ("source", NORM_CENTER[0], 1 / NORM_SCALE[0]),
+                                 ("sim", (NORM_CENTER[0] - SIM_CENTER[0]) * SIM_SCALE[0], SIM_SCALE[0] / NORM_SCALE[0])):
+        out = tmp_path / f"{fmt}-{frame}"
+        r = runner.invoke(app, ["export", "--store", str(gt), "--out", str(out), "--format", fmt, "--frame", frame,
+                                "--ids", "procedural/ball"])
+        assert r.exit_code == 0, r.output
+        b = _bbox(out / "meshes" / "procedural" / f"ball.{fmt}")
+        np.testing.assert_allclose(b, [centre - h * scale, centre + h * scale], atol=tol * scale)
+        contacts = np.asarray(trimesh.load(out / "contacts" / "procedural" / "ball.ply").vertices)
+        assert len(contacts) == 13  # 8 + 5 valid points of two touches
+        np.testing.assert_allclose(contacts[0], centre + np.array([0.5, 0, 0]) * scale, atol=1e-5)
+        charts = np.asarray(trimesh.load(out / "charts" / "procedural" / "ball.ply").vertices)
+        np.testing.assert_allclose(charts, np.tile(centre + np.array([0, 0, 0.5]) * scale, (6, 1)), atol=1e-5)
+        manifest = json.loads((out / "export.json").read_text())
+        assert manifest["frame"] == frame and [o["id"] for o in manifest["objects"]] == ["procedural/ball"]
+
+
+def test_export_reconstruction_store_and_scores_again(stores, tmp_path):
+    gt, rec = stores
+    out = tmp_path / "rec"
+    r = runner.invoke(app, ["export", "--store", str(rec), "--out", str(out), "--frame", "source"])
+    assert r.exit_code == 0, r.output
+    assert "skipped" in r.output and "no zero crossing" in r.output  # the failed reconstruction
+    b = _bbox(out / "meshes" / "procedural" / "ball.obj")
+    np.testing.assert_allclose(b, [NORM_CENTER[0] - 0.55 / 4, NORM_CENTER[0] + 0.55 / 4], atol=0.01)
+    assert (out / "contacts" / "procedural" / "ball.ply").is_file()  # the GT store's touches of actions 0, 1
+    assert not (out / "meshes" / "procedural" / "off.obj").exists()
+    from typer.testing import CliRunner as _Runner
+
+    from t2s_train.eval_cli import app as eval_app
+
+    r = _Runner().invoke(eval_app, ["--metric", "cd", "--units", "l2", "--frame", "canonical", "--points", "4000",
+                                    "--draws", "1", "--pred", str(out / "meshes"), "--gt", str(gt),
+                                    "--pred-frame", "source", "--out", str(tmp_path / "score")])
+    assert r.exit_code == 0, r.output
+    import csv
+
+    with open(tmp_path / "score" / "cd_per_object.csv") as fh:
+        row = next(csv.DictReader(fh))
+    assert row["status"] == "ok" and float(row["value"]) == pytest.approx(2 * 0.05 ** 2, rel=0.5)
+
+
+def test_export_refusals(stores, tmp_path):
+    gt, rec = stores
+    r = runner.invoke(app, ["export", "--store", str(gt), "--out", str(tmp_path / "x"), "--format", "stl"])
+    assert r.exit_code == 2 and "not known" in r.output
+    r = runner.invoke(app, ["export", "--store", str(gt), "--out", str(tmp_path / "x"), "--ids", "nope"])
+    assert r.exit_code == 2 and "no object" in r.output
+    g = zarr.open_group(str(rec), mode="r+")
+    del g.attrs["gt_store"]
+    r = runner.invoke(app, ["export", "--store", str(rec), "--out", str(tmp_path / "x"), "--frame", "sim"])
+    assert r.exit_code == 2 and "gt_store" in r.output
