@@ -369,7 +369,6 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     from t2s_train.runs import load_run
     from t2s_train.data import FusionDataset
     from t2s_train.recipes.fusion import FusionTrainConfig, evaluate, run
-    from t2s_train.runs import load_run
 
     # 24 steps: Eq. 4's touch term is λ · T · softmax(D), about λ T / C, so λ needs more steps than the
     # earlier softmax gate's λ · C · a ⊙ T did (12)
