@@ -18,9 +18,12 @@ import numpy as np
 import pytest
 import torch
 
-R = 16
-H = 2.0 / (R - 1)
-TRUNC = 0.5  # ≈ 4 voxels at 16³ (64³ T-SDFs use 0.2 ≈ 6 voxels)
+# tests/shapes.py: analytic spheres / boxes on a 16³ grid and a quick VQ-VAE
+from shapes import H, R
+from shapes import grid as _grid
+from shapes import random_shapes as _shapes
+from shapes import train_vqvae as _train_vqvae
+from shapes import tsdf as _tsdf
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -35,32 +38,6 @@ def _one_thread():
     yield
     torch.set_num_threads(n)
     numba.set_num_threads(nb)
-
-
-def _grid():
-    ax = -1 + H * np.arange(R)
-    return np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1)
-
-
-def _shapes(rng, n):
-    """n (kind, centre, size) with kinds alternating sphere / box; sizes so that shapes stay inside [-0.8, 0.8]."""
-    out = []
-    for i in range(n):
-        c = rng.uniform(-0.15, 0.15, 3)
-        if i % 2 == 0:
-            out.append(("sphere", c, np.full(3, rng.uniform(0.4, 0.7))))
-        else:
-            out.append(("box", c, rng.uniform(0.3, 0.6, 3)))  # half extents
-    return out
-
-
-def _tsdf(kind, c, s, X):
-    if kind == "sphere":
-        d = np.linalg.norm(X - c, axis=-1) - s[0]
-    else:
-        q = np.abs(X - c) - s
-        d = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
-    return np.clip(d, -TRUNC, TRUNC).astype(np.float32)
 
 
 def _mesh(kind, c, s):
@@ -89,33 +66,6 @@ def _touch_points(mesh, n_actions):
 
     pts, st = _touch_arrays(mesh, n_actions)
     return [pts[a][st[a] == TOUCH].reshape(-1, 3) for a in range(n_actions)]
-
-
-def _train_vqvae(sdf, steps=120):
-    """A tiny VQ-VAE (latent 3 × 8³) trained on the T-SDFs: L1, 5× weight within 0.3 of the surface.
-
-    For speed the autoencoder is trained without the codebook (a few hundred steps were needed with
-    it), then the codebook is set to a random subset of the encoded train latents (k-means-style
-    initialisation): the refined latents still decode through the quantiser.
-    """
-    from t2s_train.models.vqvae import VQVAE, get_preset
-
-    torch.manual_seed(0)
-    vq = VQVAE(get_preset("tiny", resolution=R, ch_mult=(1, 2), n_embed=128))
-    opt = torch.optim.Adam(vq.parameters(), lr=3e-3, betas=(0.5, 0.9))
-    x = torch.from_numpy(sdf)[:, None]
-    g = torch.Generator().manual_seed(0)
-    for _ in range(steps):
-        b = x[torch.randint(0, len(x), (4,), generator=g)]
-        loss = ((vq.decode(vq.encode(b), quantize=False) - b).abs() * (1 + 4 * (b.abs() < 0.3))).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    vq.eval()
-    with torch.no_grad():
-        flat = vq.encode(x).movedim(1, -1).reshape(-1, vq.config.z_channels)
-        vq.quantize.embedding.weight.copy_(flat[torch.randperm(len(flat), generator=g)[: vq.config.n_embed]])
-    return vq
 
 
 def _cd(sdf, gt_pts, rng):
