@@ -387,3 +387,32 @@ def test_ddim_from_a_noised_latent_starts_at_start_t():
         assert seen[0] == first and torch.allclose(z, x0, atol=1e-8)
     with pytest.raises(ValueError, match="start_t"):
         start_timestep(DDIMScheduler(), 25, -5)
+
+
+def test_v_prediction_and_zero_terminal_snr():
+    """v = √ᾱ ε − √(1−ᾱ) x_0 and its inverse (``split``); the rescaled schedule ends at ᾱ = 0 with √ᾱ_0 kept
+    and stays decreasing (Lin et al., Alg. 1); ε-prediction cannot be combined with it; trailing steps start at T − 1."""
+    g = torch.Generator().manual_seed(9)
+    base = DDIMScheduler()
+    z = DDIMScheduler(ScheduleConfig(prediction="v", zero_terminal_snr=True, timestep_spacing="trailing"))
+    ab, ab0 = z.alphas_cumprod, base.alphas_cumprod
+    assert float(ab[-1]) == 0.0 and float(ab[0]) == pytest.approx(float(ab0[0]), rel=1e-12)
+    assert bool((ab[1:] < ab[:-1]).all())
+    sab, sab0 = ab.sqrt(), ab0.sqrt()  # the rescale is affine in √ᾱ
+    lin = (sab0 - sab0[-1]) * sab0[0] / (sab0[0] - sab0[-1])
+    assert torch.allclose(sab, lin, atol=1e-12)
+    assert z.timesteps(25)[0] == 999 and z.timesteps(25)[-1] == 39 and base.timesteps(25)[0] == 960
+    x0 = torch.randn(4, 3, dtype=torch.float64, generator=g)
+    eps = torch.randn(4, 3, dtype=torch.float64, generator=g)
+    t = torch.tensor([0, 400, 998, 999])
+    v = z.training_target(x0, eps, t)
+    a = ab[t].sqrt()[:, None]
+    assert torch.allclose(v, a * eps - (1 - a ** 2).sqrt() * x0, atol=1e-12)
+    assert torch.allclose(v[-1], -x0[-1])  # at ᾱ = 0 the target is −x_0
+    x0_hat, eps_hat = z.split(v, z.q_sample(x0, eps, t), t)
+    assert torch.allclose(x0_hat, x0, atol=1e-10) and torch.allclose(eps_hat, eps, atol=1e-10)
+    x0_hat, eps_hat = base.split(eps, base.q_sample(x0, eps, t), t)
+    assert torch.allclose(x0_hat, x0, atol=1e-8) and torch.equal(eps_hat, eps)
+    with pytest.raises(ValueError, match="zero_terminal_snr"):
+        DDIMScheduler(ScheduleConfig(zero_terminal_snr=True))
+    assert ScheduleConfig.from_dict({"beta_end": 0.012}) == ScheduleConfig()  # old checkpoints: the paper's schedule
