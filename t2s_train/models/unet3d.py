@@ -19,8 +19,8 @@ diffusion"):
                          cross-attention to the context (B, L, context_dim), LN → GEGLU feed-forward],
                          each residual → 1³ conv, + input
 
-Two options beyond SDFusion's layout (off in the ``paper`` preset; docs/models.md "Making the
-diffusion use its condition"):
+Three options beyond SDFusion's layout (off in the ``paper`` preset, on in ``tiny``; docs/models.md
+"Making the diffusion use its condition"):
 
     context_norm      LayerNorm(context_dim) on the present tokens before cross-attention (the touch
                       tokens have norm ≈ 0.7 at d = 64: their keys / values vanish beside the stream)
@@ -85,9 +85,11 @@ class UNet3DConfig:
         for name in ("in_channels", "out_channels", "model_channels", "num_heads", "context_dim", "null_tokens"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        if self.num_head_channels < 0:
+            raise ConfigError(f"num_head_channels must be ≥ 0 (0 = num_heads heads), got {self.num_head_channels}")
         for m in self.ch_mult:
             per = self.num_head_channels or None
-            if per is not None and ((self.model_channels * m) % per or per < 1):
+            if per is not None and (self.model_channels * m) % per:
                 raise ConfigError(f"model_channels × ch_mult ({self.model_channels * m}) must be divisible by "
                                   f"num_head_channels {per}")
             if per is None and (self.model_channels * m) % self.num_heads:
