@@ -13,7 +13,8 @@ Steps of one iteration (PROTOCOLS.md "3D VQ-VAE and latent diffusion"):
    (models/touch_grid.py) concatenated to z_t, zeroed wherever the touch condition is dropped;
 3. t ~ U{0, …, 999}, ε ~ N(0, I), z_t = √ᾱ_t z_0 + √(1 − ᾱ_t) ε (``DDIMScheduler.q_sample``);
 4. L = ‖ε − ε_θ(z_t, t, c)‖² (eps-prediction, L2; paper Eq. 2), one Adam step
-   (hybrid: ε_θ([z_t, grid(c)], t, c)).
+   (hybrid: ε_θ([z_t, grid(c)], t, c)); with the ``tiny`` preset's schedule the target is
+   v = √ᾱ_t ε − √(1 − ᾱ_t) z_0 on a zero-terminal-SNR schedule (``DDIMScheduler.training_target``).
 
 All draws of steps 2–3 come from a generator seeded by (seed, step), so a resumed run repeats an
 uninterrupted one exactly. The run folder holds ``config.json`` (``DiffusionTrainConfig``),
@@ -70,7 +71,7 @@ class DiffusionTrainConfig(TrainingOptions):
     unet: dict[str, Any] = field(default_factory=dict)  # UNet3DConfig overrides of the preset
     touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig (dim = the UNet's context_dim)
     view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig
-    schedule: dict[str, Any] = field(default_factory=dict)  # ScheduleConfig; {} = PROTOCOLS.md's
+    schedule: dict[str, Any] = field(default_factory=dict)  # ScheduleConfig over the preset's (paper: PROTOCOLS.md's)
     steps: int = option(400, "total optimiser steps")
     batch_size: int = option(4, "latents per step")
     lr: float = option(2e-4, "Adam learning rate")
