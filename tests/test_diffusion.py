@@ -325,6 +325,10 @@ def test_missing_conditions_and_bad_config_are_named(tmp_path, vq, store):
         run(_cfg(bare, tmp_path / "o", vq, mode="V"))
     with pytest.raises(ConfigError, match="--mode"):
         run(_cfg(store, tmp_path / "o", vq, mode="X"))
+    with pytest.raises(ConfigError, match="zero_terminal_snr needs prediction 'v'"):  # over the tiny preset's schedule
+        run(_cfg(store, tmp_path / "o", vq, mode="T", schedule={"prediction": "eps"}))
+    with pytest.raises(ConfigError, match="timestep_spacing"):
+        run(_cfg(store, tmp_path / "o", vq, mode="T", schedule={"timestep_spacing": "middle"}))
     run(_cfg(store, tmp_path / "o2", vq, mode="V", steps=1))
     with pytest.raises(ConfigError, match="another config"):
         run(_cfg(store, tmp_path / "o2", vq, mode="V", steps=2, lr=1e-3))

@@ -132,6 +132,14 @@ class DiffusionTrainConfig(TrainingOptions):
             raise ConfigError(f"--touch-encoder needs a touch condition (--mode T or TV), got --mode {self.mode}")
         if self.view_encoder is not None and "view" not in MODES.get(self.mode, ()):
             raise ConfigError(f"--view-encoder needs a view condition (--mode V or TV), got --mode {self.mode}")
+        from ..diffusion import ScheduleConfig, make_betas
+
+        try:
+            sched = ScheduleConfig.from_dict(self.schedule)
+            sched.validate()
+            make_betas(sched)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"schedule {self.schedule}: {exc}") from None
         self.validate_training()
 
     def to_dict(self) -> dict[str, Any]:
