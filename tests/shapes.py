@@ -101,6 +101,30 @@ def train_vqvae(sdf: np.ndarray, steps: int = 120, n_embed: int = 128, seed: int
     return vq
 
 
+def latent_store(path, sdf: np.ndarray, vq, ckpt, split: list[str]):
+    """(group, latents): a t2s store at ``path`` of objects ``o0 …`` with the T-SDFs ``sdf`` (N, R, R, R) and
+    their un-quantised latents under ``vq``, whose checkpoint is saved at ``ckpt`` (the latents name it by
+    SHA-256, as `t2s-data encode` does); stages sdf and encode ok. Callers add their touch arrays."""
+    from t2s_data.store import OK, ObjectTable, create_or_check_objects, ensure_stage_arrays
+    from t2s_train.checkpoint import save_checkpoint, sha256_file
+
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(ckpt, {"model_name": "vqvae", "model_config": vq.config.to_dict(), "model": vq.state_dict()})
+    n = len(sdf)
+    g = create_or_check_objects(path, {"name": "synthetic"}, ObjectTable([f"o{i}" for i in range(n)], split,
+                                                                         ["x"] * n, ["s"] * n), force=False)
+    g.create_array("sdf", shape=sdf.shape, dtype="float32", chunks=(1,) + sdf.shape[1:])[:] = sdf
+    g["sdf"].attrs.update({"grid_origin": [-1.0, -1.0, -1.0], "voxel_size": 2.0 / (sdf.shape[-1] - 1)})
+    with torch.no_grad():
+        lat = vq.encode(torch.from_numpy(sdf)[:, None]).numpy()
+    g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])[:] = lat
+    g["latent"].attrs.update({"checkpoint_sha256": sha256_file(ckpt), "checkpoint": str(ckpt)})
+    for stage in ("sdf", "encode"):
+        ensure_stage_arrays(g, stage, n)
+        g[f"status/{stage}"][:] = OK
+    return g, lat
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     """Occupancy IoU of two T-SDFs (inside = sdf < 0)."""
     ia, ib = a < 0, b < 0

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from shapes import H, R, grid, iou, surface_charts, train_vqvae, tsdf
+from shapes import grid, iou, latent_store, surface_charts, train_vqvae, tsdf
 
 
 pytestmark = pytest.mark.usefixtures("one_thread_module")
@@ -50,30 +50,19 @@ def world(tmp_path_factory):
 def make_world(tmp: Path):
     """(store, vq run folder, VQ-VAE, decoded training latents): 6 spheres / boxes at 16³, latents 3 × 8³,
     charts on their surfaces."""
-    from t2s_data.store import OK, ObjectTable, create_or_check_objects, ensure_stage_arrays
-    from t2s_train.checkpoint import save_checkpoint, sha256_file
+    from t2s_data.store import OK, ensure_stage_arrays
 
     rng = np.random.default_rng(0)
     shapes = SHAPES
     sdf = np.stack([tsdf(*s, grid()) for s in shapes])
     vq = train_vqvae(sdf, steps=150, n_embed=512)
     ck = tmp / "vq" / "step-000000150.ckpt"
-    ck.parent.mkdir()
-    save_checkpoint(ck, {"model_name": "vqvae", "model_config": vq.config.to_dict(), "model": vq.state_dict()})
     store = tmp / "s.zarr"
-    g = create_or_check_objects(store, {"name": "synthetic"}, ObjectTable(
-        [f"o{i}" for i in range(N_OBJ)], ["train"] * N_OBJ, ["x"] * N_OBJ, ["s"] * N_OBJ), force=False)
-    g.create_array("sdf", shape=sdf.shape, dtype="float32", chunks=(1, R, R, R))[:] = sdf
-    g["sdf"].attrs.update({"grid_origin": [-1.0, -1.0, -1.0], "voxel_size": H})
-    with torch.no_grad():
-        lat = vq.encode(torch.from_numpy(sdf)[:, None]).numpy()
-    g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])[:] = lat
-    g["latent"].attrs.update({"checkpoint_sha256": sha256_file(ck), "checkpoint": str(ck)})
+    g, lat = latent_store(store, sdf, vq, ck, ["train"] * N_OBJ)
     charts = np.stack([surface_charts(s, ACTIONS, FINGERS, rng) for s in shapes])
     g.create_array("charts", shape=charts.shape, dtype="float32", chunks=(1,) + charts.shape[1:])[:] = charts
-    for stage in ("sdf", "encode", "charts"):
-        ensure_stage_arrays(g, stage, N_OBJ)
-        g[f"status/{stage}"][:] = OK
+    ensure_stage_arrays(g, "charts", N_OBJ)
+    g["status/charts"][:] = OK
     from t2s_train.inference import decode_with
 
     with torch.no_grad():

@@ -21,6 +21,7 @@ import torch
 # tests/shapes.py: analytic spheres / boxes on a 16³ grid and a quick VQ-VAE
 from shapes import H, R
 from shapes import grid as _grid
+from shapes import latent_store
 from shapes import random_shapes as _shapes
 from shapes import train_vqvae as _train_vqvae
 from shapes import tsdf as _tsdf
@@ -147,8 +148,7 @@ def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
 
     The store has no TouchCNN charts, so training and decoding use the ground-truth contact points
     (``touch_points="oracle"``): this tests the fusion mechanism with perfect touches, not the TouchCNN."""
-    from t2s_data.store import OK, ObjectTable, create_or_check_objects, ensure_stage_arrays
-    from t2s_train.checkpoint import save_checkpoint, sha256_file
+    from t2s_data.store import OK, ensure_stage_arrays
     from t2s_train.metrics import sample_surface
     from t2s_train.models.fusion import voxelize_points
     from t2s_train.inference import decode_with
@@ -162,26 +162,16 @@ def test_fusion_decoder_lowers_cd_with_more_grasps_on_held_out_shapes(tmp_path):
     sdf = np.stack([_tsdf(*s, X) for s in shapes]).astype(np.float32)
     vq = _train_vqvae(sdf[: len(train)])
     ck = tmp_path / "vq" / "step-000000120.ckpt"
-    ck.parent.mkdir()
-    save_checkpoint(ck, {"model_name": "vqvae", "model_config": vq.config.to_dict(), "model": vq.state_dict()})
     n, A = len(shapes), 10
     store = tmp_path / "s.zarr"
     split = ["train"] * (len(train) - 2) + ["val"] * 2 + ["test"] * len(held)
-    g = create_or_check_objects(store, {"name": "synthetic"}, ObjectTable([f"o{i}" for i in range(n)], split,
-                                                                          ["x"] * n, ["s"] * n), force=False)
-    g.create_array("sdf", shape=sdf.shape, dtype="float32", chunks=(1, R, R, R))[:] = sdf
-    g["sdf"].attrs.update({"grid_origin": [-1.0, -1.0, -1.0], "voxel_size": H})
-    with torch.no_grad():
-        lat = vq.encode(torch.from_numpy(sdf)[:, None]).numpy()
-    g.create_array("latent", shape=lat.shape, dtype="float32", chunks=(1,) + lat.shape[1:])[:] = lat
-    g["latent"].attrs.update({"checkpoint_sha256": sha256_file(ck), "checkpoint": str(ck)})
+    g, lat = latent_store(store, sdf, vq, ck, split)
     touches = [_touch_arrays(_mesh(*s), A) for s in shapes]
     pts, st = np.stack([t[0] for t in touches]).astype(np.float32), np.stack([t[1] for t in touches])
     g.create_array("touch/grasp/points", shape=pts.shape, dtype="float32", chunks=(1,) + pts.shape[1:])[:] = pts
     g.create_array("touch/grasp/status", shape=st.shape, dtype="uint8", chunks=(1,) + st.shape[1:])[:] = st
-    for stage in ("sdf", "encode", "touch-grasp"):
-        ensure_stage_arrays(g, stage, n)
-        g[f"status/{stage}"][:] = OK
+    ensure_stage_arrays(g, "touch-grasp", n)
+    g["status/touch-grasp"][:] = OK
     run(FusionTrainConfig.for_preset("tiny", store, tmp_path / "fu", ck.parent, steps=200, val_every=200,
                                      max_grasps=5, device="cpu", fusion={"width": 4}, touch_points="oracle"))
     fusion = load_run(tmp_path / "fu").model
