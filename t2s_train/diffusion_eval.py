@@ -7,7 +7,7 @@ For an object i with latent z_0 (scaled by the model's ``latent_scale``) the los
 with the target of the schedule's parametrisation (ε or v, ``DDIMScheduler.training_target``) and the
 same (t_k, ε_k) for every condition of the object: t stratified over [0, T) (one uniform draw in each
 of ``draws`` equal bins), ε ~ N(0, I), both from a generator seeded by (seed, i) (``loss_draws``; the
-policy's Reconstructor uses the same draws for Eq. 5). Conditions: ``grasps`` = n → the touch
+policy's Reconstructor draws its Eq. 5 pairs with it too, from its own per-object seeds). Conditions: ``grasps`` = n → the touch
 condition of the first n actions' charts (``inference.touch_condition``; 0 = no chart, which is not
 the null condition), None → the learned null condition; the view (modes V, TV) is the object's own.
 ``condition_of[i]`` takes object i's condition from another object (the "other object's grasps" check).
@@ -22,10 +22,11 @@ import numpy as np
 import torch
 
 
-def loss_draws(index: int, draws: int, T: int, latent_shape: Sequence[int], seed: int = 0
+def loss_draws(generator_seed: int, draws: int, T: int, latent_shape: Sequence[int]
                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(t (draws,) int64 stratified over [0, T), ε (draws, *latent_shape) float32) of object ``index``."""
-    gen = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(index) * 7 + 2)
+    """(t (draws,) int64 stratified over [0, T), ε (draws, *latent_shape) float32), both drawn from a CPU
+    generator seeded with ``generator_seed``."""
+    gen = torch.Generator().manual_seed(int(generator_seed))
     t = ((torch.arange(draws, dtype=torch.float64) + torch.rand(draws, generator=gen, dtype=torch.float64))
          * T / draws).long()
     eps = torch.randn((draws,) + tuple(latent_shape), generator=gen)
@@ -66,7 +67,7 @@ def condition_losses(model, scheduler, store: Path | Any, rows: Sequence[int], g
     try:
         for k, (i, j) in enumerate(zip(rows, cond_rows)):
             z0 = torch.from_numpy(np.asarray(g["latent"][i], np.float32))[None].to(p.device) * model.latent_scale
-            t, eps = loss_draws(i, draws, scheduler.T, z0.shape[1:], seed)
+            t, eps = loss_draws(int(seed) * 1_000_003 + i * 7 + 2, draws, scheduler.T, z0.shape[1:])
             z0, eps = z0.expand(draws, *z0.shape[1:]), eps.to(p.device)
             cond = _condition(model, g, j, grasps)
             ctx = None

@@ -329,11 +329,9 @@ class Reconstructor:
 
     # ------------------------------------------------------------------ L_diff (reward, Eq. 5)
     def _loss_draws(self, index: int):
-        K, T = self.settings.loss_draws, self.sched.T
-        gen = torch.Generator().manual_seed(self._seed(index, 2))
-        t = ((torch.arange(K, dtype=torch.float64) + torch.rand(K, generator=gen, dtype=torch.float64)) * T / K).long()
-        eps = torch.randn((K,) + self.latent_shape, generator=gen)
-        return t.clamp_(0, T - 1), eps
+        from ..diffusion_eval import loss_draws
+
+        return loss_draws(self._seed(index, 2), self.settings.loss_draws, self.sched.T, self.latent_shape)
 
     @torch.no_grad()
     def losses(self, rows: Sequence[Key]) -> list[float]:
