@@ -128,10 +128,6 @@ class DDIMScheduler:
 
     add_noise = q_sample  # diffusers' name
 
-    @property
-    def prediction(self) -> str:
-        return self.config.prediction
-
     def training_target(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """What the network regresses onto: ε (eps-prediction, DDPM Eq. 14; PROTOCOLS.md) or
         v = √ᾱ_t ε − √(1 − ᾱ_t) x_0 (prediction "v")."""
@@ -143,7 +139,11 @@ class DDIMScheduler:
     def split(self, output: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(x̂_0, ε̂) of a network output at x_t, t (B,) int64 (per row), in the schedule's parametrisation."""
         ab = self.alphas_cumprod[t.cpu()]
-        a, s = _bcast(ab.sqrt(), x_t), _bcast((1 - ab).sqrt(), x_t)
+        return self._x0_eps(output, x_t, _bcast(ab.sqrt(), x_t), _bcast((1 - ab).sqrt(), x_t))
+
+    def _x0_eps(self, output, x_t, a, s):
+        """(x̂_0, ε̂) from the output with a = √ᾱ_t, s = √(1 − ᾱ_t) (floats or broadcastable tensors):
+        ε-prediction x̂_0 = (x_t − s ε̂) / a (DDPM Eq. 4 inverted); v: x̂_0 = a x_t − s v̂, ε̂ = s x_t + a v̂."""
         if self.config.prediction == "v":
             return a * x_t - s * output, s * x_t + a * output
         return (x_t - s * output) / a, output
@@ -182,11 +182,8 @@ class DDIMScheduler:
         # 1. ᾱ_t and ᾱ_{t−1} (here t−1 means prev_t, ᾱ_{−1} = 1)
         ab_t, ab_prev = self._alpha_bar(t), self._alpha_bar(prev_t)
         # 2. predicted x_0 = (x_t − √(1 − ᾱ_t) ε_θ) / √ᾱ_t        (Eq. 12, "predicted x_0"; DDPM Eq. 4 inverted)
-        if self.config.prediction == "v":  # x̂_0 = √ᾱ_t x_t − √(1 − ᾱ_t) v̂, ε̂ = √(1 − ᾱ_t) x_t + √ᾱ_t v̂
-            a, s = math.sqrt(float(ab_t)), math.sqrt(float(1 - ab_t))
-            x0_pred, eps = a * x_t - s * eps, s * x_t + a * eps
-        else:
-            x0_pred = (x_t - math.sqrt(1 - ab_t) * eps) / math.sqrt(ab_t)
+        #    (with prediction "v": x̂_0 and ε̂ from v̂, ``_x0_eps``)
+        x0_pred, eps = self._x0_eps(eps, x_t, math.sqrt(float(ab_t)), math.sqrt(float(1 - ab_t)))
         # 3. σ_t(η) = η √((1 − ᾱ_{t−1}) / (1 − ᾱ_t)) √(1 − ᾱ_t / ᾱ_{t−1})                (Eq. 16)
         sigma = eta * math.sqrt(float((1 - ab_prev) / (1 - ab_t))) * math.sqrt(max(float(1 - ab_t / ab_prev), 0.0))
         # 4. direction pointing to x_t: √(1 − ᾱ_{t−1} − σ_t²) ε_θ                        (Eq. 12, middle term)
@@ -228,8 +225,7 @@ def ddim_sample(eps_fn, shape, scheduler: DDIMScheduler, num_inference_steps: in
     x = torch.randn(shape, generator=generator, dtype=dtype).to(device) if x_T is None else x_T
     ts = scheduler.timesteps(num_inference_steps).tolist()
     if start_t is not None:
-        first = start_timestep(scheduler, num_inference_steps, start_t)
-        ts = [t for t in ts if t <= first]
+        ts = ts[ts.index(start_timestep(scheduler, num_inference_steps, start_t)):]
     for i, t in enumerate(ts):
         prev = ts[i + 1] if i + 1 < len(ts) else -1
         tt = torch.full((x.shape[0],), t, dtype=torch.int64, device=x.device)
