@@ -304,12 +304,13 @@ class UNet3D(nn.Module):
             context = torch.where(drop.to(context.device)[:, None, None], self.null(B).to(context.dtype), context)
         context = context.to(x.dtype)
         temb = self.time_mlp(timestep_embedding(t, self.config.model_channels).to(x.dtype))
-        present = (context.abs().amax(-1) > 0).to(context.dtype)[..., None]  # tokens of missing charts are 0
-        if self.pool_proj is not None:  # the masked mean of the tokens
-            pooled = (context * present).sum(1) / present.sum(1).clamp_min(1.0)
-            temb = temb + self.pool_proj(self.pool_ln(pooled))
-        if self.context_ln is not None:  # missing tokens stay zero
-            context = self.context_ln(context) * present
+        if self.pool_proj is not None or self.context_ln is not None:
+            present = (context.abs().amax(-1) > 0).to(context.dtype)[..., None]  # tokens of missing charts are 0
+            if self.pool_proj is not None:  # the masked mean of the tokens
+                pooled = (context * present).sum(1) / present.sum(1).clamp_min(1.0)
+                temb = temb + self.pool_proj(self.pool_ln(pooled))
+            if self.context_ln is not None:  # missing tokens stay zero
+                context = self.context_ln(context) * present
         h = self.conv_in(x)
         hs = [h]
         for blocks, down in zip(self.down, self.downsample):
