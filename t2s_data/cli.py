@@ -297,22 +297,44 @@ def verify(
 def show(
     store: str = typer.Argument(..., help=STORE_HELP),
     object_id: Optional[str] = typer.Option(None, "--id", help="object id (default: the first done object)"),
-    out: str = typer.Option(..., "--out", "-o", help="PNG file to write (a local path)"),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="PNG file to write (a local path)"),
     touch: bool = typer.Option(False, "--touch", help="tactile contact sheet + patches on the object instead"),
     charts: bool = typer.Option(False, "--charts", help="the object's cached touch charts instead"),
-    mode: Optional[str] = typer.Option(None, "--mode", help="with --touch: grasp or poke (default: what the store has)"),
+    mode: Optional[str] = typer.Option(None, "--mode", help="with --touch / --html: grasp or poke (default: what the "
+                                                            "store has)"),
+    html: Optional[str] = typer.Option(None, "--html", help="also (or only) an offline 3D page (.html, a local path): "
+                                                            "object, hand, sensor frames, contact patches, charts"),
+    grasps: str = typer.Option("", "--grasps", help="with --html: actions (or pokes) drawn, e.g. 0,3,7, all or none "
+                                                    "(default: 3 touched ones, spread)"),
 ) -> None:
-    """PNG preview of an object: T-SDF slices and the marching-cubes mesh beside the input mesh (or --touch, --charts)."""
+    """PNG preview of an object: T-SDF slices and the marching-cubes mesh beside the input mesh (or --touch, --charts);
+    --html writes a 3D page to rotate and zoom."""
+    from .errors import ConfigError
     from .show import show_object, show_touch
 
-    out = local_out(out)
-    if charts:
-        from .show import charts_figure
+    if out is None and html is None:
+        raise ConfigError("give --out PREVIEW.png, --html PAGE.html or both")
+    if grasps and html is None:
+        raise ConfigError("--grasps chooses what the --html page draws; add --html PAGE.html")
+    if out is not None:
+        out = local_out(out)
+        if charts:
+            from .show import charts_figure
 
-        path = charts_figure(store, object_id, out)
-    else:
-        path = show_touch(store, object_id, out, mode) if touch else show_object(store, object_id, out)
-    console.print(f"wrote [green]{escape(str(path))}[/]")
+            path = charts_figure(store, object_id, out)
+        else:
+            path = show_touch(store, object_id, out, mode) if touch else show_object(store, object_id, out)
+        console.print(f"wrote [green]{escape(str(path))}[/]")
+    if html is not None:
+        from .html_view import HtmlViewConfig, show_html
+
+        page, summary = show_html(HtmlViewConfig(store=store_location(store), out=local_out(html).absolute(),
+                                                 object_id=object_id, grasps=grasps, mode=mode))
+        what = [f"{summary.get('hands', 0)} hands", f"{summary.get('sensor_frames', 0)} sensor frames",
+                f"{summary.get('patch_points', 0)} contact points", f"{summary.get('charts', 0)} charts"] \
+            if "predictions" not in summary else [f"{len(summary['predictions'])} prediction(s) beside the ground truth"]
+        console.print(f"wrote [green]{escape(str(page))}[/] ({escape(summary['id'])}, canonical frame: "
+                      f"{escape(', '.join(what))})")
 
 
 @app.command()

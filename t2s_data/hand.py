@@ -120,3 +120,17 @@ def hand_urdf(cfg: HandConfig = HandConfig()) -> str:
             f'effort="{cfg.max_torque:.9g}" velocity="{2 * cfg.max_velocity:.9g}"/></joint>')
     parts.append("</robot>")
     return "\n".join(parts)
+
+
+def link_boxes(cfg: HandConfig = HandConfig()) -> dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]]:
+    """The visual boxes of ``hand_urdf(cfg)``: ``{link name: (size, centre in the link frame)}``, metres.
+
+    The link frames are the URDF's (``palm`` = hand frame H; a sensor link's frame = the sensor frame,
+    so its box's +z face is the gel surface). Used to draw the hand at a stored pose (t2s_data.html_view)."""
+    px, py, pt = cfg.palm_size
+    bar = cfg.finger_length - cfg.pad_length
+    out = {"palm": ((px, py, pt), (0.0, 0.0, -pt / 2))}
+    for name in FINGERS:
+        out[f"{name}_link"] = ((cfg.finger_width, cfg.finger_thickness, bar), (0.0, 0.0, bar / 2))
+        out[f"{name}_sensor"] = ((cfg.pad_width, cfg.pad_length, cfg.housing_depth), (0.0, 0.0, -cfg.housing_depth / 2))
+    return out

@@ -182,12 +182,24 @@ def show_touch(store: Path, object_id: str | None, out: Path, mode: str | None =
 
 
 def charts_figure(store: Path, object_id: str | None, out: Path, array: str = "charts") -> Path:
-    """PNG of an object's cached charts (status-2 touches) over its GT patch points, canonical frame
-    (`t2s-data show --charts`; the charts come from `t2s-data charts`)."""
+    """PNG of an object's cached charts (status-2 touches) over its GT patch points and its surface (the
+    translucent marching-cubes mesh of its T-SDF), canonical frame, equal axes (`t2s-data show --charts`;
+    the charts come from `t2s-data charts`)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    fig = Figure(figsize=(7, 7), dpi=100)
+    FigureCanvasAgg(fig)
+    charts_axes(fig, store, object_id, array)
+    fig.savefig(out, format="png")
+    return Path(out)
+
+
+def charts_axes(fig, store: Path, object_id: str | None, array: str = "charts"):
+    """Draw the charts view of ``charts_figure`` on a new 3D axes of ``fig``; returns the axes."""
     from .charts import faces
+    from .integrity import read_object
+    from .preview import marching_cubes_mesh, render_mesh
 
     g = open_store(store, "r")
     if array not in g and is_reconstruction(g):
@@ -198,18 +210,33 @@ def charts_figure(store: Path, object_id: str | None, out: Path, array: str = "c
     i = find_object(g, object_id) if object_id is not None else 0
     ch = np.asarray(g[array][i])
     valid = ch[..., 0, 3] == 2
-    fig = Figure(figsize=(7, 7), dpi=100)
-    FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
+    mesh = None
+    if "sdf" in g and "status/sdf" in g and g["status/sdf"][i] == OK:
+        try:
+            mesh = marching_cubes_mesh(np.asarray(read_object(g, "sdf", i), np.float32), *grid_of(g["sdf"]))
+        except ValueError as exc:
+            log.warning("object surface not shown: %s", exc)
+    # render_mesh sets the canonical cube [-1, 1]^3 with equal axes; the surface is drawn first, translucent
+    coll = render_mesh(ax, *(mesh if mesh is not None else (np.zeros((0, 3)), np.zeros((0, 3), np.int64))),
+                       color=(0.8, 0.8, 0.8))
+    if coll is not None:
+        coll.set_alpha(0.15)
+        coll.set_linewidth(0)
+        coll.set_zorder(0)
+    ax.computed_zorder = False  # charts and points over the surface (mplot3d sorts whole collections, not faces)
     mode = g[array].attrs.get("mode", "grasp")
     if f"touch/{mode}/points" in g:
         p = np.asarray(g[f"touch/{mode}/points"][i])[np.asarray(g[f"touch/{mode}/status"][i]) == 2].reshape(-1, 3)
-        ax.scatter(*p[::4].T, s=0.3, c="k", alpha=0.3)
+        ax.scatter(*p[::4].T, s=0.3, c="k", alpha=0.3, zorder=1)
     F = faces()
     for v in ch[valid][..., :3]:
-        ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=F, color=(0.95, 0.6, 0.3), alpha=0.7, linewidth=0)
+        ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=F, color=(0.95, 0.6, 0.3), alpha=0.7, linewidth=0, zorder=2)
     ax.set_title(f"{g['ids'][i]}: {int(valid.sum())} charts ({array}, {g[array].attrs.get('source')}), "
                  "canonical frame", fontsize=9)
+    lo = min(-1.0, float(ch[valid][..., :3].min()) if valid.any() else -1.0)
+    hi = max(1.0, float(ch[valid][..., :3].max()) if valid.any() else 1.0)
+    for setter in (ax.set_xlim, ax.set_ylim, ax.set_zlim):  # equal axes even if a chart leaves the grid
+        setter(lo, hi)
     ax.set_box_aspect((1, 1, 1))
-    fig.savefig(out, format="png")
-    return Path(out)
+    return ax
