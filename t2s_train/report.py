@@ -73,6 +73,7 @@ def inputs_fingerprint(cfg: ReportConfig) -> dict[str, Any]:
         p = Path(cfg.policy)
         fp["policy"] = _fingerprint_file(p / "index.md" if p.is_dir() else p)
     fp["options"] = {"ids": list(cfg.ids), "previews": cfg.previews, "gallery": cfg.gallery, "title": cfg.title,
+                     "pages_3d": 1,  # the gallery's 3D pages (a report from before them is rewritten)
                      **({"curve_label": cfg.curve_label} if cfg.curve_label else {})}
     return fp
 
@@ -168,7 +169,7 @@ def plot_gallery(gt_store: Path, points: list[CurvePoint], path: Path, rows: int
     gt_ids = [str(x) for x in g["ids"][:]]
     recs = [zarr.open_group(str(p.pred), mode="r") for p in points]
     rec_ids = [[str(x) for x in r["ids"][:]] for r in recs]
-    common = [i for i in rec_ids[0] if all(i in ids for ids in rec_ids[1:]) and i in gt_ids][:rows]
+    common = gallery_ids(gt_store, points, rows)
     if not common:
         return None
     a = g["sdf"].attrs
@@ -193,6 +194,34 @@ def plot_gallery(gt_store: Path, points: list[CurvePoint], path: Path, rows: int
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def gallery_ids(gt_store: Path, points: list[CurvePoint], rows: int) -> list[str]:
+    """The gallery's objects: the first ``rows`` ids of the first reconstruction that every reconstruction
+    and the ground-truth store hold."""
+    import zarr
+
+    from t2s_data.store import open_store
+
+    if not points or rows == 0:
+        return []
+    gt_ids = {str(x) for x in open_store(Path(gt_store), "r")["ids"][:]}
+    rec_ids = [[str(x) for x in zarr.open_group(str(p.pred), mode="r")["ids"][:]] for p in points]
+    return [i for i in rec_ids[0] if all(i in ids for ids in rec_ids[1:]) and i in gt_ids][:rows]
+
+
+def write_3d_pages(gt_store: Path, points: list[CurvePoint], ids: list[str], folder: Path, prefix: str) -> list[Path]:
+    """One offline 3D page per object (t2s_data.html_view): the ground truth beside the reconstruction after
+    each number of grasps (buttons), with the contact patches it was given; the pages of a folder share one
+    plotly.min.js."""
+    from t2s_data.html_view import reconstruction_figure, write_page
+
+    pages = []
+    for oid in ids:
+        fig, _ = reconstruction_figure(gt_store, oid, [(f"{p.grasps} grasp{'s' * (p.grasps != 1)}", p.pred)
+                                                       for p in points])
+        pages.append(write_page(fig, folder / f"{prefix}{_slug(oid)}.html", plotlyjs="directory"))
+    return pages
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -304,6 +333,11 @@ def write_report(cfg: ReportConfig) -> Path:
         if gal is not None:
             lines += ["Reconstructions after 0… grasps (first column: ground truth):", "",
                       f"![gallery](gallery{suffix}.png)", ""]
+            shown = gallery_ids(store, points, cfg.gallery)
+            pages = write_3d_pages(store, points, shown, out / "3d", f"recon{suffix}-")
+            if pages:
+                links = ", ".join(f"[{oid}](3d/{p.name})" for oid, p in zip(shown, pages))
+                lines += [f"3D views (offline HTML: ground truth beside each reconstruction; rotate, zoom): {links}", ""]
 
     if cfg.policy is not None:
         p = Path(cfg.policy)
