@@ -242,10 +242,19 @@ def _scene(title_suffix=""):
 
 # --- one data-store object -----------------------------------------------------------------------------
 
+def touch_status_name(g, mode: str) -> str | None:
+    """The stage-status array of a store's ``touch/<mode>``: `status/touch-<mode>` (render-touch) or
+    `status/import-activevt` (imported grasps); None when neither exists."""
+    for name in (f"status/touch-{mode}", "status/import-activevt" if mode == "grasp" else None):
+        if name and name in g and f"touch/{mode}/status" in g:
+            return name
+    return None
+
+
 def _touch_mode(g, mode: str | None) -> str | None:
     from .stages.touch import MODES
 
-    have = [m for m in MODES if f"touch/{m}/status" in g and f"status/touch-{m}" in g]
+    have = [m for m in MODES if touch_status_name(g, m)]
     if mode is not None:
         if mode not in MODES:
             raise ConfigError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -323,7 +332,7 @@ def object_figure(store: StoreLocation, object_id: str | None = None, grasps: st
         summary["object_faces"] = 0
     mode = _touch_mode(g, mode)
     notes = []
-    if mode is not None and g[f"status/touch-{mode}"][index] == OK:
+    if mode is not None and g[touch_status_name(g, mode)][index] == OK:
         base = f"touch/{mode}"
         for name in ("status", "points", "points_count", "sensor_pos", "sensor_rot"):
             read_object(g, f"{base}/{name}", index)  # a clear error for a missing or damaged chunk
@@ -416,7 +425,8 @@ def _gt_contacts(gt, gi: int, actions) -> np.ndarray | None:
 
     base = "touch/grasp"
     acts = [int(a) for a in np.asarray(actions).ravel() if a >= 0]
-    if not acts or f"{base}/points" not in gt or "status/touch-grasp" not in gt or gt["status/touch-grasp"][gi] != OK:
+    status = touch_status_name(gt, "grasp")
+    if not acts or status is None or f"{base}/points" not in gt or gt[status][gi] != OK:
         return None
     st, pts, cnt = gt[f"{base}/status"][gi], gt[f"{base}/points"][gi], gt[f"{base}/points_count"][gi]
     out = [pts[a, f][: max(0, min(int(cnt[a, f]), pts.shape[2]))] for a in acts if a < len(st)

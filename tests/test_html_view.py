@@ -49,6 +49,7 @@ def stores(tmp_path_factory):
     assert run_sdf(SdfConfig(dataset="demo", store=demo, data=DatasetConfig(limit=N)), LOCAL).ok == N
     shutil.copytree(demo, root / "sdf-only.zarr")  # the same T-SDFs, no touches
     assert run_touch(TouchConfig(store=demo, mode="grasp", patch_points=32), LOCAL).ok == N
+    assert run_touch(TouchConfig(store=demo, mode="poke", pokes=4, patch_points=32), LOCAL).ok == N
     assert S.run(S.ChartsConfig(store=demo, source="points", device="cpu", threads=1), LOCAL).ok == N
     g = zarr.open_group(str(demo), mode="r")
     recons = []
@@ -192,6 +193,24 @@ def test_defaults_store_without_touches_and_bad_grasps(stores):
         object_figure(demo, "procedural/box", grasps="two")
 
 
+def test_pokes_have_sensor_frames_and_patches_but_no_hand(stores):
+    demo, _, _ = stores
+    g = zarr.open_group(str(demo), mode="r")
+    fig, s = object_figure(demo, "procedural/box", grasps="all", mode="poke")
+    st = g["touch/poke/status"][1]
+    assert s["mode"] == "poke" and s["grasps"] == [0, 1, 2, 3] and s["hands"] == 0 and s["charts_array"] is None
+    assert not [t for t in fig.data if t.name.endswith(": hand")]
+    assert s["sensor_frames"] == int((st > 0).sum())
+    for p in np.flatnonzero(st[:, 0] > 0):
+        seg = _xyz(_trace(fig, f"poke {p}: sensor z")).reshape(-1, 3, 3)
+        np.testing.assert_allclose(seg[:, 0], g["touch/poke/sensor_pos"][1, p], atol=1e-6)
+    for p in np.flatnonzero(st[:, 0] == TOUCH):
+        n = min(int(g["touch/poke/points_count"][1, p, 0]), 32)
+        np.testing.assert_allclose(_xyz(_trace(fig, f"poke {p}: contact patches")), g["touch/poke/points"][1, p, 0, :n],
+                                   atol=1e-6)
+    assert (st == TOUCH).any()  # the box is poked somewhere
+
+
 def test_reconstruction_figure_prediction_beside_ground_truth(stores):
     demo, _, recons = stores
     g = zarr.open_group(str(demo), mode="r")
@@ -315,13 +334,16 @@ def test_reconstruction_page_via_show_and_report_pages(stores, tmp_path):
     js = tmp_path / "3d" / "plotly.min.js"
     assert js.is_file() and js.stat().st_size > 1_000_000  # one plotly.js for the folder's pages
     assert pages[0].stat().st_size < js.stat().st_size and re.search(r'<script[^>]*src="plotly.min.js"', pages[0].read_text())
-    for p, scenes in ((page, "2"), (pages[1], "2")):
-        run = _chromium(p, tmp_path, "--dump-dom")
-        attrs = _body_attrs(run.stdout)
-        assert attrs.get("data-t2s-ready") == "1", (attrs, run.stderr[-2000:])
-        assert attrs["data-t2s-scenes"] == scenes and attrs["data-t2s-webgl-scenes"] == scenes
-        loaded = json.loads(attrs["data-t2s-resources"])
-        assert all(u.startswith("file://") for u in loaded), loaded  # plotly.min.js beside the page at most
+    assert "Content-Security-Policy" in page.read_text() and not re.search(r"<script[^>]*src=", page.read_text())
+    # the report's page (plotly.min.js beside it) in the browser: both scenes drawn, nothing from elsewhere
+    run = _chromium(pages[1], tmp_path, "--dump-dom")
+    attrs = _body_attrs(run.stdout)
+    assert attrs.get("data-t2s-ready") == "1", (attrs, run.stderr[-2000:])
+    assert attrs["data-t2s-scenes"] == "2" and attrs["data-t2s-webgl-scenes"] == "2"
+    _, s = reconstruction_figure(demo, "procedural/box", [(f"{p.grasps} grasps", p.pred) for p in pts])
+    assert int(attrs["data-t2s-traces"]) == s["traces"] == 1 + 1 + 3  # GT; 0 grasps; 2 grasps + its patches x 2
+    loaded = json.loads(attrs["data-t2s-resources"])
+    assert [u.rsplit("/", 1)[-1] for u in loaded] == ["plotly.min.js"] and loaded[0].startswith("file://"), loaded
     # show on a reconstruction store refuses --grasps (it has no touches of its own)
     res = runner.invoke(app, ["show", str(recons[1]), "--html", str(page), "--grasps", "1"])
     assert res.exit_code == 2 and "reconstruction store" in res.output
