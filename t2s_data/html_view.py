@@ -206,7 +206,7 @@ def _mesh3d(v, f, name, color=None, opacity=1.0, facecolor=None, **kw):
     import plotly.graph_objects as go
 
     v = np.asarray(v, np.float32)
-    f = np.asarray(f, np.int32)
+    f = np.asarray(f, np.uint16 if len(v) <= np.iinfo(np.uint16).max else np.uint32)  # a third smaller page
     args = dict(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2], name=name, opacity=opacity,
                 flatshading=True, showlegend=True, hoverinfo="name",
                 lighting=dict(ambient=0.45, diffuse=0.7, specular=0.15, roughness=0.8))
@@ -419,16 +419,22 @@ def _esc(text: str) -> str:
 
 # --- reconstructions ---------------------------------------------------------------------------------
 
-def _gt_contacts(gt, gi: int, actions) -> np.ndarray | None:
-    """Ground-truth contact patches (canonical) of the given grasp actions of GT object ``gi``."""
+def _gt_touches(gt, gi: int):
+    """(status, points, points_count) of GT object ``gi``'s grasps, or None when it has none."""
+    status = touch_status_name(gt, "grasp")
+    if status is None or "touch/grasp/points" not in gt or gt[status][gi] != OK:
+        return None
+    return tuple(np.asarray(gt[f"touch/grasp/{k}"][gi]) for k in ("status", "points", "points_count"))
+
+
+def _gt_contacts(touches, actions) -> np.ndarray | None:
+    """The ground-truth contact patches (canonical) of the given grasp actions (``_gt_touches``)."""
     from .stages.touch import TOUCH
 
-    base = "touch/grasp"
     acts = [int(a) for a in np.asarray(actions).ravel() if a >= 0]
-    status = touch_status_name(gt, "grasp")
-    if not acts or status is None or f"{base}/points" not in gt or gt[status][gi] != OK:
+    if touches is None or not acts:
         return None
-    st, pts, cnt = gt[f"{base}/status"][gi], gt[f"{base}/points"][gi], gt[f"{base}/points_count"][gi]
+    st, pts, cnt = touches
     out = [pts[a, f][: max(0, min(int(cnt[a, f]), pts.shape[2]))] for a in acts if a < len(st)
            for f in np.flatnonzero(st[a] == TOUCH)]
     return np.concatenate(out) if out else None
@@ -464,6 +470,7 @@ def reconstruction_figure(gt_store: StoreLocation | None, object_id: str, preds:
         gt_traces = 1
     summary = {"id": object_id, "frame": "canonical", "predictions": [], "gt_faces": 0 if gt_mesh is None else
                int(len(gt_mesh[1]))}
+    touches = _gt_touches(gt, gi) if gt is not None else None
     for n, (label, loc) in enumerate(preds):
         g = open_store(loc, "r")
         i = find_object(g, object_id)
@@ -483,8 +490,8 @@ def reconstruction_figure(gt_store: StoreLocation | None, object_id: str, preds:
             faces = 0
         added += 1
         contacts = None
-        if gt is not None and "actions" in g:
-            contacts = _gt_contacts(gt, gi, g["actions"][i])
+        if "actions" in g:
+            contacts = _gt_contacts(touches, g["actions"][i])
         if contacts is not None:
             for col in (1, 2):
                 fig.add_trace(_points(contacts, f"{label}: contact patches given", PATCH_COLORS[0],

@@ -343,7 +343,9 @@ def test_reconstruction_page_via_show_and_report_pages(stores, tmp_path):
     _, s = reconstruction_figure(demo, "procedural/box", [(f"{p.grasps} grasps", p.pred) for p in pts])
     assert int(attrs["data-t2s-traces"]) == s["traces"] == 1 + 1 + 3  # GT; 0 grasps; 2 grasps + its patches x 2
     loaded = json.loads(attrs["data-t2s-resources"])
-    assert [u.rsplit("/", 1)[-1] for u in loaded] == ["plotly.min.js"] and loaded[0].startswith("file://"), loaded
+    # (ready = plotly.min.js ran; chromium lists no resource timing for file:// scripts, so at most that one)
+    assert all(u.startswith("file://") and u.endswith("/3d/plotly.min.js") for u in loaded), loaded
+    assert "data-t2s-blocked" not in re.search(r"<html[^>]*>", run.stdout).group(0)
     # show on a reconstruction store refuses --grasps (it has no touches of its own)
     res = runner.invoke(app, ["show", str(recons[1]), "--html", str(page), "--grasps", "1"])
     assert res.exit_code == 2 and "reconstruction store" in res.output
@@ -377,3 +379,15 @@ def test_charts_png_has_equal_axes_and_the_surface(stores, tmp_path):
     assert img.shape == (700, 700, 3)
     orange = (img[..., 0] > 180) & (img[..., 1] > 80) & (img[..., 1] < 190) & (img[..., 2] < 130)
     assert orange.sum() > 500  # the charts are drawn over the surface
+
+
+def test_the_page_policy_blocks_a_fetch(tmp_path):
+    """Control for the offline checks above: with the page's policy, a request elsewhere is blocked and
+    recorded (so an empty record means nothing was requested)."""
+    from t2s_data.html_view import CSP, VIOLATION_JS
+
+    page = tmp_path / "control.html"
+    page.write_text(f'<!doctype html><html><head><meta http-equiv="Content-Security-Policy" content="{CSP}">'
+                    f'{VIOLATION_JS}</head><body><img src="http://example.invalid/x.png"></body></html>')
+    run = _chromium(page, tmp_path, "--dump-dom")
+    assert 'data-t2s-blocked="http://example.invalid/x.png"' in run.stdout, run.stdout[:1000]
