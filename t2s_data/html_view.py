@@ -209,7 +209,8 @@ def _mesh3d(v, f, name, color=None, opacity=1.0, facecolor=None, **kw):
     f = np.asarray(f, np.uint16 if len(v) <= np.iinfo(np.uint16).max else np.uint32)  # a third smaller page
     args = dict(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2], name=name, opacity=opacity,
                 flatshading=True, showlegend=True, hoverinfo="name",
-                lighting=dict(ambient=0.45, diffuse=0.7, specular=0.15, roughness=0.8))
+                lighting=dict(ambient=0.5, diffuse=0.65, specular=0.1, roughness=0.8),
+                lightposition=dict(x=5e4, y=2.5e4, z=1e5))  # from above (plotly's default light lies in z = 0)
     if facecolor is not None:
         args["facecolor"] = facecolor
     else:
@@ -234,10 +235,14 @@ def _segments(starts, ends, name, color, **kw):
                         line=dict(color=color, width=5), hoverinfo="name", **kw)
 
 
-def _scene(title_suffix=""):
+def _scene(cube: tuple[float, float] | None = None):
+    """Equal scaling on x, y, z: the data's own extent, or the same range ``cube`` on every axis (scenes
+    shown side by side then look at the same box)."""
     ax = dict(showbackground=True, backgroundcolor="#f4f5f7", gridcolor="#dde", zerolinecolor="#bbc")
-    return dict(aspectmode="data", xaxis=dict(title="x" + title_suffix, **ax), yaxis=dict(title="y" + title_suffix, **ax),
-                zaxis=dict(title="z" + title_suffix, **ax))
+    if cube is not None:
+        ax["range"] = list(cube)
+    return dict(aspectmode="data" if cube is None else "cube", xaxis=dict(title="x", **ax), yaxis=dict(title="y", **ax),
+                zaxis=dict(title="z", **ax))
 
 
 # --- one data-store object -----------------------------------------------------------------------------
@@ -507,7 +512,14 @@ def reconstruction_figure(gt_store: StoreLocation | None, object_id: str, preds:
             buttons.append(dict(label=label, method="restyle", args=[{"visible": vis}]))
         fig.update_layout(updatemenus=[dict(type="buttons", direction="right", buttons=buttons, active=len(preds) - 1,
                                             x=0.5, xanchor="center", y=1.0, yanchor="bottom", showactive=True)])
-    fig.update_layout(title=dict(text=_esc(f"{object_id} (canonical frame)")), scene=_scene(), scene2=_scene(),
+    cube = (-1.0, 1.0)  # the canonical grid; widened if a shape or patch leaves it
+    for t in fig.data:
+        for c in (t.x, t.y, t.z):
+            a = np.asarray(c, np.float64) if c is not None else np.zeros(0)
+            a = a[np.isfinite(a)]
+            if len(a):
+                cube = (min(cube[0], float(a.min())), max(cube[1], float(a.max())))
+    fig.update_layout(title=dict(text=_esc(f"{object_id} (canonical frame)")), scene=_scene(cube), scene2=_scene(cube),
                       margin=dict(l=0, r=0, t=90, b=0), height=700)
     summary["traces"] = len(fig.data)
     return fig, summary

@@ -391,3 +391,32 @@ def test_the_page_policy_blocks_a_fetch(tmp_path):
                     f'{VIOLATION_JS}</head><body><img src="http://example.invalid/x.png"></body></html>')
     run = _chromium(page, tmp_path, "--dump-dom")
     assert 'data-t2s-blocked="http://example.invalid/x.png"' in run.stdout, run.stdout[:1000]
+
+
+def test_report_links_a_3d_page_per_gallery_object(stores, tmp_path):
+    """The report step end to end: real `t2s-eval --metric cd` folders of the two reconstruction stores,
+    then index.md links one page per gallery object, each beside one shared plotly.min.js."""
+    from t2s_train.eval_cli import app as eval_app
+    from t2s_train.report import ReportConfig, write_report
+
+    demo, _, recons = stores
+    dirs = []
+    for k, r in enumerate(recons):
+        d = tmp_path / f"eval-{k}"
+        res = runner.invoke(eval_app, ["--metric", "cd", "--pred", str(r), "--gt", str(demo), "--points", "1000",
+                                       "--draws", "1", "--out", str(d)])
+        assert res.exit_code == 0, res.output
+        dirs.append(d)
+    out = tmp_path / "report"
+    index = write_report(ReportConfig(store=demo, out=out, curve=tuple(dirs), previews=0, gallery=2))
+    text = index.read_text()
+    links = re.findall(r"\[([^\]]+)\]\((3d/[^)]+\.html)\)", text)
+    assert links == [("procedural/sphere", "3d/recon-procedural_sphere.html"),
+                     ("procedural/box", "3d/recon-procedural_box.html")], text
+    for _, rel in links:
+        page = (out / rel).read_text()
+        assert "Content-Security-Policy" in page and re.search(r'<script[^>]*src="plotly.min.js"', page)
+        for name in ("ground truth (T-SDF, level 0)", "0 grasps: prediction", "2 grasps: prediction"):
+            assert page.count(f'"name":"{name}"') == 1, name
+    assert sorted(p.name for p in (out / "3d").iterdir()) == ["plotly.min.js", "recon-procedural_box.html",
+                                                              "recon-procedural_sphere.html"]
