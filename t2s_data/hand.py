@@ -122,7 +122,7 @@ def hand_urdf(cfg: HandConfig = HandConfig()) -> str:
     return "\n".join(parts)
 
 
-def link_boxes(cfg: HandConfig = HandConfig()) -> dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]]:
+def link_boxes(cfg: HandConfig = HandConfig()) -> dict[str, tuple[tuple[float, ...], tuple[float, ...]]]:
     """The visual boxes of ``hand_urdf(cfg)``: ``{link name: (size, centre in the link frame)}``, metres.
 
     The link frames are the URDF's (``palm`` = hand frame H; a sensor link's frame = the sensor frame,

@@ -71,7 +71,10 @@ var t2sSyncing = false;
 gd.on('plotly_relayout', function (ev) {
   if (t2sSyncing || t2sScenes.length < 2) return;
   var src = null, cam = null;
-  Object.keys(ev).forEach(function (k) { var m = k.match(/^(scene[0-9]*)\\.camera$/); if (m) { src = m[1]; cam = ev[k]; } });
+  Object.keys(ev).forEach(function (k) {
+    var m = k.match(/^(scene[0-9]*)\\.camera$/);
+    if (m) { src = m[1]; cam = ev[k]; }
+  });
   if (!cam) return;
   var upd = {};
   t2sScenes.forEach(function (s) { if (s !== src) upd[s + '.camera'] = cam; });
@@ -133,7 +136,8 @@ class HandPoser:
         self.knuckles = [self.links[f"{f}_link"] for f in FINGERS]
         self.distals = [self.links[f"{f}_sensor"] for f in FINGERS]
 
-    def link_poses(self, position, rotation, knuckle_angles, sensor_rot=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    def link_poses(self, position, rotation, knuckle_angles,
+                   sensor_rot=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """{link: (position, rotation columns)} in the frame of ``position`` (simulator metres).
 
         Distal joints at π/2 − knuckle (what the grasp drives them to); where ``sensor_rot`` (4, 3, 3) is
@@ -279,7 +283,8 @@ def parse_grasps(text: str, status: np.ndarray) -> list[int]:
         touched = np.flatnonzero((status == TOUCH).any(axis=1))
         if len(touched) <= DEFAULT_GRASPS:
             return [int(a) for a in touched]
-        return [int(touched[k]) for k in np.unique(np.round(np.linspace(0, len(touched) - 1, DEFAULT_GRASPS)).astype(int))]
+        picks = np.unique(np.round(np.linspace(0, len(touched) - 1, DEFAULT_GRASPS)).astype(int))
+        return [int(touched[k]) for k in picks]
     if text == "all":
         return list(range(n))
     if text == "none":
@@ -344,7 +349,8 @@ def object_figure(store: StoreLocation, object_id: str | None = None, grasps: st
         st = np.asarray(g[f"{base}/status"][index])
         chosen = parse_grasps(grasps, st)
         pts, cnt = np.asarray(g[f"{base}/points"][index]), np.asarray(g[f"{base}/points_count"][index])
-        spos, srot = np.asarray(g[f"{base}/sensor_pos"][index], np.float64), np.asarray(g[f"{base}/sensor_rot"][index], np.float64)
+        spos = np.asarray(g[f"{base}/sensor_pos"][index], np.float64)
+        srot = np.asarray(g[f"{base}/sensor_rot"][index], np.float64)
         nc, ns = np.asarray(g["norm_center"][index], np.float64), float(g["norm_scale"][index])
         sc, ss = np.asarray(g["sim_center"][index], np.float64), float(g["sim_scale"][index])
         scale = ns / ss  # canonical units per simulator metre
@@ -368,7 +374,8 @@ def object_figure(store: StoreLocation, object_id: str | None = None, grasps: st
                     notes.append(f"{group}: no intersection")
                     continue
                 if poser is not None:
-                    hp, hr = np.asarray(g[f"{base}/hand_pos"][index, a], np.float64), np.asarray(g[f"{base}/hand_rot"][index, a], np.float64)
+                    hp = np.asarray(g[f"{base}/hand_pos"][index, a], np.float64)
+                    hr = np.asarray(g[f"{base}/hand_rot"][index, a], np.float64)
                     q = np.asarray(g[f"{base}/joint_angles"][index, a], np.float64)
                     hv, hf, kinds = poser.mesh(canonical_to_sim(hp, nc, ns, sc, ss), hr, q,
                                                 np.where(posed[:, None, None], srot[a], 0.0))

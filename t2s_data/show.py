@@ -231,7 +231,8 @@ def charts_axes(fig, store: Path, object_id: str | None, array: str = "charts"):
         ax.scatter(*p[::4].T, s=0.3, c="k", alpha=0.3, zorder=1)
     F = faces()
     for v in ch[valid][..., :3]:
-        ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=F, color=(0.95, 0.6, 0.3), alpha=0.7, linewidth=0, zorder=2)
+        ax.plot_trisurf(v[:, 0], v[:, 1], v[:, 2], triangles=F, color=(0.95, 0.6, 0.3), alpha=0.7, linewidth=0,
+                        zorder=2)
     ax.set_title(f"{g['ids'][i]}: {int(valid.sum())} charts ({array}, {g[array].attrs.get('source')}), "
                  "canonical frame", fontsize=9)
     lo = min(-1.0, float(ch[valid][..., :3].min()) if valid.any() else -1.0)

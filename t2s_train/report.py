@@ -337,7 +337,8 @@ def write_report(cfg: ReportConfig) -> Path:
             pages = write_3d_pages(store, points, shown, out / "3d", f"recon{suffix}-")
             if pages:
                 links = ", ".join(f"[{oid}](3d/{p.name})" for oid, p in zip(shown, pages))
-                lines += [f"3D views (offline HTML: ground truth beside each reconstruction; rotate, zoom): {links}", ""]
+                lines += [f"3D views (offline HTML: ground truth beside each reconstruction; rotate, zoom): {links}",
+                          ""]
 
     if cfg.policy is not None:
         p = Path(cfg.policy)

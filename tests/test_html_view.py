@@ -24,8 +24,15 @@ from typer.testing import CliRunner
 from t2s_data.cli import app
 from t2s_data.datasets import DatasetConfig
 from t2s_data.errors import ConfigError
-from t2s_data.html_view import BOX_FACES, HandPoser, HtmlViewConfig, _hand_config, object_figure, \
-    reconstruction_figure, show_html
+from t2s_data.html_view import (
+    BOX_FACES,
+    HandPoser,
+    HtmlViewConfig,
+    _hand_config,
+    object_figure,
+    reconstruction_figure,
+    show_html,
+)
 from t2s_data.preview import marching_cubes_mesh
 from t2s_data.runner import ExecConfig
 from t2s_data.stages.activevt import canonical_to_sim
@@ -99,8 +106,7 @@ def test_hand_sensor_frames_patches_and_charts_equal_the_stored_poses(stores):
     acts = [int(a) for a in np.flatnonzero((st == TOUCH).any(1))[[1, 12, -2]]]
     fig, s = object_figure(demo, "procedural/sphere", grasps=",".join(map(str, acts)))
     assert s["grasps"] == acts and s["hands"] == 3 and s["charts_array"] == "charts_points"
-    nc, ns, sc, ss = g["norm_center"][i], float(g["norm_scale"][i]), g["sim_center"][i], float(g["sim_scale"][i])
-    scale = ns / ss
+    scale = float(g["norm_scale"][i]) / float(g["sim_scale"][i])
     for a in acts:
         assert (st[a] > 0).all()
         # sensor frames: lines from the stored gel centres along the stored axes
@@ -283,7 +289,7 @@ def test_page_renders_the_scene_in_chromium_offline(stores, tmp_path):
     assert "3 hands" in res.output and page.is_file()
     text = page.read_text()
     # self-contained: no script, style sheet or image from elsewhere (plotly.js is inline)
-    assert not re.search(r"<(script|link|img)[^>]+(src|href)=[\"']?(https?:)?//", text, re.I)
+    assert not re.search(r"<(script|link|img)[^>]+(src|href)=[\"']?(https?:)?//", text, re.IGNORECASE)
     assert "Content-Security-Policy" in text and "default-src 'none'" in text
     _, s = object_figure(demo, "procedural/box", grasps=",".join(map(str, acts)))
     # the object; per action its hand, 3 sensor axes, patches and charts (touched actions: both exist)
@@ -333,7 +339,8 @@ def test_reconstruction_page_via_show_and_report_pages(stores, tmp_path):
     assert [p.name for p in pages] == ["recon-procedural_sphere.html", "recon-procedural_box.html"]
     js = tmp_path / "3d" / "plotly.min.js"
     assert js.is_file() and js.stat().st_size > 1_000_000  # one plotly.js for the folder's pages
-    assert pages[0].stat().st_size < js.stat().st_size and re.search(r'<script[^>]*src="plotly.min.js"', pages[0].read_text())
+    assert pages[0].stat().st_size < js.stat().st_size
+    assert re.search(r'<script[^>]*src="plotly.min.js"', pages[0].read_text())
     assert "Content-Security-Policy" in page.read_text() and not re.search(r"<script[^>]*src=", page.read_text())
     # the report's page (plotly.min.js beside it) in the browser: both scenes drawn, nothing from elsewhere
     run = _chromium(pages[1], tmp_path, "--dump-dom")
