@@ -222,6 +222,39 @@ def _mesh3d(v, f, name, color=None, opacity=1.0, facecolor=None, **kw):
     return go.Mesh3d(**args, **kw)
 
 
+KEY_LIGHT = np.array([0.4, -0.5, 0.77])
+FILL_LIGHT = np.array([-0.6, 0.7, -0.39])
+
+
+def baked_shading(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Per-vertex brightness (n,) in [0.42, 1] under a key and a fill light fixed in the canonical frame
+    (Lambert on area-weighted vertex normals). plotly's own lighting is lost on translucent meshes, which
+    then render flat; baked shading keeps the shape readable at any opacity."""
+    v = np.asarray(v, np.float64)
+    f = np.asarray(f, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area-weighted, outward
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+    key, fill = (x / np.linalg.norm(x) for x in (KEY_LIGHT, FILL_LIGHT))
+    return np.minimum(0.42 + 0.48 * np.clip(vn @ key, 0, 1) + 0.18 * np.clip(vn @ fill, 0, 1), 1.0)
+
+
+def _shaded_mesh(v, f, name, color, opacity=1.0, **kw):
+    """A marching-cubes surface with baked shading (``baked_shading``), smooth."""
+    import plotly.graph_objects as go
+
+    v32 = np.asarray(v, np.float32)
+    f = np.asarray(f, np.uint16 if len(v32) <= np.iinfo(np.uint16).max else np.uint32)
+    return go.Mesh3d(x=v32[:, 0], y=v32[:, 1], z=v32[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2], name=name,
+                     opacity=opacity, intensity=baked_shading(v, f).astype(np.float32), intensitymode="vertex",
+                     colorscale=[[0.0, "rgb(0,0,0)"], [1.0, color]], cmin=0.0, cmax=1.0, showscale=False,
+                     flatshading=False,
+                     lighting=dict(ambient=1.0, diffuse=0.0, specular=0.0, fresnel=0.0), showlegend=True,
+                     hoverinfo="name", **kw)
+
+
 def _points(p, name, color, size=2.5, **kw):
     import plotly.graph_objects as go
 
@@ -335,7 +368,7 @@ def object_figure(store: StoreLocation, object_id: str | None = None, grasps: st
                            "hands": 0, "sensor_frames": 0, "patch_points": 0, "charts": 0, "charts_array": None}
     try:
         v, f = marching_cubes_mesh(sdf, origin, voxel)
-        traces.append(_mesh3d(v, f, "object (T-SDF, level 0)", OBJECT_COLOR, opacity=0.55))
+        traces.append(_shaded_mesh(v, f, "object (T-SDF, level 0)", OBJECT_COLOR, opacity=0.6))
         summary["object_faces"] = int(len(f))
     except ValueError as exc:
         log.warning("%s: %s", oid, exc)
@@ -478,7 +511,7 @@ def reconstruction_figure(gt_store: StoreLocation | None, object_id: str, preds:
                                         "prediction"), horizontal_spacing=0.02)
     gt_traces, per_pred = 0, []
     if gt_mesh is not None:
-        fig.add_trace(_mesh3d(*gt_mesh, "ground truth (T-SDF, level 0)", GT_COLOR), row=1, col=1)
+        fig.add_trace(_shaded_mesh(*gt_mesh, "ground truth (T-SDF, level 0)", GT_COLOR), row=1, col=1)
         gt_traces = 1
     summary = {"id": object_id, "frame": "canonical", "predictions": [], "gt_faces": 0 if gt_mesh is None else
                int(len(gt_mesh[1]))}
@@ -493,7 +526,7 @@ def reconstruction_figure(gt_store: StoreLocation | None, object_id: str, preds:
         added = 0
         try:
             v, f = marching_cubes_mesh(sdf, *grid_of(g["sdf"]))
-            fig.add_trace(_mesh3d(v, f, f"{label}: prediction", PRED_COLOR, **kw), row=1, col=2)
+            fig.add_trace(_shaded_mesh(v, f, f"{label}: prediction", PRED_COLOR, **kw), row=1, col=2)
             faces = int(len(f))
         except ValueError:
             note = "no surface" + (f" ({errs[i]})" if st[i] != OK and errs[i] else "")

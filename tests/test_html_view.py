@@ -98,6 +98,23 @@ def test_object_mesh_is_the_marching_cubes_of_the_stored_tsdf(stores):
     assert fig.layout.scene.aspectmode == "data"  # equal scaling on the three axes
 
 
+def test_baked_shading_is_lambert_on_the_surface_normals(stores):
+    """The object's brightness (plotly loses its own lighting on translucent meshes): on the sphere the
+    area-weighted vertex normals are radial, so the shading equals Lambert's law with n = p / |p|."""
+    from t2s_data.html_view import FILL_LIGHT, KEY_LIGHT
+
+    demo, _, _ = stores
+    fig, _ = object_figure(demo, "procedural/sphere", grasps="none")
+    t = _trace(fig, "object (T-SDF, level 0)")
+    v = _xyz(t)
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    key, fill = KEY_LIGHT / np.linalg.norm(KEY_LIGHT), FILL_LIGHT / np.linalg.norm(FILL_LIGHT)
+    want = np.minimum(0.42 + 0.48 * np.clip(n @ key, 0, 1) + 0.18 * np.clip(n @ fill, 0, 1), 1)
+    got = np.asarray(t.intensity, np.float64)
+    assert np.abs(got - want).max() < 0.03 and abs(got.max() - 0.90) < 0.01 and got.min() < 0.45
+    assert t.opacity < 1 and (t.cmin, t.cmax) == (0.0, 1.0)
+
+
 def test_hand_sensor_frames_patches_and_charts_equal_the_stored_poses(stores):
     demo, _, _ = stores
     g = zarr.open_group(str(demo), mode="r")
