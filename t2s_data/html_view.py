@@ -2,11 +2,13 @@
 
 Everything is drawn in the object's **canonical frame** (docs/conventions.md, the T-SDF's frame):
 
-- the object: the marching-cubes mesh of its stored T-SDF at level 0 (``preview.marching_cubes_mesh``);
+- the object: the marching-cubes mesh of its stored T-SDF at level 0 (``preview.marching_cubes_mesh``),
+  translucent, with baked shading (``baked_shading``);
 - the hand at the chosen grasps: the boxes of ``hand.hand_urdf`` (``hand.link_boxes``) placed by pybullet
   forward kinematics in the simulator frame from the stored `touch/grasp/hand_pos` (moved back to the
-  simulator frame with ``canonical_to_sim``), `hand_rot` and `joint_angles` (distal joints at
-  π/2 − knuckle, as the grasp drives them), then moved to the canonical frame with ``sim_to_canonical``;
+  simulator frame with ``canonical_to_sim``), `hand_rot` and `joint_angles`, each distal joint at the
+  angle that gives the stored `sensor_rot` (π/2 − knuckle, its target, for a finger without a pose),
+  then moved to the canonical frame with ``sim_to_canonical``: every gel face lies on its `sensor_pos`;
 - the sensor frames: the stored `sensor_pos` / `sensor_rot` (x red, y green, z blue: out of the gel);
 - the contact patches: `touch/<mode>/points` (the first `points_count` of each touch);
 - the charts of the chosen touches, when the store has a charts array (`charts`, else `charts_gt`, else
@@ -92,7 +94,7 @@ class HtmlViewConfig:
     store: StoreLocation
     out: Path
     object_id: str | None = None  # default: the first object with a T-SDF
-    grasps: str = ""  # "" = the first DEFAULT_GRASPS touched actions, "all", "none", or "0,3,7"
+    grasps: str = ""  # "" = DEFAULT_GRASPS touched actions (spread), "all", "none", or "0,3,7"
     mode: str | None = None  # grasp or poke (default: what the store has, grasp first)
     plotlyjs: str = "inline"  # or "directory"
 
@@ -307,7 +309,7 @@ def _touch_mode(g, mode: str | None) -> str | None:
 
 
 def parse_grasps(text: str, status: np.ndarray) -> list[int]:
-    """Actions (or pokes) to draw: "" = the first DEFAULT_GRASPS with a touch, "all", "none", "0,3,7"."""
+    """Actions (or pokes) to draw: "" = DEFAULT_GRASPS of those with a touch (spread), "all", "none", "0,3,7"."""
     from .stages.touch import TOUCH
 
     n = len(status)
