@@ -12,17 +12,27 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from .cli_common import STORE_HELP, interruptible, local_out, print_summary, setup_logging, store_location
+from .choices import FRAMES, MESH_FORMATS, NORMALISATIONS, SDF_DTYPES, TOUCH_MODES, choice
+from .cli_common import (STORE_HELP, interruptible, local_out, print_summary, setup_logging, store_location,
+                         version_option)
+from .datasets import available as _datasets
 from .ui import cli_boundary, console, progress_bar
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(no_args_is_help=True,
                   help="t2s data pipeline: meshes -> T-SDFs -> simulated touch -> charts -> latents, in Zarr stores.")
+DATASET_METAVAR = "<" + "|".join(_datasets()) + ">"
+
+
+@app.callback()
+def _root(version: bool = version_option()) -> None:
+    """t2s data pipeline: meshes -> T-SDFs -> simulated touch -> charts -> latents, in Zarr stores."""
 
 
 @app.command()
 @interruptible
 def sdf(
-    dataset: str = typer.Option(..., "--dataset", "-d", help="data set reader: abc, shapenet, folder, demo"),
+    dataset: str = typer.Option(..., "--dataset", "-d", metavar=DATASET_METAVAR,
+                                help="data set reader (built-in or a package's t2s.datasets entry point)"),
     store: str = typer.Option(..., "--store", "-s",
                               help="Zarr store to create or resume: a folder or an fsspec URL (file://, s3://, …)"),
     root: Optional[Path] = typer.Option(None, "--root", help="data set root folder (not needed for demo)"),
@@ -31,8 +41,10 @@ def sdf(
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects only"),
     resolution: int = typer.Option(64, "--resolution", help="grid points per axis"),
     truncation: float = typer.Option(0.2, "--truncation", help="T-SDF clamp, canonical units"),
-    normalisation: str = typer.Option("unit-cube", "--normalisation", help="unit-cube or sdfusion"),
-    dtype: str = typer.Option("float32", "--dtype", help="float32 (exact) or float16 (half the size, ~1e-3 rel. error)"),
+    normalisation: choice(NORMALISATIONS) = typer.Option(
+        "unit-cube", "--normalisation", help="unit-cube (ActiveVT's longest side) or sdfusion (docs/conventions.md)"),
+    dtype: choice(SDF_DTYPES) = typer.Option("float32", "--dtype",
+                                             help="float32 (exact) or float16 (half the size, ~1e-3 rel. error)"),
     seed: int = typer.Option(0, "--seed", help="seed of the sdfusion surface samples"),
     max_faces: int = typer.Option(5_000_000, "--max-faces", help="fail objects with more faces than this"),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="local worker processes (default: all cores)"),
@@ -62,7 +74,8 @@ def sdf(
 @interruptible
 def render_touch(
     store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
-    mode: str = typer.Option("grasp", "--mode", help="grasp (ActiveVT: 50 actions x 4 fingers) or poke (TouchSDF)"),
+    mode: choice(TOUCH_MODES) = typer.Option("grasp", "--mode",
+                                             help="grasp (ActiveVT: 50 actions x 4 fingers) or poke (TouchSDF)"),
     pokes: int = typer.Option(20, "--pokes", help="poke mode: touches per object"),
     patch_points: int = typer.Option(256, "--patch-points", help="points kept per touch (resampled contact pixels)"),
     min_contact_pixels: Optional[int] = typer.Option(None, "--min-contact-pixels",
@@ -98,7 +111,20 @@ def render_touch(
 @interruptible
 def render_view(
     store: str = typer.Option(..., "--store", "-s", help="store with T-SDFs (t2s-data sdf)"),
-    size: int = typer.Option(256, "--size", help="image width = height (pixels)"),
+    size: Optional[int] = typer.Option(None, "--size", help="image width = height (pixels) [default: 256]"),
+    fov: Optional[float] = typer.Option(None, "--fov", help="vertical field of view (degrees) [default: 60]"),
+    eye: Optional[tuple[float, float, float]] = typer.Option(
+        None, "--eye", metavar="X Y Z", help="camera position (simulator frame, metres) [default: -0.3 0 0.3]"),
+    target: Optional[tuple[float, float, float]] = typer.Option(
+        None, "--target", metavar="X Y Z", help="point looked at (simulator frame, metres) [default: 0 0 0]"),
+    up: Optional[tuple[float, float, float]] = typer.Option(
+        None, "--up", metavar="X Y Z", help="camera up direction (simulator frame) [default: 0 0 1]"),
+    near: Optional[float] = typer.Option(None, "--near", help="near clipping distance (metres) [default: 0.01]"),
+    far: Optional[float] = typer.Option(None, "--far", help="far clipping distance (metres) [default: 10]"),
+    colour: Optional[tuple[float, float, float]] = typer.Option(
+        None, "--colour", metavar="R G B", help="the object's clay colour, 0…1 each [default: 0.78 0.62 0.48]"),
+    max_faces: Optional[int] = typer.Option(None, "--max-faces",
+                                            help="fail objects with more faces than this [default: 5000000]"),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="local worker processes (default: all cores)"),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address, e.g. tcp://host:8786"),
     force: bool = typer.Option(False, "--force", help="redo finished objects; accept a changed config"),
@@ -109,7 +135,11 @@ def render_view(
     from .stages.view import ViewConfig, run
 
     setup_logging(verbose)
-    result = run(ViewConfig(store=store_location(store), size=size),
+    given = {"size": size, "fov_deg": fov, "eye": eye, "target": target, "up": up, "near": near, "far": far,
+             "colour": colour, "max_faces": max_faces}  # unset: ViewConfig's defaults (ActiveVT's camera)
+    cfg = ViewConfig(store=store_location(store),
+                     **{k: tuple(v) if isinstance(v, (tuple, list)) else v for k, v in given.items() if v is not None})
+    result = run(cfg,
                  ExecConfig(workers=workers, scheduler=scheduler, force=force, progress=True),
                  progress=functools.partial(progress_bar, "view"))
     print_summary(result)
@@ -300,7 +330,8 @@ def show(
     out: str = typer.Option(..., "--out", "-o", help="PNG file to write (a local path)"),
     touch: bool = typer.Option(False, "--touch", help="tactile contact sheet + patches on the object instead"),
     charts: bool = typer.Option(False, "--charts", help="the object's cached touch charts instead"),
-    mode: Optional[str] = typer.Option(None, "--mode", help="with --touch: grasp or poke (default: what the store has)"),
+    mode: Optional[choice(TOUCH_MODES)] = typer.Option(None, "--mode",
+                                                       help="with --touch: the touches shown (default: what the store has)"),
 ) -> None:
     """PNG preview of an object: T-SDF slices and the marching-cubes mesh beside the input mesh (or --touch, --charts)."""
     from .show import show_object, show_touch
@@ -322,9 +353,9 @@ def export(
     out: Annotated[Path, typer.Option("--out", "-o", help="folder: meshes/, contacts/, charts/, export.json")],
     ids: Annotated[list[str] | None,
                    typer.Option("--ids", help="object ids (repeatable or comma list; default: all ok)")] = None,
-    fmt: Annotated[str, typer.Option("--format", help="mesh format: obj, ply or glb")] = "obj",
-    frame: Annotated[str, typer.Option("--frame", help="canonical, sim (simulator metres) or source (input mesh "
-                                                       "units)")] = "canonical",
+    fmt: Annotated[choice(MESH_FORMATS), typer.Option("--format", help="mesh format")] = "obj",
+    frame: Annotated[choice(FRAMES), typer.Option("--frame", help="canonical, sim (simulator metres) or source (input "
+                                                                  "mesh units)")] = "canonical",
 ) -> None:
     """Meshes (marching cubes of the T-SDFs, level 0) and contact points / charts (.ply point clouds) of a data
     or reconstruction store's objects, in a chosen frame."""

@@ -85,3 +85,29 @@ def local_out(out: str) -> Path:
     if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise ConfigError(f"--out {path} is not writable; choose another --out")
     return path
+
+
+def t2s_version() -> str:
+    """The installed t2s distribution's version (``pyproject.toml``)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("t2s")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        import typer
+
+        typer.echo(f"t2s {t2s_version()}")  # stdout, plain: scripts read it
+        raise typer.Exit()
+
+
+def version_option():
+    """``--version`` of every t2s command line: print the version and exit (eager: before anything else)."""
+    import typer
+
+    return typer.Option(False, "--version", callback=_print_version, is_eager=True, expose_value=True,
+                        help="print t2s's version and exit")

@@ -27,16 +27,15 @@ from typing import Any
 
 import numpy as np
 
+from .choices import FRAMES, MESH_FORMATS, TOUCH_MODES
 from .errors import ConfigError, StoreError
 from .store import OK, find_object, is_reconstruction, open_store, reconstruction_status
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("obj", "ply", "glb")
-FRAMES = ("canonical", "sim", "source")
+FORMATS = MESH_FORMATS
 FRAME_UNITS = {"canonical": "canonical units (T-SDF grid [-1, 1]^3)", "sim": "simulator metres",
                "source": "the input mesh files' units"}
-TOUCH_MODES = ("grasp", "poke")
 TOUCH_OK = 2  # touch and chart status "touch" (t2s_data.stages.touch.TOUCH)
 
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .choices import NORMALISATIONS
 from .errors import ConfigError
 
 UNIT_CUBE_HALF_EXTENT = 0.9
@@ -67,7 +68,7 @@ def _sdfusion(vertices, faces, seed):
     return center, 1.0 / (SDFUSION_EXPAND * radius)
 
 
-PRESETS = {"unit-cube": _unit_cube, "sdfusion": _sdfusion}
+PRESETS = dict(zip(NORMALISATIONS, (_unit_cube, _sdfusion)))  # the choices of --normalisation
 
 
 def normalise(vertices: np.ndarray, faces: np.ndarray, preset: str = "unit-cube", seed: int = 0) -> Normalisation:

@@ -300,12 +300,15 @@ def recipe_options(config: type, presets: Iterable[str], *, subs: dict[str, Sub]
     training = set(training_fields())
     refs = {p: config.for_preset(p, **{n: Path(n.upper()) for n in spec.required()}) for p in spec.presets}
 
-    def param(name: str, t: Any, decls: list[str], help: str, required: bool = False, panel: str | None = None):
+    def param(name: str, t: Any, decls: list[str], help: str, required: bool = False, panel: str | None = None,
+              choices: Iterable[str] | None = None):
         tup = typing.get_args(t) if typing.get_origin(t) is tuple else ()
+        if choices:  # an enumerated option: typer shows <a|b|c> and refuses other values
+            t = typing.Literal[tuple(choices)]
+        metavar = None if choices else " ".join(a.__name__.upper() for a in tup) or None
         return inspect.Parameter(name, kw_only, annotation=t if required else t | None,
                                  default=typer.Option(... if required else None, *decls, help=help,
-                                                      rich_help_panel=panel,
-                                                      metavar=" ".join(a.__name__.upper() for a in tup) or None))
+                                                      rich_help_panel=panel, metavar=metavar))
 
     required, recipe, train = [], [], []
     for name, t in spec.options().items():
@@ -315,12 +318,13 @@ def recipe_options(config: type, presets: Iterable[str], *, subs: dict[str, Sub]
         decls += [shorts[name]] if name in shorts else []
         help = f.metadata.get("help") or f"{config.__name__}.{name}"
         shown = default_text({p: getattr(cfg, name) for p, cfg in refs.items()})
+        choices = f.metadata.get("choices")
         if _required(f):
-            required.append(param(name, t, decls, help, required=True))
+            required.append(param(name, t, decls, help, required=True, choices=choices))
         elif name in training:
-            train.append(param(name, t, decls, f"{help} ({shown})", panel=TRAINING_PANEL))
+            train.append(param(name, t, decls, f"{help} ({shown})", panel=TRAINING_PANEL, choices=choices))
         else:
-            recipe.append(param(name, t, decls, f"{help} ({shown})"))
+            recipe.append(param(name, t, decls, f"{help} ({shown})", choices=choices))
     for name, sub in spec.subs.items():
         shown = default_text({p: getattr(cfg, sub.field).get(sub.key) for p, cfg in refs.items()})
         recipe.append(param(name, sub.type, ["--" + name.replace("_", "-")],

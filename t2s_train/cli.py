@@ -12,6 +12,7 @@ from pathlib import Path
 
 import typer
 from rich.markup import escape
+from t2s_data.cli_common import version_option
 
 from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, TOUCH_POINTS_HELP, CliExtras, Sub, guarded, recipe_options, simulate_config
 from .recipes import contrastive as _contrastive
@@ -21,7 +22,12 @@ from .recipes import policy as _policy
 from .recipes import touchcnn as _touchcnn
 from .recipes import vqvae as _vqvae
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Train Touch2Shape models on a t2s store.")
+app = typer.Typer(no_args_is_help=True, help="Train Touch2Shape models on a t2s store.")
+
+
+@app.callback()
+def _root(version: bool = version_option()) -> None:
+    """Train Touch2Shape models on a t2s store."""
 
 
 def _cell(metrics: dict, key: str, fmt: str = "{:.4g}") -> str:

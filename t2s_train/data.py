@@ -17,6 +17,7 @@ import torch
 from t2s_data.splits import SPLITS, require_sdf, split_indices, split_mask  # noqa: F401  (torch-free store readers)
 from t2s_data.store import OK, open_store
 
+from . import choices as _choices
 from .errors import ConfigError, StoreError
 from .models.latent_diffusion import CONDITIONS
 
@@ -173,7 +174,7 @@ class ChartLatentDataset(torch.utils.data.Dataset):
 TOUCH_MODE = "grasp"
 """The touch mode whose touches the fusion decoder voxelises (`charts` / `touch/grasp/...`)."""
 
-TOUCH_POINTS = ("charts", "oracle")
+TOUCH_POINTS = _choices.TOUCH_POINTS
 """Where the touch points of the fusion decoder and of the refinement come from (docs/models.md,
 "Touch-shape fusion"):
 

@@ -15,29 +15,36 @@ from ._cli_util import (
     guarded,
     simulate_config,
 )
+from t2s_data.cli_common import version_option
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Evaluate reconstructions and policies.")
+from .choices import CD_UNITS, METRIC_FRAMES, METRICS, PRED_FRAMES, STARTS, TOUCH_POINTS, choice
+
+app = typer.Typer(no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
 
 @app.callback(invoke_without_command=True)
 def root(
     ctx: typer.Context,
-    metric: Optional[str] = typer.Option(None, "--metric", "-m", help="cd (Chamfer) or emd (TouchSDF EMD) between --pred and --gt"),
+    metric: Optional[choice(METRICS)] = typer.Option(None, "--metric", "-m",
+                                                     help="cd (Chamfer) or emd (TouchSDF EMD) between --pred and --gt"),
     pred: Optional[Path] = typer.Option(None, "--pred", help="reconstruction store, t2s store, or folder of meshes / point clouds"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="t2s store with T-SDFs, or folder of meshes / point clouds"),
     points: Optional[int] = typer.Option(None, "--points", "-n", help="samples per shape and draw [cd 30000, emd 2048]"),
-    frame: Optional[str] = typer.Option(None, "--frame", help="canonical, sim or none [sim for cd activevt, else canonical]"),
-    pred_frame: str | None = typer.Option(None, "--pred-frame",
+    frame: Optional[choice(METRIC_FRAMES)] = typer.Option(
+        None, "--frame", help="frame of the comparison [sim for cd activevt, else canonical]"),
+    pred_frame: Optional[choice(PRED_FRAMES)] = typer.Option(None, "--pred-frame",
                                              help="frame of --pred mesh / point-cloud files against a store --gt: "
                                                   "canonical, sim (simulator metres) or source (the input mesh "
                                                   "files' units), mapped with the GT store's norm_* / sim_* [canonical]"),
-    units: Optional[str] = typer.Option(None, "--units", help="cd: activevt (9000 × squared, sim metres) or l2 [activevt]"),
+    units: Optional[choice(CD_UNITS)] = typer.Option(None, "--units",
+                                                     help="cd: activevt (9000 × squared, sim metres) or l2 [activevt]"),
     draws: Optional[int] = typer.Option(None, "--draws", help="seeded sampling draws averaged [cd 3, emd 1]"),
     seed: int = typer.Option(0, "--seed", help="sampling seed"),
     fscore_threshold: Optional[float] = typer.Option(None, "--fscore-threshold", help="also F-score at this distance (frame units)"),
     approx: Optional[float] = typer.Option(None, "--approx", help="emd: APPROXIMATE auction, at most this much above the exact EMD"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N common objects only"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="folder: <metric>_per_object.csv, <metric>_summary.json, <metric>_hist.png"),
+    version: bool = version_option(),
 ) -> None:
     """Evaluate reconstructions: `t2s-eval --metric cd|emd --pred P --gt G`, or a subcommand below."""
     if ctx.invoked_subcommand is not None:
@@ -158,7 +165,7 @@ def ablation(
     cl_steps: int = typer.Option(200, "--cl-steps", help="optimiser steps of the contrastive encoder (tiny)"),
     fusion_steps: int = typer.Option(300, "--fusion-steps", help="optimiser steps of the fusion decoder (tiny)"),
     sample_steps: int = typer.Option(50, "--sample-steps", help="DDIM steps"),
-    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    touch_points: choice(TOUCH_POINTS) = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
@@ -204,11 +211,11 @@ def policy(
     fusion: Optional[Path] = typer.Option(None, "--fusion",
                                           help="t2s-train fusion run: decode every reconstruction with its grasps' "
                                                "touches (Eq. 4; default: the VQ-VAE decoder)"),
-    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    touch_points: choice(TOUCH_POINTS) = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
     sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
-    start: str = typer.Option("noise", "--start",
+    start: choice(STARTS) = typer.Option("noise", "--start",
                               help="where each reconstruction's denoising starts: noise (the target is unknown at test "
                                    "time) or target (its stored latent noised to --start-t, as the policy trains)"),
     start_t: int = typer.Option(600, "--start-t", help="with --start target: the timestep of the noised latent"),

@@ -21,16 +21,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .choices import CD_UNITS, METRIC_FRAMES, METRICS, PRED_FRAMES
 from .errors import ConfigError, StoreError
 
 log = logging.getLogger(__name__)
 
-METRICS = ("cd", "emd")
-FRAMES = ("canonical", "sim", "none")
-PRED_FRAMES = ("canonical", "sim", "source")  # the frame of mesh / point-cloud files given as --pred
+FRAMES = METRIC_FRAMES
 SIZE_RATIO_WARNING = 2.0  # a prediction whose bounding-box diagonal differs from the GT's by more is flagged
 GRID_TOLERANCE = 0.05  # … or that leaves the ground truth's grid box by more than this share of its side
-CD_UNITS = ("activevt", "l2")
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
 CLOUD_SUFFIXES = (".npy", ".xyz")
 DEFAULT_POINTS = {"cd": 30_000, "emd": 2_048}

@@ -31,11 +31,14 @@ import torch
 import typer
 
 from ._cli_util import TOUCH_POINTS_HELP, guarded
+from t2s_data.choices import FRAMES, MESH_FORMATS
+from t2s_data.cli_common import version_option
+
+from .choices import ACTION_CHOICES, TOUCH_POINTS, choice
 from .errors import ConfigError, StoreError
 
 log = logging.getLogger(__name__)
 
-ACTION_CHOICES = ("first", "spread")
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,7 @@ def _preview(sdf: np.ndarray, gt: np.ndarray, origin, voxel: float, path: Path, 
     return render_sdf_preview(sdf, origin, voxel, 0.2, path, title=title + " (4th panel: ground truth)", mesh=mesh)
 
 
-app = typer.Typer(add_completion=False, help=__doc__.splitlines()[0])
+app = typer.Typer(help=__doc__.splitlines()[0])
 
 
 @app.command()
@@ -237,7 +240,8 @@ def reconstruct(
     fusion: Optional[Path] = typer.Option(None, "--fusion", help="t2s-train fusion run: decode with touch fusion"),
     vqvae: Optional[Path] = typer.Option(None, "--vqvae", help="VQ-VAE run (default: the one the diffusion names)"),
     touches: int = typer.Option(5, "--touches", "-n", help="grasps given per object"),
-    actions: str = typer.Option("first", "--actions", help="first (actions 0…n−1) or spread (round(i·50/n))"),
+    actions: choice(ACTION_CHOICES) = typer.Option("first", "--actions",
+                                                   help="first (actions 0…n−1) or spread (round(i·50/n))"),
     split: str = typer.Option("test", "--split", help="train, val, test, all, or a comma list"),
     steps: int = typer.Option(50, "--steps", help="DDIM steps (PROTOCOLS.md: 100–200)"),
     guidance: float = typer.Option(1.0, "--guidance", help="classifier-free guidance scale s (1 = conditional only)"),
@@ -252,13 +256,13 @@ def reconstruct(
                                      "sampled latent (our extension; 0 = off, the paper's pipeline)"),
     refine_lr: float = typer.Option(0.05, "--refine-lr", help="refinement Adam learning rate (latent units)"),
     refine_prior: float = typer.Option(1.0, "--refine-prior", help="weight of the stay-near-the-sample term"),
-    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    touch_points: choice(TOUCH_POINTS) = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     export_meshes: Annotated[Path | None, typer.Option(
         "--export-meshes", help="also write the reconstructions as meshes (and the given grasps' contact points / "
                                 "charts) to this folder, as `t2s-data export` does")] = None,
-    export_format: str = typer.Option("obj", "--export-format", help="with --export-meshes: obj, ply or glb"),
-    export_frame: str = typer.Option("canonical", "--export-frame",
-                                     help="with --export-meshes: canonical, sim or source"),
+    export_format: choice(MESH_FORMATS) = typer.Option("obj", "--export-format", help="with --export-meshes"),
+    export_frame: choice(FRAMES) = typer.Option("canonical", "--export-frame", help="with --export-meshes"),
+    version: bool = version_option(),
 ) -> None:
     """Reconstruct shapes from touches (and the view): DDIM latent sampling, VQ-VAE or fusion decoding."""
     from rich.markup import escape

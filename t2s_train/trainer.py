@@ -33,7 +33,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -65,25 +65,29 @@ def _open_progress(progress: Callable[..., Any], total: int) -> Any:
     return progress(total, unit="steps") if takes_unit else progress(total)
 
 
-def option(default: Any, help: str) -> Any:
+def option(default: Any, help: str, choices: Sequence[str] | None = None) -> Any:
     """A config dataclass field with a default and its help (``metadata["help"]``), from which
-    ``t2s-train``'s options are derived (``t2s_train._cli_util.recipe_options``); a field without a
-    default (a required option) or with a ``default_factory`` gives its help as
+    ``t2s-train``'s options are derived (``t2s_train._cli_util.recipe_options``); ``choices``: the
+    values an enumerated option takes (shown as ``[a|b|c]`` and checked by the command line). A field
+    without a default (a required option) or with a ``default_factory`` gives its help as
     ``field(metadata={"help": …})``."""
-    return dataclasses.field(default=default, metadata={"help": help})
+    meta: dict[str, Any] = {"help": help}
+    if choices is not None:
+        meta["choices"] = tuple(choices)
+    return dataclasses.field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True, kw_only=True)
 class TrainingOptions:
     """The options of every recipe's config (``t2s-train <recipe> --precision bf16 --ema 0.999 …``)."""
 
-    precision: str = option("fp32", "fp32 | bf16 | fp16: autocast of the forward pass (fp16 adds a gradient scaler)")
+    precision: str = option("fp32", "autocast of the forward pass (fp16 adds a gradient scaler)", PRECISIONS)
     ema: float = option(0.0, "decay of an exponential moving average of the weights (e.g. 0.999), used for sampling "
                               "and evaluation; 0 = none")
     grad_clip: float = option(0.0, "clip the global gradient norm to this; 0 = no clipping")
     grad_accum: int = option(1, "micro-batches per optimiser step (each batch is split into this many)")
     warmup_steps: int = option(0, "linear learning-rate warm-up over the first N steps")
-    lr_decay: str = option("constant", "learning rate after warm-up: constant | cosine | linear (to lr-min-ratio × lr)")
+    lr_decay: str = option("constant", "learning rate after warm-up (to lr-min-ratio × lr)", LR_DECAYS)
     lr_min_ratio: float = option(0.0, "final learning rate of the decay, as a fraction of lr")
     keep_last: int = option(0, "step checkpoints kept (the newest N; 0 = all), besides best.ckpt")
     loader_workers: int = option(0, "DataLoader worker processes (pinned memory on CUDA)")

@@ -164,8 +164,9 @@ def test_export_reconstruction_store_and_scores_again(stores, tmp_path):
 
 def test_export_refusals(stores, tmp_path):
     gt, rec = stores
-    r = runner.invoke(app, ["export", "--store", str(gt), "--out", str(tmp_path / "x"), "--format", "stl"])
-    assert r.exit_code == 2 and "not known" in r.output
+    r = runner.invoke(app, ["export", "--store", str(gt), "--out", str(tmp_path / "x"), "--format", "stl"],
+                      env={"COLUMNS": "200"})
+    assert r.exit_code == 2 and "'stl' is not one of 'obj', 'ply', 'glb'" in r.output, r.output  # a choice
     r = runner.invoke(app, ["export", "--store", str(gt), "--out", str(tmp_path / "x"), "--ids", "nope"])
     assert r.exit_code == 2 and "no object" in r.output
     g = zarr.open_group(str(rec), mode="r+")

@@ -32,7 +32,7 @@ def _cli(*args, env_extra=None):
 
     from t2s_data.cli import app
 
-    return CliRunner().invoke(app, [str(a) for a in args])
+    return CliRunner().invoke(app, [str(a) for a in args], env={"COLUMNS": "200"})  # error panels unwrapped
 
 
 # --- item 2: upstream changes make downstream stale ------------------------------------------------
@@ -262,4 +262,5 @@ def test_bad_cli_values_are_refused(small_store: Path, tmp_path: Path):
     out = _cli("show", small_store, "--out", tmp_path / "nope" / "x.png")  # a missing folder is created
     assert out.exit_code == 0 and (tmp_path / "nope" / "x.png").is_file(), out.output
     out = _cli("show", small_store, "--touch", "--mode", "foo", "--out", tmp_path / "x.png")
-    assert out.exit_code == 2 and "--mode must be one of grasp, poke" in out.output and "render-touch" not in out.output
+    assert out.exit_code == 2 and "'foo' is not one of 'grasp', 'poke'" in out.output, out.output
+    assert "render-touch" not in out.output

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..choices import SDF_DTYPES
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
 from ..locking import holds_store_lock
@@ -22,7 +23,7 @@ from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_
 log = logging.getLogger(__name__)
 
 STAGE = "sdf"
-DTYPES = ("float32", "float16")
+DTYPES = SDF_DTYPES
 _KERNEL_LOCK = threading.Lock()  # numba's parallel kernels are not re-entrant across threads
 
 

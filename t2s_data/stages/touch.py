@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ..choices import TOUCH_MODES
 from ..errors import ConfigError, MeshError, StoreError
 from ..hand import FINGERS, HandConfig
 from ..locking import holds_store_lock
@@ -34,7 +35,7 @@ from .sdf import StageResult
 
 log = logging.getLogger(__name__)
 
-MODES = ("grasp", "poke")
+MODES = TOUCH_MODES
 NO_INTERSECTION, NO_TOUCH, TOUCH = 0, 1, 2
 TOUCH_CODES = {str(NO_INTERSECTION): "no_intersection", str(NO_TOUCH): "no_touch", str(TOUCH): "touch"}
 _KERNEL_LOCK = threading.Lock()

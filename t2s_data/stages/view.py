@@ -46,6 +46,16 @@ class ViewConfig:
             raise ConfigError(f"--size must be in [16, 2048], got {self.size}")
         if not 1 <= self.fov_deg <= 170:
             raise ConfigError(f"--fov must be in [1, 170] degrees, got {self.fov_deg}")
+        if not 0 < self.near < self.far:
+            raise ConfigError(f"need 0 < --near < --far, got {self.near}, {self.far}")
+        view = np.subtract(self.target, self.eye)
+        if np.linalg.norm(view) < 1e-9 or np.linalg.norm(np.cross(view, self.up)) < 1e-9 * np.linalg.norm(view):
+            raise ConfigError(f"--eye {self.eye} must differ from --target {self.target}, and --up {self.up} must not "
+                              "be parallel to the viewing direction")
+        if not all(0.0 <= c <= 1.0 for c in self.colour):
+            raise ConfigError(f"--colour components must be in [0, 1], got {self.colour}")
+        if self.max_faces < 1:
+            raise ConfigError(f"--max-faces must be ≥ 1, got {self.max_faces}")
 
     def identity(self) -> dict[str, Any]:
         d = asdict(self)

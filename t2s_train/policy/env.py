@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 import numpy as np
 import torch
 
+from ..choices import REWARDS, STARTS
 from ..errors import CheckpointError, ConfigError, StoreError
 
 if TYPE_CHECKING:
@@ -54,7 +55,6 @@ log = logging.getLogger(__name__)
 Key = tuple[int, tuple[int, ...]]
 
 
-STARTS = ("noise", "target")
 """Where z^n's denoising starts: pure noise (evaluation: the target is unknown) or the target's latent
 noised to ``start_t`` (the paper's training, Sec. 3.3: z noised and denoised under the touch condition)."""
 
@@ -530,7 +530,6 @@ class GraspEnv:
         return self.obs, rewards, len(self.obs[0].actions) >= self.budget if self.obs else True
 
 
-REWARDS = ("ldiff", "cd")
 
 
 def reward(loss_prev: float, loss_next: float) -> float:

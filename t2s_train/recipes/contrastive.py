@@ -95,7 +95,7 @@ class ContrastiveTrainConfig(TrainingOptions):
     max_grasps: int = option(5, "a random min-grasps…N grasps' charts per object and step")
     min_grasps: int = option(1, "the fewest grasps drawn per object")
     modality: str = option("touch", "query encoder: touch (charts) or view (the initial RGB view; for diffusion "
-                                    "--view-encoder); a config.json without it is a touch run")
+                                    "--view-encoder); a config.json without it is a touch run", QUERY_MODALITIES)
     view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig (modality view; {} for touch)
 
     @classmethod

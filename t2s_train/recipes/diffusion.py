@@ -66,7 +66,7 @@ class DiffusionTrainConfig(TrainingOptions):
     store: Path = field(metadata={"help": "t2s store with latents (t2s-data encode) and conditions"})
     out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv"})
     vqvae: Path = field(metadata={"help": "the t2s-train vqvae run (or .ckpt) that encoded the latents"})
-    mode: str = option("T", "condition: T (touch charts), V (initial view), TV (both)")
+    mode: str = option("T", "condition: T (touch charts), V (initial view), TV (both)", tuple(MODES))
     preset: str = option("tiny", "preset of DEFAULTS, the UNet (models/unet3d.py get_preset) and TOKEN_PRESETS")
     unet: dict[str, Any] = field(default_factory=dict)  # UNet3DConfig overrides of the preset
     touch: dict[str, Any] = field(default_factory=dict)  # TouchTokenConfig (dim = the UNet's context_dim)
@@ -89,7 +89,7 @@ class DiffusionTrainConfig(TrainingOptions):
     touch_encoder: Path | None = field(default=None, metadata={
         "help": "t2s-train contrastive run: initialise the touch tokens from it"})
     conditioning: str = option("crossattn", "touch condition: crossattn (tokens, the paper) or hybrid (LDM's: also a "
-                                            "spatial touch grid concatenated to z_t)")
+                                            "spatial touch grid concatenated to z_t)", CONDITIONING)
     view_encoder: Path | None = field(default=None, metadata={
         "help": "t2s-train contrastive --modality view run: initialise the view tokens from it (mode V or TV)"})
     preview_objects: int = option(2, "train objects sampled (DDIM from noise) and decoded into the preview PNG")

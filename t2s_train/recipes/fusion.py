@@ -37,7 +37,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..data import TOUCH_MODE, FusionDataset, check_touch_points, points_of
+from ..data import TOUCH_MODE, TOUCH_POINTS, FusionDataset, check_touch_points, points_of
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..runs import check_latent_compat, load_run, vqvae_for_latents
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
@@ -82,7 +82,7 @@ class FusionTrainConfig(TrainingOptions):
     touch_weight: float = option(0.0, "L1 weight 1 + this for voxels within touch-band voxels of a touch point")
     touch_band: int = option(2, "that band, in voxels")
     touch_points: str = option("charts", "fusion input: charts (points on the TouchCNN's predicted charts, what a "
-                                         "robot has at test time) or oracle (ground-truth contact patches)")
+                                         "robot has at test time) or oracle (ground-truth contact patches)", TOUCH_POINTS)
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, **overrides) -> "FusionTrainConfig":

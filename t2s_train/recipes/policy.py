@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..choices import REWARDS
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
@@ -74,7 +75,7 @@ class PolicyTrainConfig(TrainingOptions):
     recon: dict[str, Any] = field(default_factory=dict)  # env.ReconSettings
     simulate: dict[str, Any] | None = None  # policy.simulate.SimulateConfig: grasps of objects the store lacks
     reward: str = option("ldiff", "ldiff: Eq. 5 (the diffusion loss does not increase; the paper); cd: the relative "
-                                  "Chamfer drop of the reconstruction (ActiveVT's kind; uses the train objects' GT)")
+                                  "Chamfer drop of the reconstruction (ActiveVT's kind; uses the train objects' GT)", REWARDS)
     fusion: Path | None = field(default=None, metadata={
         "help": "--reward cd: decode the reconstructions with this t2s-train fusion run"})
     split: str = option("train", "objects trained on (train, val, test, all; comma list)")
@@ -107,7 +108,6 @@ class PolicyTrainConfig(TrainingOptions):
             raise ConfigError(f"need 0 ≤ eps_end ≤ eps_start ≤ 1 and eps_decay ≥ 0 episodes, got {self.eps_start}, "
                               f"{self.eps_end}, {self.eps_decay}")
         ReconSettings.from_dict(self.recon).validate()
-        from ..policy.env import REWARDS
         from ..policy.simulate import SimulateConfig
 
         if self.reward not in REWARDS:

@@ -29,6 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from t2s_data.stages.touch import MODES as TOUCH_MODES
 from t2s_data.tactile import object_scale, require_touches, tactile_images
 
 from ..errors import CheckpointError, ConfigError, StoreError
@@ -59,7 +60,7 @@ class TouchTrainConfig(TrainingOptions):
     store: Path = field(metadata={"help": "t2s store with touches (t2s-data render-touch)"})
     out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv, previews"})
     preset: str = option("tiny", "preset of DEFAULTS and the model (models/touchcnn.py get_preset)")
-    mode: str = option("grasp", "touches to train on: grasp or poke")
+    mode: str = option("grasp", "touches to train on", TOUCH_MODES)
     model: dict[str, Any] = field(default_factory=dict,
                                   metadata={"help": "TouchCNNConfig.to_dict(); {} = the preset's"})
     steps: int = option(300, "total optimiser steps")

@@ -11,6 +11,7 @@ from typing import Optional
 
 import typer
 
+from t2s_data.choices import TOUCH_MODES, choice
 from t2s_data.cli_common import interruptible, print_summary, setup_logging, store_location
 from t2s_data.ui import progress_bar
 
@@ -46,7 +47,7 @@ def charts(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="TouchCNN step-*.ckpt or run folder"),
     ground_truth: bool = typer.Option(False, "--ground-truth", help="charts fitted to the GT patches (charts_gt)"),
     points: bool = typer.Option(False, "--points", help="25 raw contact points per touch (charts_points)"),
-    mode: str = typer.Option("grasp", "--mode", help="grasp or poke touches"),
+    mode: choice(TOUCH_MODES) = typer.Option("grasp", "--mode", help="the touches charted"),
     batch_size: int = typer.Option(4, "--batch-size", help="objects per task (one batched model call)"),
     device: str = typer.Option("auto", "--device", help="auto (cuda if available, else cpu), cpu, cuda, cuda:N"),
     fit_steps: int = typer.Option(40, "--fit-steps", help="--ground-truth: Adam steps of the chart fit"),

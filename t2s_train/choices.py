@@ -1,0 +1,16 @@
+"""The values of t2s-train / t2s-eval / t2s-reconstruct's enumerated options, in one module without torch
+so that the command lines offer them as choices (``--touch-points <charts|oracle>``) at no start-up cost;
+the modules that use them import them from here (t2s_data.choices holds the data floor's)."""
+
+from __future__ import annotations
+
+from t2s_data.choices import FRAMES as PRED_FRAMES  # the frame of mesh / point-cloud files given as --pred
+from t2s_data.choices import choice  # noqa: F401  (re-exported: the annotation of an enumerated option)
+
+TOUCH_POINTS = ("charts", "oracle")  # fusion / refinement input: predicted charts, or GT patches (an oracle)
+STARTS = ("noise", "target")  # where a policy reconstruction's denoising starts (t2s_train.policy.env)
+REWARDS = ("ldiff", "cd")  # the policy's reward: Eq. 5 on L_diff, or the relative Chamfer drop
+ACTION_CHOICES = ("first", "spread")  # t2s-reconstruct --actions
+METRICS = ("cd", "emd")  # t2s-eval --metric
+METRIC_FRAMES = ("canonical", "sim", "none")  # t2s-eval --frame
+CD_UNITS = ("activevt", "l2")  # t2s-eval --units
