@@ -257,6 +257,7 @@ def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
                                        "--threads", "1"])
     assert r.exit_code == 0, r.output
     assert (run_dir / "config.json").is_file() and (run_dir / "step-000000001.ckpt").is_file()
+    assert list(run_dir.glob("preview-step-*.png"))  # every run writes preview PNGs (README)
     rep = tmp_path / "report"
     args = ["policy", "--store", str(env["store"]), "--diffusion", str(env["diff"]), "--budget", str(BUDGET),
             "--split", "all", "--sample-steps", "2", "--points", "200", "--gallery", "1", "--device", "cpu",

@@ -376,6 +376,7 @@ def test_fusion_training_reduces_loss(env, tmp_path):
                                        lr=3e-3, device="cpu", val_every=24, ckpt_every=12, log_every=1)
     res = run(cfg)
     assert res.step == 24 and (tmp_path / "fu" / "step-000000012.ckpt").is_file()
+    assert res.preview is not None and res.preview.is_file()  # every run writes preview PNGs (README)
     run_ = load_run(tmp_path / "fu")
     model, payload = run_.model, run_.payload
     vq = load_run(env["vq"], kind="vqvae").model
@@ -417,6 +418,7 @@ def diff_run(env):
     run(DiffusionTrainConfig.for_preset("tiny", env["store"], out, env["vq"], mode="T", steps=2, batch_size=2,
                                         ckpt_every=2, device="cpu", max_grasps=3, unet=MICRO_UNET,
                                         touch={"width": 4}))
+    assert list(out.glob("preview-step-*.png"))  # every run writes preview PNGs (README)
     return out
 
 
