@@ -47,7 +47,7 @@ class AblationConfig:
     store: Path
     vqvae: Path
     out: Path
-    touches: int = 1
+    touches: int = 5  # the paper's ablation protocol: 5 grasps per object, drawn at random
     split: str = "test"
     diffusion_steps: int = 60
     cl_steps: int = 200
@@ -61,6 +61,8 @@ class AblationConfig:
     fusion: dict[str, Any] = field(default_factory=dict)
     rows: tuple[str, ...] = ()  # the ROWS to build and score; () = all
     touch_points: str = "charts"  # the fusion rows' touch input (data.TOUCH_POINTS); "oracle" = GT contact patches
+    actions: str = "random"  # reconstruct.ACTION_CHOICES: random = distinct actions drawn per object, seeded by
+    # (seed, the object's id), the same in every row; first / spread for the other protocols
 
 
 def _cl_modality(spec: dict[str, Any]) -> str:
@@ -75,7 +77,7 @@ def _slug(row: str) -> str:
 def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str, Any]]:
     from .data import check_touch_points, touch_points_label
     from .metric_eval import MetricConfig, run as run_metric
-    from .reconstruct import ReconstructConfig, run as run_reconstruct
+    from .reconstruct import ACTION_CHOICES, ReconstructConfig, run as run_reconstruct
     from .recipes.contrastive import ContrastiveTrainConfig, run as run_cl
     from .recipes.diffusion import DiffusionTrainConfig, run as run_diffusion
     from .recipes.fusion import FusionTrainConfig, run as run_fusion
@@ -90,6 +92,10 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
 
         raise ConfigError(f"unknown ablation rows {unknown}; available: {', '.join(ROWS)}")
     check_touch_points(cfg.touch_points)
+    if cfg.actions not in ACTION_CHOICES:
+        from .errors import ConfigError
+
+        raise ConfigError(f"actions must be one of {', '.join(ACTION_CHOICES)}, got {cfg.actions!r}")
     oracle = cfg.touch_points == "oracle"
     selected = {k: v for k, v in ROWS.items() if not cfg.rows or k in cfg.rows}
     cl_runs: dict[str, Path] = {}
@@ -115,7 +121,8 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
     rows: list[dict[str, Any]] = []
     for name, spec in selected.items():
         row = {"row": name + (" (oracle contacts)" if oracle and spec["fusion"] else ""), "mode": spec["mode"],
-               "cl": spec["cl"], "fusion": spec["fusion"], "touches": cfg.touches, "paper_cd": PAPER_CD.get(name),
+               "cl": spec["cl"], "fusion": spec["fusion"], "touches": cfg.touches, "actions": cfg.actions,
+               "paper_cd": PAPER_CD.get(name),
                "touch_points": cfg.touch_points if spec["fusion"] else ""}
         t0 = time.perf_counter()
         key = (spec["mode"], bool(spec["cl"]))
@@ -133,7 +140,8 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
         touches = cfg.touches if "T" in spec["mode"] or spec["fusion"] else 0
         log(f"reconstruct {row['row']} → {rec}")
         res = run_reconstruct(ReconstructConfig(cfg.store, diffusions[key], rec, fu_run if spec["fusion"] else None,
-                                                touches=touches, split=cfg.split, steps=cfg.sample_steps,
+                                                touches=touches, actions=cfg.actions, split=cfg.split,
+                                                steps=cfg.sample_steps,
                                                 seed=cfg.seed, previews=0, device=cfg.device, force=True,
                                                 refine_steps=0,  # the paper's rows: no test-time refinement
                                                 touch_points=cfg.touch_points))
@@ -143,7 +151,7 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
                      "diffusion": str(diffusions[key]), "reconstruction": str(rec),
                      "seconds": round(time.perf_counter() - t0, 1)})
         log(f"{row['row']}: CD {rows[-1]['cd_mean']:.4g} over {res.objects} objects")
-    cols = ["row", "mode", "cl", "fusion", "touch_points", "touches", "status", "objects", "empty", "cd_mean", "cd_median",
+    cols = ["row", "mode", "cl", "fusion", "touch_points", "touches", "actions", "status", "objects", "empty", "cd_mean", "cd_median",
             "paper_cd", "seconds", "diffusion", "reconstruction"]
     with open(out / "ablation.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

@@ -10,7 +10,8 @@ from t2s_data.choices import choice  # noqa: F401  (re-exported: the annotation 
 TOUCH_POINTS = ("charts", "oracle")  # fusion / refinement input: predicted charts, or GT patches (an oracle)
 STARTS = ("noise", "target")  # where a policy reconstruction's denoising starts (t2s_train.policy.env)
 REWARDS = ("ldiff", "cd")  # the policy's reward: Eq. 5 on L_diff, or the relative Chamfer drop
-ACTION_CHOICES = ("first", "spread")  # t2s-reconstruct --actions
+ACTION_CHOICES = ("first", "spread", "random")  # t2s-reconstruct --actions (random: seeded per object)
 METRICS = ("cd", "emd")  # t2s-eval --metric
 METRIC_FRAMES = ("canonical", "sim", "none")  # t2s-eval --frame
 CD_UNITS = ("activevt", "l2")  # t2s-eval --units
+GT_POINTS = ("auto", "stored", "mesh")  # t2s-eval --gt-points: a store's own GT points (import-activevt) or mesh samples

@@ -17,7 +17,7 @@ from ._cli_util import (
 )
 from t2s_data.cli_common import version_option
 
-from .choices import CD_UNITS, METRIC_FRAMES, METRICS, PRED_FRAMES, STARTS, TOUCH_POINTS, choice
+from .choices import ACTION_CHOICES, CD_UNITS, GT_POINTS, METRIC_FRAMES, METRICS, PRED_FRAMES, STARTS, TOUCH_POINTS, choice
 
 app = typer.Typer(no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
@@ -44,6 +44,10 @@ def root(
     approx: Optional[float] = typer.Option(None, "--approx", help="emd: APPROXIMATE auction, at most this much above the exact EMD"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N common objects only"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="folder: <metric>_per_object.csv, <metric>_summary.json, <metric>_hist.png"),
+    gt_points: choice(GT_POINTS) = typer.Option(
+        "auto", "--gt-points", help="ground-truth side: stored = the --gt store's own points (ActiveVT's 30,000 "
+                                    "from import-activevt), mesh = samples of its T-SDF's marching-cubes mesh; auto = "
+                                    "stored when the store has them"),
     version: bool = version_option(),
 ) -> None:
     """Evaluate reconstructions: `t2s-eval --metric cd|emd --pred P --gt G`, or a subcommand below."""
@@ -54,12 +58,13 @@ def root(
             console.print(f"[bold red]error:[/] --metric goes alone, not with the subcommand {escape(repr(ctx.invoked_subcommand))}")
             raise typer.Exit(2)
         return
-    _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out, pred_frame)
+    _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out, pred_frame,
+            gt_points)
 
 
 @guarded
 def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out,
-            pred_frame=None) -> None:
+            pred_frame=None, gt_points="auto") -> None:
     from rich.table import Table
 
     from t2s_data.cli_common import setup_logging
@@ -73,7 +78,7 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
                           "--gt demo.zarr), or a subcommand (t2s-eval --help)")
     cfg = MetricConfig(metric=metric, pred=pred.expanduser().absolute(), gt=gt.expanduser().absolute(), points=points,
                        frame=frame, units=units, draws=draws, seed=seed, fscore_threshold=fscore_threshold,
-                       approx_eps=approx, limit=limit, pred_frame=pred_frame).resolved()
+                       approx_eps=approx, limit=limit, pred_frame=pred_frame, gt_points=gt_points).resolved()
     setup_logging(False)  # the library's warnings (a prediction in another frame) on the console
     state: dict = {}
 
@@ -97,7 +102,7 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
               f"[bold]{a['median']:.5g}[/]" if a["count"] else "-")
     console.print(t)
     console.print(f"unit: [bold]{cfg.unit}[/]; {cfg.points} points per shape, {cfg.draws} draw(s), seed {cfg.seed}; "
-                  f"predictions read in {escape(s['pred_frame'])}")
+                  f"predictions read in {escape(s['pred_frame'])}; ground truth: {escape(s['gt_samples'])}")
     if s["frame_warnings"]:
         console.print(f"[yellow]{len(s['frame_warnings'])} prediction(s) look to be in another frame[/] than the ground "
                       "truth (warnings above); check --pred-frame")
@@ -159,7 +164,11 @@ def ablation(
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents, charts, views and grasps"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run that encoded the latents"),
     out: Path = typer.Option(..., "--out", "-o", help="folder: the runs, recon-*.zarr, ablation.csv / .json"),
-    touches: int = typer.Option(1, "--touches", "-n", help="grasps given to every row"),
+    touches: int = typer.Option(5, "--touches", "-n", help="grasps given to every row (the paper's ablation: 5)"),
+    actions: choice(ACTION_CHOICES) = typer.Option(
+        "random", "--actions", help="random: distinct grasps drawn per object, seeded by --seed and its id, the same "
+                                    "in every row (the paper's protocol); first / spread as in t2s-reconstruct"),
+    seed: int = typer.Option(0, "--seed", help="seed of the training runs, the samples and the random grasps"),
     split: str = typer.Option("test", "--split", help="objects reconstructed and scored"),
     diffusion_steps: int = typer.Option(60, "--diffusion-steps", help="optimiser steps of each diffusion (tiny)"),
     cl_steps: int = typer.Option(200, "--cl-steps", help="optimiser steps of the contrastive encoder (tiny)"),
@@ -181,10 +190,10 @@ def ablation(
         torch.set_num_threads(threads)
     rows = run(AblationConfig(store.expanduser().absolute(), vqvae.expanduser().absolute(),
                               out.expanduser().absolute(), touches, split, diffusion_steps, cl_steps, fusion_steps,
-                              sample_steps, device, touch_points=touch_points),
+                              sample_steps, device, seed=seed, touch_points=touch_points, actions=actions),
                log=lambda s: console.print(f"[dim]{s}[/]"))
     oracle = " — fusion rows on ORACLE (ground-truth) contacts" if touch_points == "oracle" else ""
-    t = Table(title=escape(f"ablation ({touches} grasps, {split}): {out}{oracle}"))
+    t = Table(title=escape(f"ablation ({touches} {actions} grasps, {split}): {out}{oracle}"))
     for col in ("row", "objects", "empty", "CD mean", "CD median", "paper (ABC)", "note"):
         t.add_column(col, justify="right")
     f = lambda v: "—" if v in (None, "") else f"{v:.4g}"  # noqa: E731

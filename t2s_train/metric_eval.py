@@ -21,7 +21,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .choices import CD_UNITS, METRIC_FRAMES, METRICS, PRED_FRAMES
+from .choices import CD_UNITS, GT_POINTS, METRIC_FRAMES, METRICS, PRED_FRAMES
 from .errors import ConfigError, StoreError
 
 log = logging.getLogger(__name__)
@@ -99,6 +99,7 @@ class StoreSource:
             self.stage = None
         a = g["sdf"].attrs
         r = g["sdf"].shape[1]
+        self.stored_points = False  # True: load() gives the store's gt_points (import-activevt), not mesh samples
         self.origin = np.asarray(a.get("grid_origin", [-1.0, -1.0, -1.0]), np.float64)
         self.voxel = float(a.get("voxel_size", 2.0 / (r - 1)))
         self.grid_box = (self.origin, self.origin + self.voxel * (r - 1))
@@ -133,6 +134,12 @@ class StoreSource:
                 err = str(self.g[f"errors/{self.stage}"][i])
             raise Degenerate(f"status/{self.stage} is not ok" + (f": {err}" if err else ""))
         sdf = np.asarray(self.g["sdf"][i], np.float32)
+        if self.stored_points:  # ActiveVT's own ground-truth points (canonical frame; docs/stores.md gt_points)
+            pts = np.asarray(self.g["gt_points"][i], np.float64)
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            if not len(pts):
+                raise Degenerate("gt_points holds no finite point")
+            return Shape(pts, None, sdf)
         try:
             v, f = marching_cubes_mesh(sdf, self.origin, self.voxel)
         except ValueError as exc:
@@ -247,6 +254,8 @@ class MetricConfig:
     limit: int | None = None
     jobs: int | None = None  # worker processes for objects; default: min(2, CPUs) from 4 objects on
     pred_frame: str | None = None  # frame of --pred files (PRED_FRAMES); None: canonical (store GT) / the GT files'
+    gt_points: str = "auto"  # GT_POINTS: stored = the GT store's gt_points (ActiveVT's 30,000, import-activevt);
+    # mesh = samples of the GT T-SDF's marching-cubes mesh; auto = stored when the GT store has them
 
     def resolved(self) -> "MetricConfig":
         m = self.metric
@@ -281,8 +290,11 @@ class MetricConfig:
             raise ConfigError(f"jobs must be ≥ 1, got {self.jobs}")
         if self.pred_frame is not None and self.pred_frame not in PRED_FRAMES:
             raise ConfigError(f"--pred-frame {self.pred_frame!r} is not known; available: {', '.join(PRED_FRAMES)}")
+        if self.gt_points not in GT_POINTS:
+            raise ConfigError(f"--gt-points {self.gt_points!r} is not known; available: {', '.join(GT_POINTS)}")
         return MetricConfig(m, self.pred, self.gt, points, frame, units, draws, self.seed,
-                            self.fscore_threshold, self.approx_eps, self.limit, self.jobs, self.pred_frame)
+                            self.fscore_threshold, self.approx_eps, self.limit, self.jobs, self.pred_frame,
+                            self.gt_points)
 
     @property
     def unit(self) -> str:
@@ -420,7 +432,34 @@ _POOL_STATE: tuple | None = None  # (cfg, pred_src, gt_src) of a worker process,
 
 def _init_worker(cfg: MetricConfig) -> None:
     global _POOL_STATE
-    _POOL_STATE = (cfg, open_source(cfg.pred), open_source(cfg.gt))
+    _POOL_STATE = (cfg, open_source(cfg.pred), _gt_source(cfg))
+
+
+def _gt_source(cfg: MetricConfig):
+    """The ground-truth source of a config whose ``gt_points`` is resolved (stored | mesh)."""
+    src = open_source(cfg.gt)
+    src.stored_points = cfg.gt_points == "stored"
+    return src
+
+
+def resolve_gt_points(cfg: MetricConfig, gt_src) -> str:
+    """stored or mesh: "auto" is stored when --gt is a store with `gt_points` (import-activevt)."""
+    has = gt_src.kind == "store" and "gt_points" in gt_src.g
+    if cfg.gt_points == "stored" and not has:
+        raise ConfigError(f"--gt-points stored: --gt {cfg.gt} has no `gt_points` array (only stores made by "
+                          "`t2s-data import-activevt` carry ActiveVT's ground-truth points); use mesh")
+    return "stored" if cfg.gt_points == "stored" or (cfg.gt_points == "auto" and has) else "mesh"
+
+
+def gt_points_label(cfg: MetricConfig, gt_src) -> str:
+    """What the ground-truth side samples, in words (the summary's and the report's)."""
+    if cfg.gt_points == "stored":
+        n = int(gt_src.g["gt_points"].shape[1])
+        return (f"the GT store's own ground-truth points (`gt_points`: ActiveVT's point_cloud_info, {n:,} per "
+                f"object; {min(cfg.points, n):,} used)")
+    if gt_src.kind == "store":
+        return f"{cfg.points:,} area-weighted samples of the GT T-SDF's marching-cubes mesh (level 0) per draw"
+    return f"{cfg.points:,} samples of the ground-truth files per draw (area-weighted on meshes)"
 
 
 def _evaluate_pooled(oid: str) -> dict[str, Any]:
@@ -461,6 +500,10 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         on_start: Callable[[int], None] | None = None) -> MetricResult:
     cfg = cfg.resolved()
     pred_src, gt_src = open_source(cfg.pred), open_source(cfg.gt)
+    from dataclasses import replace
+
+    cfg = replace(cfg, gt_points=resolve_gt_points(cfg, gt_src))
+    gt_src.stored_points = cfg.gt_points == "stored"
     pf = cfg.pred_frame
     if pf is not None and gt_src.kind != "store":
         raise ConfigError(f"--pred-frame {pf} maps predictions with a t2s store's per-object transforms; --gt "
@@ -501,6 +544,7 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         "metric": cfg.metric, "unit": cfg.unit, "frame": cfg.frame, "units": cfg.units,
         "exact": cfg.approx_eps is None, "points": cfg.points, "draws": cfg.draws, "seed": cfg.seed,
         "pred": str(cfg.pred), "gt": str(cfg.gt), "pred_kind": pred_src.kind, "gt_kind": gt_src.kind,
+        "gt_points": cfg.gt_points, "gt_samples": gt_points_label(cfg, gt_src),
         "objects": len(rows),
         "all": _stats([r["value"] for r in scored]),
         "ok_only": _stats([r["value"] for r in ok]),

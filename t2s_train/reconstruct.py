@@ -92,12 +92,22 @@ class ReconstructResult:
     previews: list[Path]
 
 
-def chosen_actions(n: int, total: int, how: str = "first") -> list[int]:
-    """The n actions used: 0…n−1 ("first") or round(i · total / n) ("spread", the Even policy without offset)."""
+def chosen_actions(n: int, total: int, how: str = "first", object_id: str | None = None, seed: int = 0) -> list[int]:
+    """The n actions used: 0…n−1 ("first"), round(i · total / n) ("spread", the Even policy without
+    offset), or n distinct actions drawn uniformly for each object ("random": the paper's ablation
+    protocol; seeded by (seed, crc32 of ``object_id``), so an object gets the same grasps in every run
+    and row, whatever else the store holds), in the order drawn."""
     if n > total:
         raise ConfigError(f"--touches {n} exceeds the store's {total} actions")
     if how == "first":
         return list(range(n))
+    if how == "random":
+        if object_id is None:
+            raise ValueError("actions='random' draws per object: give object_id")
+        import zlib
+
+        rng = np.random.default_rng([seed, zlib.crc32(object_id.encode())])
+        return [int(a) for a in rng.choice(total, size=n, replace=False)]
     return sorted({int(round(i * total / n)) % total for i in range(n)}) if n else []
 
 
@@ -140,7 +150,8 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
         raise ConfigError(f"--touches {cfg.touches}: the diffusion was trained with at most {max_grasps} grasps")
     n_actions = int(g["charts"].shape[1]) if "charts" in g else int(g["touch/grasp/status"].shape[1]) \
         if "touch/grasp/status" in g else 0
-    acts = chosen_actions(cfg.touches, n_actions, cfg.actions)
+    acts = chosen_actions(cfg.touches, n_actions, cfg.actions, object_id="", seed=cfg.seed)  # checks n (random:
+    # one draw; each object's own draw is in per_object below)
 
     ids_all = [str(x) for x in g["ids"][:]]
     sel = split_mask(g["split"][:], cfg.split)
@@ -159,13 +170,17 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     import zarr
 
     M = len(idx)
+    per_object = [chosen_actions(cfg.touches, n_actions, cfg.actions, object_id=ids_all[i], seed=cfg.seed)
+                  for i in idx]  # the actions of each reconstructed object (one list for first / spread)
     root = zarr.open_group(str(out), mode="w")
     root.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "gt_store": str(cfg.store),
                        "method": f"touch2shape-{mode}" + ("+fusion" if fusion is not None else "")
                        + (f"+refine{cfg.refine_steps}" if cfg.refine_steps > 0 else "")
                        + ("+oracle-contacts" if uses_points and cfg.touch_points == "oracle" else ""),
                        "touch_points": cfg.touch_points if uses_points else None,
-                       "settings": {**cfg.to_dict(), "mode": mode, "actions_used": acts,
+                       "settings": {**cfg.to_dict(), "mode": mode,
+                                    "actions_used": "per object (the actions array)" if cfg.actions == "random"
+                                    else acts,
                                     "vqvae": str(vq_path)}})
     ids_arr = root.create_array("ids", shape=(M,), dtype=str, chunks=(M,), dimension_names=["object"], fill_value="")
     ids_arr[:] = np.asarray([ids_all[i] for i in idx], dtype=object)
@@ -176,7 +191,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     act_arr = root.create_array("actions", shape=(M, max(len(acts), 1)), dtype="int32", chunks=(M, max(len(acts), 1)),
                                 fill_value=-1)
     if acts:
-        act_arr[:] = np.tile(np.asarray(acts, np.int32), (M, 1))
+        act_arr[:] = np.asarray(per_object, np.int32)
     status = np.zeros(M, np.uint8)
     errors = [""] * M
     previews: list[Path] = []
@@ -187,8 +202,9 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
             charts = [g["charts"][int(idx[r])] for r in rows] if "touch" in sources else None
             view = np.stack([np.asarray(g["view/rgb"][int(idx[r])]) for r in rows]) if "view" in sources else None
             need_pts = fusion is not None or (cfg.refine_steps > 0 and acts)
-            pts = [touch_points(g, int(idx[r]), acts, cfg.touch_points) for r in rows] if need_pts else None
-            sdf = pipe(charts=charts, view=view, actions=acts, steps=cfg.steps, guidance=cfg.guidance,
+            pts = [touch_points(g, int(idx[r]), per_object[r], cfg.touch_points) for r in rows] if need_pts else None
+            sdf = pipe(charts=charts, view=view, actions=[per_object[r] for r in rows], steps=cfg.steps,
+                       guidance=cfg.guidance,
                        seed=cfg.seed * 1_000_003 + int(idx[rows[0]]), touch_points=pts, grid=(origin, voxel),
                        refine=refine, refine_seed=cfg.seed + int(idx[rows[0]])).sdf
             for k, r in enumerate(rows):
@@ -241,7 +257,8 @@ def reconstruct(
     vqvae: Optional[Path] = typer.Option(None, "--vqvae", help="VQ-VAE run (default: the one the diffusion names)"),
     touches: int = typer.Option(5, "--touches", "-n", help="grasps given per object"),
     actions: choice(ACTION_CHOICES) = typer.Option("first", "--actions",
-                                                   help="first (actions 0…n−1) or spread (round(i·50/n))"),
+                                                   help="first (actions 0…n−1), spread (round(i·50/n)) or random (n "
+                                                        "distinct actions drawn per object, seeded by --seed and the id)"),
     split: str = typer.Option("test", "--split", help="train, val, test, all, or a comma list"),
     steps: int = typer.Option(50, "--steps", help="DDIM steps (PROTOCOLS.md: 100–200)"),
     guidance: float = typer.Option(1.0, "--guidance", help="classifier-free guidance scale s (1 = conditional only)"),

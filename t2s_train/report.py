@@ -90,6 +90,7 @@ class CurvePoint:
     unit: str
     pred: Path
     touch_points: str | None = None  # ``touch_input`` of the reconstruction store
+    gt_samples: str = ""  # what the ground-truth side of the CD sampled (metric_eval.gt_points_label)
 
 
 def touch_input(attrs: dict[str, Any]) -> str | None:
@@ -125,7 +126,7 @@ def read_curve(dirs: tuple[Path, ...]) -> list[CurvePoint]:
         pts.append(CurvePoint(int(settings["touches"]), int(s["objects"]), len(s.get("degenerate", [])),
                               float("nan") if a["mean"] is None else float(a["mean"]),
                               float("nan") if a["median"] is None else float(a["median"]), s["unit"], pred,
-                              touch_input(attrs)))
+                              touch_input(attrs), str(s.get("gt_samples", ""))))
     return sorted(pts, key=lambda p: p.grasps)
 
 
@@ -284,8 +285,10 @@ def write_report(cfg: ReportConfig) -> Path:
         points = read_curve(dirs)
         if len(curves) > 1 or label:
             lines += [f"### {label or 'reconstructions'}", ""]
+        gts = sorted({p.gt_samples for p in points if p.gt_samples})
         lines += [f"Chamfer distance of the reconstructions ({points[0].unit}); degenerate (empty) predictions are "
-                  "scored with the documented penalty and counted.", "",
+                  "scored with the documented penalty and counted."
+                  + (f" Ground truth: {'; '.join(gts)}." if gts else ""), "",
                   "| grasps | objects | degenerate | CD mean | CD median | ratio to 0 grasps | touch points |",
                   "|---:|---:|---:|---:|---:|---:|---|"]
         base = next((p.mean for p in points if p.grasps == 0), None)

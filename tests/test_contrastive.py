@@ -63,7 +63,7 @@ def view_run(env):
     r1 = run(_cfg(env, out, 1, ckpt_every=1))
     r2 = run(_cfg(env, out, 30))
     assert r1.step == 1 and r2.resumed_from == 1 and r2.step == 30
-    assert r2.preview is not None and r2.preview.is_file()  # every run writes preview PNGs (README)
+    assert list(out.glob("preview-step-*.png"))  # every run writes preview PNGs (README)
     return out
 
 

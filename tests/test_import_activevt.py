@@ -221,3 +221,49 @@ def test_inconsistent_finger_files_fail_the_object(imported, tmp_path):
     with pytest.raises(av.ActiveVTDataError, match="no grasp_info/0002/"):
         av.read_object(copy, "0002")
 
+
+
+def test_chamfer_against_activevt_gt_points(imported, tmp_path):
+    """An imported store scores CDs against ActiveVT's own GT points (issue 16: Table 1's protocol);
+    --gt-points mesh samples the T-SDF's mesh instead; a store without them refuses `stored`."""
+    import json
+
+    from scipy.spatial import cKDTree
+
+    from t2s_train.errors import ConfigError
+    from t2s_train.metric_eval import MetricConfig, StoreSource, _seed
+    from t2s_train.metric_eval import run as run_metric
+    from t2s_train.metric_eval import write
+
+    _, store, _, _, _ = imported
+    g = zarr.open_group(str(store), mode="r")
+    n_gt = g["gt_points"].shape[1]
+    cfg = MetricConfig("cd", store, store, points=n_gt, frame="canonical", units="l2", draws=2, jobs=1)
+    res = run_metric(cfg)
+    assert res.summary["gt_points"] == "stored" and "gt_points" in res.summary["gt_samples"]
+    src = StoreSource(store)
+    ok_rows = [r for r in res.rows if r["status"] == "ok"]
+    assert ok_rows
+    for row in ok_rows:  # brute force: the prediction's samples against exactly the stored points
+        i = src.index[row["id"]]
+        gt = np.asarray(g["gt_points"][i], np.float64)
+        vals = []
+        for d in range(2):
+            p = src.load(row["id"]).sample(n_gt, _seed(0, row["id"], d, 0))
+            d1, _ = cKDTree(gt).query(p)
+            d2, _ = cKDTree(p).query(gt)
+            vals.append((d1 ** 2).mean() + (d2 ** 2).mean())
+        assert row["value"] == pytest.approx(np.mean(vals), rel=1e-9)
+    mesh = run_metric(MetricConfig("cd", store, store, points=2000, frame="canonical", units="l2", draws=1,
+                                   jobs=1, gt_points="mesh"))
+    assert mesh.summary["gt_points"] == "mesh" and "marching-cubes" in mesh.summary["gt_samples"]
+    # the same T-SDF on both sides, sampled twice: a smaller CD than against ActiveVT's points
+    # (the 16³ T-SDF's mesh is not exactly their surface)
+    assert mesh.summary["all"]["mean"] < res.summary["all"]["mean"]
+    write(res, tmp_path / "cd")
+    assert json.loads((tmp_path / "cd" / "cd_summary.json").read_text())["summary"]["gt_points"] == "stored"
+    plain = tmp_path / "plain.zarr"  # a store without gt_points: auto = mesh, stored is refused
+    run_sdf(SdfConfig(dataset="demo", store=plain, data=DatasetConfig(limit=1), resolution=16), SERIAL)
+    assert run_metric(MetricConfig("cd", plain, plain, points=500, jobs=1)).summary["gt_points"] == "mesh"
+    with pytest.raises(ConfigError, match="gt_points"):
+        run_metric(MetricConfig("cd", plain, plain, points=500, jobs=1, gt_points="stored"))

@@ -376,7 +376,7 @@ def test_fusion_training_reduces_loss(env, tmp_path):
                                        lr=3e-3, device="cpu", val_every=24, ckpt_every=12, log_every=1)
     res = run(cfg)
     assert res.step == 24 and (tmp_path / "fu" / "step-000000012.ckpt").is_file()
-    assert res.preview is not None and res.preview.is_file()  # every run writes preview PNGs (README)
+    assert list((tmp_path / "fu").glob("preview-step-*.png"))  # every run writes preview PNGs (README)
     run_ = load_run(tmp_path / "fu")
     model, payload = run_.model, run_.payload
     vq = load_run(env["vq"], kind="vqvae").model
@@ -586,6 +586,45 @@ def test_pipeline_reproduces_t2s_reconstruct(env, diff_run, fu_run, tmp_path):
                 np.testing.assert_array_equal(decode_with(pipe.vqvae, res.latents).numpy()[0], want)
     other = pipe(charts=g["charts"][obj:obj + 1], actions=acts, steps=3, seed=seed, decode=False)
     assert other.sdf is None and not torch.equal(other.latents, res.latents)
+
+
+def test_random_actions_are_drawn_per_object_and_reproduce_the_pipeline(env, diff_run, fu_run, tmp_path):
+    """actions="random" (the paper's ablation protocol): distinct actions per object, seeded by (seed, id),
+    stored per row; each row equals the pipeline given that object's own actions."""
+    import zarr
+
+    from t2s_train.data import grid_of, touch_points
+    from t2s_train.errors import ConfigError
+    from t2s_train.inference import Touch2ShapePipeline
+    from t2s_train.reconstruct import ReconstructConfig, chosen_actions, run
+
+    draws = {oid: chosen_actions(5, 50, "random", object_id=oid, seed=0) for oid in ("a/1", "a/2", "b/1")}
+    assert all(len(set(a)) == 5 and all(0 <= x < 50 for x in a) for a in draws.values())
+    assert len({tuple(a) for a in draws.values()}) == 3  # objects differ
+    assert chosen_actions(5, 50, "random", object_id="a/1", seed=0) == draws["a/1"]  # reproducible
+    assert chosen_actions(5, 50, "random", object_id="a/1", seed=1) != draws["a/1"]  # the seed matters
+    assert sorted(chosen_actions(50, 50, "random", object_id="a/1")) == list(range(50))
+    with pytest.raises(ConfigError):
+        chosen_actions(51, 50, "random", object_id="a/1")
+
+    out, seed = tmp_path / "rand.zarr", 2
+    run(ReconstructConfig(env["store"], diff_run, out, fusion=fu_run, touches=2, actions="random", split="all",
+                          steps=2, seed=seed, previews=0, device="cpu", batch_size=2, limit=3))
+    r = zarr.open_group(str(out), mode="r")
+    ids = [str(i) for i in r["ids"][:]]
+    acts = r["actions"][:]
+    assert [list(a) for a in acts] == [chosen_actions(2, 50, "random", object_id=i, seed=seed) for i in ids]
+    assert len({tuple(a) for a in acts}) == len(ids) > 1
+    g = zarr.open_group(str(env["store"]), mode="r")
+    origin, voxel, _ = grid_of(g)
+    gids = [str(i) for i in g["ids"][:]]
+    pipe = Touch2ShapePipeline.from_runs(diff_run, fusion=fu_run)
+    j = gids.index(ids[1])  # the second object of the first batch: its own actions, its batch's seed
+    res = pipe(charts=g["charts"][[gids.index(ids[0]), j]], actions=[list(acts[0]), list(acts[1])], steps=2,
+               seed=seed * 1_000_003 + gids.index(ids[0]),
+               touch_points=[touch_points(g, gids.index(ids[0]), list(acts[0])), touch_points(g, j, list(acts[1]))],
+               grid=(origin, voxel))
+    np.testing.assert_array_equal(res.sdf[1], r["sdf"][1])
 
 
 def test_reconstruct_refine_steps_fit_the_touch_points(env, diff_run, tmp_path):
