@@ -126,6 +126,30 @@ def test_touchcnn_shapes_and_bad_input():
         get_preset("huge")
 
 
+def test_paper_touchcnn_is_activevts_architecture():
+    """The paper preset = ActiveVT's touch-chart CNN (pterotactyl/reconstruction/touch/model.py): six blocks
+    of three 5×5 convs, the first of stride 2, widths 16, 32, 32, 64, 128, 128, the last conv without
+    BN/ReLU, the 128 × 2 × 2 map flattened to 512, MLP 512 → 256 → 128 → 75."""
+    from torch import nn
+
+    from t2s_train.models.touchcnn import TouchCNN, get_preset
+
+    m = TouchCNN(get_preset("paper"))
+    convs = [x for x in m.encoder if isinstance(x, nn.Conv2d)]
+    want, c_in = [], 3
+    for c in (16, 32, 32, 64, 128, 128):
+        want += [((c, c_in, 5, 5), 2), ((c, c, 5, 5), 1), ((c, c, 5, 5), 1)]
+        c_in = c
+    assert [(tuple(x.weight.shape), x.stride[0]) for x in convs] == want
+    assert sum(isinstance(x, nn.BatchNorm2d) for x in m.encoder) == 17  # all but after the last conv
+    assert isinstance(m.encoder[-1], nn.Flatten) and m.encoder[-2] is convs[-1]
+    lin = [x for x in (*m.head, m.out) if isinstance(x, nn.Linear)]
+    assert [tuple(x.weight.shape) for x in lin] == [(256, 512), (128, 256), (75, 128)]
+    feats = m.encoder(torch.rand(2, 3, 121, 121))
+    assert feats.shape == (2, 512)
+    assert m(torch.rand(2, 3, 121, 121)).shape == (2, 25, 3)
+
+
 def test_training_steps_reduce_the_loss():
     from t2s_train.models.touchcnn import TouchCNN, get_preset
     from t2s_train.recipes.touchcnn import chart_chamfer_mm2

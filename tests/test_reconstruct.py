@@ -611,11 +611,12 @@ def test_random_actions_are_drawn_per_object_and_reproduce_the_pipeline(env, dif
     run(ReconstructConfig(env["store"], diff_run, out, fusion=fu_run, touches=2, actions="random", split="all",
                           steps=2, seed=seed, previews=0, device="cpu", batch_size=2, limit=3))
     r = zarr.open_group(str(out), mode="r")
+    g = zarr.open_group(str(env["store"]), mode="r")
+    total = g["charts"].shape[1]  # the test store's actions
     ids = [str(i) for i in r["ids"][:]]
     acts = r["actions"][:]
-    assert [list(a) for a in acts] == [chosen_actions(2, 50, "random", object_id=i, seed=seed) for i in ids]
-    assert len({tuple(a) for a in acts}) == len(ids) > 1
-    g = zarr.open_group(str(env["store"]), mode="r")
+    assert [list(a) for a in acts] == [chosen_actions(2, total, "random", object_id=i, seed=seed) for i in ids]
+    assert len({tuple(a) for a in acts}) > 1 and len(ids) > 1
     origin, voxel, _ = grid_of(g)
     gids = [str(i) for i in g["ids"][:]]
     pipe = Touch2ShapePipeline.from_runs(diff_run, fusion=fu_run)

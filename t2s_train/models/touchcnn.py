@@ -34,6 +34,10 @@ class TouchCNNConfig:
     hidden: tuple[int, ...] = (256, 128)
     n_verts: int = 25  # chart vertices (5 × 5)
     offset_unit_m: float = 1e-3
+    convs_per_block: int = 1  # 5×5 convs per block (the first of stride 2), BN + ReLU after each; ActiveVT: 3
+    pool: str = "avg"  # "avg": global average pool → Linear(channels[-1], features) → ReLU; "flatten": the last
+    # feature map flattened (ActiveVT: 128 × 2 × 2 = 512 at 121²), no Linear before the MLP
+    last_activation: bool = True  # False: the last block's last conv has no BN + ReLU (ActiveVT's last=True)
 
     def validate(self) -> None:
         if not self.channels or any(c < 1 for c in self.channels):
@@ -42,6 +46,18 @@ class TouchCNNConfig:
             raise ConfigError(f"kernel must be odd and ≥ 1, got {self.kernel}")
         if self.features < 1 or any(h < 1 for h in self.hidden) or self.n_verts < 1 or self.image_size < 8:
             raise ConfigError(f"features, hidden sizes, n_verts ≥ 1 and image_size ≥ 8 expected, got {self}")
+        if self.convs_per_block < 1 or self.pool not in POOLS:
+            raise ConfigError(f"convs_per_block ≥ 1 and pool in {POOLS} expected, got {self.convs_per_block}, "
+                              f"{self.pool!r}")
+
+    def encoder_size(self) -> int:
+        """The encoder's output features: ``features`` (avg pool) or channels × s² of the last map (flatten)."""
+        if self.pool == "avg":
+            return self.features
+        s = self.image_size
+        for _ in self.channels:
+            s = (s + 1) // 2  # stride 2, padding kernel // 2
+        return self.channels[-1] * s * s
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -61,8 +77,14 @@ class TouchCNNConfig:
         return cls(**kw)
 
 
+POOLS = ("avg", "flatten")
+
 PRESETS: dict[str, TouchCNNConfig] = {
-    "paper": TouchCNNConfig(),
+    # paper: ActiveVT's touch-chart CNN (pterotactyl/reconstruction/touch/model.py, which Touch2Shape reuses):
+    # six blocks of three 5×5 convs (16, 32, 32, 64, 128, 128 channels), the 128 × 2 × 2 map flattened to 512,
+    # MLP 512 → 256 → 128 → 75
+    "paper": TouchCNNConfig(channels=(16, 32, 32, 64, 128, 128), convs_per_block=3, pool="flatten",
+                            last_activation=False),
     # tiny: the same six blocks with 8–64 channels, trains in minutes on 2 CPU cores; outputs in cm so
     # that Adam's per-step change of the last layer (≈ lr × unit) moves a chart by 0.1 mm, not 1 µm
     "tiny": TouchCNNConfig(channels=(8, 16, 32, 32, 64, 64), features=64, hidden=(64, 32), offset_unit_m=1e-2),
@@ -84,13 +106,20 @@ class TouchCNN(nn.Module):
         config.validate()
         self.config = config
         blocks, c_in = [], config.in_channels
-        for c in config.channels:
-            blocks += [nn.Conv2d(c_in, c, config.kernel, stride=2, padding=config.kernel // 2, bias=False),
-                       nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+        for b, c in enumerate(config.channels):
+            for k in range(config.convs_per_block):
+                bare = not config.last_activation and b == len(config.channels) - 1 and k == config.convs_per_block - 1
+                blocks.append(nn.Conv2d(c_in if k == 0 else c, c, config.kernel, stride=2 if k == 0 else 1,
+                                        padding=config.kernel // 2, bias=bare))
+                if not bare:
+                    blocks += [nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
             c_in = c
-        self.encoder = nn.Sequential(*blocks, nn.AdaptiveAvgPool2d(1), nn.Flatten(),
-                                     nn.Linear(c_in, config.features), nn.ReLU(inplace=True))
-        mlp, h_in = [], config.features
+        if config.pool == "avg":
+            tail = [nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(c_in, config.features), nn.ReLU(inplace=True)]
+        else:
+            tail = [nn.Flatten()]
+        self.encoder = nn.Sequential(*blocks, *tail)
+        mlp, h_in = [], config.encoder_size()
         for h in config.hidden:
             mlp += [nn.Linear(h_in, h), nn.ReLU(inplace=True)]
             h_in = h
