@@ -17,7 +17,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -123,13 +123,27 @@ def _resample(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarra
     return points[np.sort(idx)]
 
 
-def simulate_object(V_sim: np.ndarray, F: np.ndarray, cfg: TouchConfig, object_id: str) -> ObjectTouches:
-    """Simulate every touch of one object (simulator frame in, simulator frame out)."""
+def simulate_object(V_sim: np.ndarray, F: np.ndarray, cfg: TouchConfig, object_id: str,
+                    actions: Sequence[int] | None = None) -> ObjectTouches:
+    """Simulate every touch of one object (simulator frame in, simulator frame out).
+
+    ``actions`` (grasp mode only): simulate just these actions of the 50-action sphere, in this order
+    (the arrays' leading axis is then ``len(actions)``); each gives what the full set gives for that
+    action (the patch resampling is seeded by the action's own index)."""
     from ..sensor import DepthRenderer, backproject, contact_mask
     from ..sim import Hand, ObjectWorld, hand_pose, hull_planes, poke_contact, ray_hull
     from ..sphere import action_directions, poke_directions, tangent_frame
 
     A, Fn = cfg.shape
+    acts = list(range(A))
+    if actions is not None:
+        if cfg.mode != "grasp":
+            raise ConfigError("a subset of actions is for grasps; pokes are drawn per object (--pokes)")
+        acts = [int(a) for a in actions]
+        bad = [a for a in acts if not 0 <= a < A]
+        if bad or not acts:
+            raise ConfigError(f"grasp actions must be in [0, {A - 1}], got {list(actions)}")
+        A = len(acts)
     S, K = cfg.sensor.size, cfg.patch_points
     status = np.full((A, Fn), NO_INTERSECTION, np.uint8)
     pos = np.zeros((A, Fn, 3))
@@ -142,7 +156,8 @@ def simulate_object(V_sim: np.ndarray, F: np.ndarray, cfg: TouchConfig, object_i
             hand = Hand(world, cfg.hand, cfg.grasp)
             hp, hr = np.zeros((A, 3)), np.zeros((A, 3, 3))
             joints = np.zeros((A, Fn))
-            for a, p in enumerate(action_directions()):
+            directions = action_directions()
+            for a, p in enumerate(directions[acts]):
                 hit = ray_hull(cfg.grasp.ray_distance * p, -p, planes)
                 if hit is None:
                     continue  # no intersection: status 0, poses zero
@@ -182,7 +197,7 @@ def simulate_object(V_sim: np.ndarray, F: np.ndarray, cfg: TouchConfig, object_i
         count[a, f] = n
         status[a, f] = TOUCH if n >= cfg.contact_pixels else NO_TOUCH
         if n:
-            rng = np.random.default_rng([cfg.seed, zlib.crc32(object_id.encode()), int(a), int(f)])
+            rng = np.random.default_rng([cfg.seed, zlib.crc32(object_id.encode()), acts[int(a)], int(f)])
             points[a, f] = _resample(backproject(depth[a, f], pos[a, f], rot[a, f], cfg.sensor), K, rng)
     return ObjectTouches(status, pos, rot, depth, points, count, extra)
 
