@@ -21,9 +21,10 @@ frame; ``Frames`` maps them to the simulator frame (metres) and to the mesh file
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence, Union
+from typing import Any, Union
 
 import numpy as np
 
@@ -32,8 +33,21 @@ from .status_codes import OK
 
 log = logging.getLogger(__name__)
 
-__all__ = ["open_store", "Store", "Frames", "TSDF", "Touches", "Charts", "Latents", "View", "SimulatedGrasps",
-           "simulate_grasp", "TOUCH", "NO_TOUCH", "NO_INTERSECTION"]
+__all__ = [
+    "NO_INTERSECTION",
+    "NO_TOUCH",
+    "TOUCH",
+    "TSDF",
+    "Charts",
+    "Frames",
+    "Latents",
+    "SimulatedGrasps",
+    "Store",
+    "Touches",
+    "View",
+    "open_store",
+    "simulate_grasp",
+]
 
 NO_INTERSECTION, NO_TOUCH, TOUCH = 0, 1, 2
 """Touch status codes of `touch/<mode>/status` and of a chart's status channel."""
@@ -390,11 +404,12 @@ class Store:
         return View(self.ids[i], np.asarray(arr[i], np.uint8), cam)
 
 
-def open_store(location: Union[str, Path]) -> Store:
+def open_store(location: str | Path) -> Store:
     """Open a t2s store for reading: a folder (``str`` or ``Path``) or an fsspec URL (``str`` with ``://``).
 
     StoreError when it is not a t2s store (or is damaged: run `t2s-data verify`)."""
-    from .store import open_store as _open, store_location
+    from .store import open_store as _open
+    from .store import store_location
 
     loc = store_location(location)
     return Store(loc, _open(loc, "r"))
@@ -444,10 +459,10 @@ def simulate_grasp(mesh: MeshLike, actions: int | Sequence[int] = 0, *, normalis
     from .normalize import normalise
     from .sensor import SensorConfig, dequantise_depth, quantise_depth
     from .sim import GraspConfig
-    from .stages.touch import TouchConfig, simulate_object, sim_to_canonical
+    from .stages.touch import TouchConfig, sim_to_canonical, simulate_object
 
     acts = [int(actions)] if isinstance(actions, (int, np.integer)) else [int(a) for a in actions]
-    cfg = TouchConfig(store=Path("."), mode="grasp", patch_points=patch_points, min_contact_pixels=min_contact_pixels,
+    cfg = TouchConfig(store="", mode="grasp", patch_points=patch_points, min_contact_pixels=min_contact_pixels,
                       seed=seed, max_faces=max_faces, sensor=sensor or SensorConfig(), hand=hand or HandConfig(),
                       grasp=grasp or GraspConfig())
     cfg.validate()

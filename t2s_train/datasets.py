@@ -22,8 +22,9 @@ The Zarr group is opened lazily, also in each worker. ``SdfDataset``, ``LatentDa
 from __future__ import annotations
 
 import zlib
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,7 +35,7 @@ from t2s_data.store import OK, open_store
 from . import data as _data
 from .errors import ConfigError, StoreError
 
-__all__ = ["TSDFDataset", "ChartDataset", "LatentDataset", "ViewDataset", "TouchDataset"]
+__all__ = ["ChartDataset", "LatentDataset", "TSDFDataset", "TouchDataset", "ViewDataset"]
 
 
 def _ids(g) -> list[str]:

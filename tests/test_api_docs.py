@@ -13,7 +13,7 @@ DOC = Path(__file__).parent.parent / "docs" / "api.md"
 def code_blocks(text: str) -> list[tuple[int, str]]:
     """(first line number, source) of every ```python block of a markdown text."""
     out = []
-    for m in re.finditer(r"^```python\n(.*?)^```", text, flags=re.S | re.M):
+    for m in re.finditer(r"^```python\n(.*?)^```", text, flags=re.DOTALL | re.MULTILINE):
         out.append((text[: m.start()].count("\n") + 2, m.group(1)))
     return out
 
