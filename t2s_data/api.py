@@ -149,6 +149,8 @@ class Touches:
     hand_rot: np.ndarray | None = None  # grasp: (A, 3, 3) float32, hand axes as columns, z = approach
     joint_angles: np.ndarray | None = None  # grasp: (A, F) float32 rad where each finger stopped
     rgb: np.ndarray | None = field(default=None, repr=False)  # (A, F, S, S, 3) uint8 when stored (ActiveVT import)
+    direction: np.ndarray | None = None  # poke: (P, 3) float32 unit start direction from the bbox centre (sim frame)
+    travel: np.ndarray | None = None  # poke: (P,) float32 sim metres the pad travelled
     frame: str = "canonical"
     units: str = "canonical (depth: metres)"
 
@@ -370,7 +372,8 @@ class Store:
             sensor_pos=read("sensor_pos", np.float32), sensor_rot=read("sensor_rot", np.float32),
             depth=None if depth is None else dequantise_depth(depth),
             points=read("points", np.float32), points_count=read("points_count", np.int32),
-            hand_pos=read("hand_pos"), hand_rot=read("hand_rot"), joint_angles=read("joint_angles"), rgb=read("rgb"))
+            hand_pos=read("hand_pos"), hand_rot=read("hand_rot"), joint_angles=read("joint_angles"), rgb=read("rgb"),
+            direction=read("direction"), travel=read("travel"))
 
     def charts(self, object_id: str | int, source: str = "checkpoint", mode: str = "grasp") -> Charts:
         """The object's cached touch charts (``t2s-data charts``): ``source`` checkpoint (TouchCNN's,

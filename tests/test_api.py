@@ -27,6 +27,7 @@ def store(tmp_path_factory, one_thread_module) -> Path:
     path = work / "s.zarr"
     assert sdf.run(sdf.SdfConfig("demo", path, DatasetConfig(limit=3)), INLINE).ok == 3
     touch.run(touch.TouchConfig(path, mode="grasp"), INLINE)
+    touch.run(touch.TouchConfig(path, mode="poke", pokes=4), INLINE)
     view.run(view.ViewConfig(path, size=32), INLINE)
     charts.run(charts.ChartsConfig(path, source="points", device="cpu"), INLINE)
     vqvae.run(vqvae.TrainConfig.for_preset("tiny", path, work / "vq", steps=1, device="cpu", preview_objects=0))
@@ -55,6 +56,10 @@ def test_store_readers_return_the_stored_values(store):
                      "joint_angles"):
             np.testing.assert_array_equal(getattr(tc, name), g[f"touch/grasp/{name}"][i], err_msg=name)
         np.testing.assert_allclose(tc.depth, g["touch/grasp/depth"][i] * 1e-6, rtol=1e-12)
+        pk = s.touches(oid, mode="poke")
+        assert pk.status.shape == (4, 1) and pk.hand_pos is None
+        for name in ("status", "sensor_pos", "sensor_rot", "points", "points_count", "direction", "travel"):
+            np.testing.assert_array_equal(getattr(pk, name), g[f"touch/poke/{name}"][i], err_msg=name)
         ch = s.charts(oid, source="points")
         np.testing.assert_array_equal(ch.raw, g["charts_points"][i])
         np.testing.assert_array_equal(ch.status, g["touch/grasp/status"][i])
@@ -95,8 +100,10 @@ def test_readers_refuse_what_is_not_there(store):
         s.sdf("nope")
     with pytest.raises(StoreError, match="t2s-data charts"):
         s.charts(0)  # TouchCNN charts were never computed
-    with pytest.raises(StoreError, match="render-touch"):
-        s.touches(0, mode="poke")
+    with pytest.raises(StoreError, match="--ground-truth"):
+        s.charts(0, source="ground-truth")
+    with pytest.raises(ConfigError, match="grasp or poke"):
+        s.touches(0, mode="press")
     with pytest.raises(StoreError, match="out of range"):
         s.sdf(3)
     with pytest.raises(StoreError, match="not a t2s store"):
@@ -191,6 +198,9 @@ def test_touch_stream_values_and_each_pair_once_across_workers(store):
         np.testing.assert_allclose(b["depth"].numpy(), depth, rtol=1e-6)
         np.testing.assert_array_equal(b["tactile"].numpy(), tactile_rgb(depth))
         assert b["id"] == str(g["ids"][j]) and b["tactile"].dtype == torch.uint8
+    pokes = [(int(b["index"]), int(b["action"])) for b in DataLoader(TouchDataset(store, mode="poke"), batch_size=None,
+                                                                      num_workers=2)]
+    assert sorted(pokes) == [(j, p) for j in range(3) for p in range(4)]
     # a subset of actions, only pairs with a touch, shuffled, over two workers
     sub = TouchDataset(store, actions=[0, 10, 20, 30, 40], valid_only=True, shuffle=True, seed=3)
     keys = [(int(b["index"]), int(b["action"])) for b in DataLoader(sub, batch_size=None, num_workers=2)]
