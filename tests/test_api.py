@@ -242,3 +242,11 @@ def test_a_reconstruction_store_reads_its_tsdfs(tmp_path):
         s.sdf("b/2")
     with pytest.raises(StoreError, match="gt_store"):
         s.frames("a/1")
+
+
+def test_a_store_url_reads_like_its_folder(store):
+    by_url = api.open_store(store.resolve().as_uri())  # file:///…/s.zarr through fsspec
+    by_path = api.open_store(store)
+    assert by_url.ids == by_path.ids and isinstance(by_url.location, str)
+    np.testing.assert_array_equal(by_url.sdf(2).values, by_path.sdf(2).values)
+    np.testing.assert_array_equal(by_url.touches(2).depth, by_path.touches(2).depth)
