@@ -15,29 +15,40 @@ from ._cli_util import (
     guarded,
     simulate_config,
 )
+from t2s_data.cli_common import version_option
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Evaluate reconstructions and policies.")
+from .choices import ACTION_CHOICES, CD_UNITS, GT_POINTS, METRIC_FRAMES, METRICS, PRED_FRAMES, STARTS, TOUCH_POINTS, choice
+
+app = typer.Typer(no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
 
 @app.callback(invoke_without_command=True)
 def root(
     ctx: typer.Context,
-    metric: Optional[str] = typer.Option(None, "--metric", "-m", help="cd (Chamfer) or emd (TouchSDF EMD) between --pred and --gt"),
+    metric: Optional[choice(METRICS)] = typer.Option(None, "--metric", "-m",
+                                                     help="cd (Chamfer) or emd (TouchSDF EMD) between --pred and --gt"),
     pred: Optional[Path] = typer.Option(None, "--pred", help="reconstruction store, t2s store, or folder of meshes / point clouds"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="t2s store with T-SDFs, or folder of meshes / point clouds"),
     points: Optional[int] = typer.Option(None, "--points", "-n", help="samples per shape and draw [cd 30000, emd 2048]"),
-    frame: Optional[str] = typer.Option(None, "--frame", help="canonical, sim or none [sim for cd activevt, else canonical]"),
-    pred_frame: str | None = typer.Option(None, "--pred-frame",
+    frame: Optional[choice(METRIC_FRAMES)] = typer.Option(
+        None, "--frame", help="frame of the comparison [sim for cd activevt, else canonical]"),
+    pred_frame: Optional[choice(PRED_FRAMES)] = typer.Option(None, "--pred-frame",
                                              help="frame of --pred mesh / point-cloud files against a store --gt: "
                                                   "canonical, sim (simulator metres) or source (the input mesh "
                                                   "files' units), mapped with the GT store's norm_* / sim_* [canonical]"),
-    units: Optional[str] = typer.Option(None, "--units", help="cd: activevt (9000 × squared, sim metres) or l2 [activevt]"),
+    units: Optional[choice(CD_UNITS)] = typer.Option(None, "--units",
+                                                     help="cd: activevt (9000 × squared, sim metres) or l2 [activevt]"),
     draws: Optional[int] = typer.Option(None, "--draws", help="seeded sampling draws averaged [cd 3, emd 1]"),
     seed: int = typer.Option(0, "--seed", help="sampling seed"),
     fscore_threshold: Optional[float] = typer.Option(None, "--fscore-threshold", help="also F-score at this distance (frame units)"),
     approx: Optional[float] = typer.Option(None, "--approx", help="emd: APPROXIMATE auction, at most this much above the exact EMD"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N common objects only"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="folder: <metric>_per_object.csv, <metric>_summary.json, <metric>_hist.png"),
+    gt_points: choice(GT_POINTS) = typer.Option(
+        "auto", "--gt-points", help="ground-truth side: stored = the --gt store's own points (ActiveVT's 30,000 "
+                                    "from import-activevt), mesh = samples of its T-SDF's marching-cubes mesh; auto = "
+                                    "stored when the store has them"),
+    version: bool = version_option(),
 ) -> None:
     """Evaluate reconstructions: `t2s-eval --metric cd|emd --pred P --gt G`, or a subcommand below."""
     if ctx.invoked_subcommand is not None:
@@ -47,12 +58,13 @@ def root(
             console.print(f"[bold red]error:[/] --metric goes alone, not with the subcommand {escape(repr(ctx.invoked_subcommand))}")
             raise typer.Exit(2)
         return
-    _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out, pred_frame)
+    _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out, pred_frame,
+            gt_points)
 
 
 @guarded
 def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshold, approx, limit, out,
-            pred_frame=None) -> None:
+            pred_frame=None, gt_points="auto") -> None:
     from rich.table import Table
 
     from t2s_data.cli_common import setup_logging
@@ -66,7 +78,7 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
                           "--gt demo.zarr), or a subcommand (t2s-eval --help)")
     cfg = MetricConfig(metric=metric, pred=pred.expanduser().absolute(), gt=gt.expanduser().absolute(), points=points,
                        frame=frame, units=units, draws=draws, seed=seed, fscore_threshold=fscore_threshold,
-                       approx_eps=approx, limit=limit, pred_frame=pred_frame).resolved()
+                       approx_eps=approx, limit=limit, pred_frame=pred_frame, gt_points=gt_points).resolved()
     setup_logging(False)  # the library's warnings (a prediction in another frame) on the console
     state: dict = {}
 
@@ -90,7 +102,7 @@ def _metric(metric, pred, gt, points, frame, units, draws, seed, fscore_threshol
               f"[bold]{a['median']:.5g}[/]" if a["count"] else "-")
     console.print(t)
     console.print(f"unit: [bold]{cfg.unit}[/]; {cfg.points} points per shape, {cfg.draws} draw(s), seed {cfg.seed}; "
-                  f"predictions read in {escape(s['pred_frame'])}")
+                  f"predictions read in {escape(s['pred_frame'])}; ground truth: {escape(s['gt_samples'])}")
     if s["frame_warnings"]:
         console.print(f"[yellow]{len(s['frame_warnings'])} prediction(s) look to be in another frame[/] than the ground "
                       "truth (warnings above); check --pred-frame")
@@ -152,13 +164,17 @@ def ablation(
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents, charts, views and grasps"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run that encoded the latents"),
     out: Path = typer.Option(..., "--out", "-o", help="folder: the runs, recon-*.zarr, ablation.csv / .json"),
-    touches: int = typer.Option(1, "--touches", "-n", help="grasps given to every row"),
+    touches: int = typer.Option(5, "--touches", "-n", help="grasps given to every row (the paper's ablation: 5)"),
+    actions: choice(ACTION_CHOICES) = typer.Option(
+        "random", "--actions", help="random: distinct grasps drawn per object, seeded by --seed and its id, the same "
+                                    "in every row (the paper's protocol); first / spread as in t2s-reconstruct"),
+    seed: int = typer.Option(0, "--seed", help="seed of the training runs, the samples and the random grasps"),
     split: str = typer.Option("test", "--split", help="objects reconstructed and scored"),
     diffusion_steps: int = typer.Option(60, "--diffusion-steps", help="optimiser steps of each diffusion (tiny)"),
     cl_steps: int = typer.Option(200, "--cl-steps", help="optimiser steps of the contrastive encoder (tiny)"),
     fusion_steps: int = typer.Option(300, "--fusion-steps", help="optimiser steps of the fusion decoder (tiny)"),
     sample_steps: int = typer.Option(50, "--sample-steps", help="DDIM steps"),
-    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    touch_points: choice(TOUCH_POINTS) = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
     threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
 ) -> None:
@@ -174,10 +190,10 @@ def ablation(
         torch.set_num_threads(threads)
     rows = run(AblationConfig(store.expanduser().absolute(), vqvae.expanduser().absolute(),
                               out.expanduser().absolute(), touches, split, diffusion_steps, cl_steps, fusion_steps,
-                              sample_steps, device, touch_points=touch_points),
+                              sample_steps, device, seed=seed, touch_points=touch_points, actions=actions),
                log=lambda s: console.print(f"[dim]{s}[/]"))
     oracle = " — fusion rows on ORACLE (ground-truth) contacts" if touch_points == "oracle" else ""
-    t = Table(title=escape(f"ablation ({touches} grasps, {split}): {out}{oracle}"))
+    t = Table(title=escape(f"ablation ({touches} {actions} grasps, {split}): {out}{oracle}"))
     for col in ("row", "objects", "empty", "CD mean", "CD median", "paper (ABC)", "note"):
         t.add_column(col, justify="right")
     f = lambda v: "—" if v in (None, "") else f"{v:.4g}"  # noqa: E731
@@ -204,11 +220,11 @@ def policy(
     fusion: Optional[Path] = typer.Option(None, "--fusion",
                                           help="t2s-train fusion run: decode every reconstruction with its grasps' "
                                                "touches (Eq. 4; default: the VQ-VAE decoder)"),
-    touch_points: str = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    touch_points: choice(TOUCH_POINTS) = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
     split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
     sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
-    start: str = typer.Option("noise", "--start",
+    start: choice(STARTS) = typer.Option("noise", "--start",
                               help="where each reconstruction's denoising starts: noise (the target is unknown at test "
                                    "time) or target (its stored latent noised to --start-t, as the policy trains)"),
     start_t: int = typer.Option(600, "--start-t", help="with --start target: the timestep of the noised latent"),
