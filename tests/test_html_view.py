@@ -214,6 +214,12 @@ def test_defaults_store_without_touches_and_bad_grasps(stores):
         object_figure(demo, "procedural/box", grasps="2,50")
     with pytest.raises(ConfigError, match="action numbers"):
         object_figure(demo, "procedural/box", grasps="two")
+    res = runner.invoke(app, ["show", str(demo)])
+    assert res.exit_code == 2 and "--out PREVIEW.png, --html PAGE.html or both" in res.output
+    res = runner.invoke(app, ["show", str(demo), "--out", "x.png", "--grasps", "1"])
+    assert res.exit_code == 2 and "add --html" in res.output
+    res = runner.invoke(app, ["show", str(sdf_only), "--html", "x.html", "--mode", "grasp"])
+    assert res.exit_code == 2 and "no grasp touches" in res.output
 
 
 def test_pokes_have_sensor_frames_and_patches_but_no_hand(stores):
