@@ -267,3 +267,25 @@ def test_chamfer_against_activevt_gt_points(imported, tmp_path):
     assert run_metric(MetricConfig("cd", plain, plain, points=500, jobs=1)).summary["gt_points"] == "mesh"
     with pytest.raises(ConfigError, match="gt_points"):
         run_metric(MetricConfig("cd", plain, plain, points=500, jobs=1, gt_points="stored"))
+
+
+def test_html_view_of_an_imported_object(imported):
+    """`t2s-data show --html` on imported grasps (status in `status/import-activevt`, no hand poses): the
+    stored sensor frames and contact patches, no hand."""
+    from t2s_data.html_view import object_figure
+
+    _, store, written, _, _ = imported
+    g = zarr.open_group(str(store), mode="r")
+    i = [str(x) for x in g["ids"][:]].index("0001")
+    fig, s = object_figure(store, "0001", grasps="0,1")
+    assert s["mode"] == "grasp" and s["grasps"] == [0, 1] and s["hands"] == 0
+    assert s["sensor_frames"] == 4 and "action 1: no intersection" in fig.layout.title.text
+    z = [t for t in fig.data if t.name == "action 0: sensor z"][0]
+    seg = np.stack([np.asarray(z.x, float), np.asarray(z.y, float), np.asarray(z.z, float)], 1).reshape(-1, 3, 3)
+    np.testing.assert_allclose(seg[:, 0], g["touch/grasp/sensor_pos"][i, 0], atol=1e-6)
+    patch = [t for t in fig.data if t.name == "action 0: contact patches"][0]
+    K = g["touch/grasp/points"].shape[3]
+    want = np.concatenate([g["touch/grasp/points"][i, 0, f][:min(int(g["touch/grasp/points_count"][i, 0, f]), K)]
+                           for f in range(3)])  # fingers 0-2 touched (written["0001"]["status"][0])
+    assert list(written["0001"]["status"][0]) == [2, 2, 2, 1]
+    np.testing.assert_allclose(np.stack([patch.x, patch.y, patch.z], 1), want, atol=1e-6)
