@@ -345,25 +345,12 @@ def object_figure(store: StoreLocation, object_id: str | None = None, grasps: st
 
     from .integrity import read_object
     from .preview import marching_cubes_mesh
-    from .show import grid_of
+    from .show import grid_of, object_with_sdf
     from .stages.activevt import canonical_to_sim
     from .stages.touch import TOUCH, sim_to_canonical
 
     g = open_store(store, "r")
-    if "status/sdf" not in g:
-        raise StoreError(f"store {store} has no T-SDFs yet; run `t2s-data sdf --store {store} ...` first")
-    status = g["status/sdf"][:]
-    if object_id is None:
-        done = np.flatnonzero(status == OK)
-        if not len(done):
-            raise StoreError(f"no object of {store} has a T-SDF yet (see `t2s-data info {store}`)")
-        index = int(done[0])
-    else:
-        index = find_object(g, object_id)
-    oid = str(g["ids"][index])
-    if status[index] != OK:
-        err = str(g["errors/sdf"][index])
-        raise StoreError(f"object {oid!r} has no T-SDF (status {int(status[index])}{': ' + err if err else ''})")
+    index, oid = object_with_sdf(g, store, object_id)
     sdf = np.asarray(read_object(g, "sdf", index), np.float32)
     origin, voxel = grid_of(g["sdf"])
     traces, summary = [], {"id": oid, "index": index, "frame": "canonical", "mode": None, "grasps": [],

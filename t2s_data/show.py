@@ -13,12 +13,9 @@ from .store import OK, find_object, is_reconstruction, open_store, reconstructio
 log = logging.getLogger(__name__)
 
 
-def show_object(store: Path, object_id: str | None, out: Path) -> Path:
-    from .preview import render_sdf_preview
-
-    g = open_store(store, "r")
-    if is_reconstruction(g):
-        return _show_reconstruction(g, store, object_id, out)
+def object_with_sdf(g, store, object_id: str | None) -> tuple[int, str]:
+    """(index, id) of ``object_id`` (default: the first object with a T-SDF); StoreError when the store
+    has no T-SDFs or that object's failed or is pending."""
     if "status/sdf" not in g:
         raise StoreError(f"store {store} has no T-SDFs yet; run `t2s-data sdf --store {store} ...` first")
     status = g["status/sdf"][:]
@@ -33,6 +30,16 @@ def show_object(store: Path, object_id: str | None, out: Path) -> Path:
     if status[index] != OK:
         err = str(g["errors/sdf"][index])
         raise StoreError(f"object {oid!r} has no T-SDF (status {int(status[index])}{': ' + err if err else ''})")
+    return index, oid
+
+
+def show_object(store: Path, object_id: str | None, out: Path) -> Path:
+    from .preview import render_sdf_preview
+
+    g = open_store(store, "r")
+    if is_reconstruction(g):
+        return _show_reconstruction(g, store, object_id, out)
+    index, oid = object_with_sdf(g, store, object_id)
     from .integrity import read_object
 
     arr = g["sdf"]

@@ -22,16 +22,12 @@ from .errors import ConfigError, StoreError
 from .models.latent_diffusion import CONDITIONS
 
 
-class StoreDataset(torch.utils.data.Dataset):
-    """A torch Dataset over ``self.indices`` (object indices) of the store at ``self.store``, whose Zarr
-    group is opened lazily (``group()``), also after pickling into a DataLoader worker."""
+class LazyStore:
+    """The Zarr group of the store at ``self.store``, opened lazily (``group()``), also after pickling
+    into a DataLoader worker (the open group is not pickled)."""
 
     store: Path
-    indices: np.ndarray
     _g: Any = None
-
-    def __len__(self) -> int:
-        return len(self.indices)
 
     def group(self):
         if self._g is None:
@@ -42,6 +38,16 @@ class StoreDataset(torch.utils.data.Dataset):
         d = dict(self.__dict__)
         d["_g"] = None
         return d
+
+
+class StoreDataset(LazyStore, torch.utils.data.Dataset):
+    """A torch Dataset over ``self.indices`` (object indices) of the store at ``self.store``
+    (``LazyStore``)."""
+
+    indices: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.indices)
 
 
 class SdfDataset(StoreDataset):

@@ -141,7 +141,7 @@ class ViewDataset(_data.StoreDataset):
 TOUCH_ARRAYS = ("status", "sensor_pos", "sensor_rot", "points", "points_count")
 
 
-class TouchDataset(torch.utils.data.IterableDataset):
+class TouchDataset(_data.LazyStore, torch.utils.data.IterableDataset):
     """Streams the touches of ``mode`` ("grasp" or "poke") one (object, action) pair at a time.
 
     Item = {"index", "id", "action": int, "status": (F,) uint8, "sensor_pos": (F, 3) float32 canonical,
@@ -182,16 +182,6 @@ class TouchDataset(torch.utils.data.IterableDataset):
     def __len__(self) -> int:
         """Pairs per pass (without ``valid_only``; with it, an upper bound)."""
         return len(self.indices) * len(self.actions)
-
-    def group(self):
-        if self._g is None:
-            self._g = open_store(self.store, "r")
-        return self._g
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_g"] = None
-        return d
 
     def _shard(self) -> np.ndarray:
         """This worker's objects: every (ranks × workers)-th one of the (shuffled) order."""
