@@ -55,6 +55,8 @@ def array_stage(g, path: str, node) -> str | None:
         return parts[1]
     if parts[0] in _SDF_ARRAYS:
         return "sdf"
+    if node.attrs.get("t2s_role") == "coordinate":  # object, x, y, z (t2s_data.layout): no stage's data
+        return None
     stage = node.attrs.get("stage")
     if stage:
         return str(stage)
@@ -109,7 +111,7 @@ def _reason(exc: Exception) -> str:
 def damaged_objects(g, stages: list[str] | None = None, read: bool = True) -> list[Damage]:
     """Ok objects whose chunks are missing, or (``read``) do not decode; arrays whose metadata is
     unreadable damage every ok object of their stage."""
-    from zarr.core.sync import sync
+    from .layout import present
 
     n = int(g.attrs["objects"])
     known = list(dict(g.attrs.get("stages", {})))
@@ -131,12 +133,16 @@ def damaged_objects(g, stages: list[str] | None = None, read: bool = True) -> li
         if path.startswith("errors/") or path.startswith("inputs/"):
             continue  # bookkeeping: an empty reason is its fill value; a lost input digest makes the object stale
         ok = np.flatnonzero(status[s] == OK)
+        try:
+            missing = present(node, ok)  # listing (one small index read per shard of a sharded array)
+        except Exception as exc:
+            out += [Damage(s, int(i), path, _reason(exc)) for i in ok]
+            continue
         for i in ok:
-            key = f"{node.path}/{node.metadata.encode_chunk_key((int(i),) + (0,) * (node.ndim - 1))}"
+            if missing[int(i)] is not None:
+                out.append(Damage(s, int(i), path, missing[int(i)]))
+                continue
             try:
-                if not sync(g.store.exists(key)):
-                    out.append(Damage(s, int(i), path, "chunk missing"))
-                    continue
                 if read:
                     node[int(i)]
             except Exception as exc:
@@ -195,10 +201,12 @@ def reset_damaged(g, stage: str) -> int:
     except Exception as exc:  # pragma: no cover - a store this damaged fails in the stage itself
         log.warning("%s: cannot check the store for damage: %s", stage, exc)
         return 0
+    from .layout import put
+
     idx = sorted({d.index for d in bad if d.stage == stage})
     for i in idx:
-        g[f"status/{stage}"][i] = PENDING
-        g[f"errors/{stage}"][i] = ""
+        put(g, f"status/{stage}", i, PENDING)
+        put(g, f"errors/{stage}", i, "")
     if idx:
         log.warning("%s: %d finished objects have missing chunks and are recomputed", stage, len(idx))
     return len(idx)
@@ -206,19 +214,18 @@ def reset_damaged(g, stage: str) -> int:
 
 def read_object(g, path: str, index: int):
     """One object's chunk of an array; StoreError (naming `t2s-data verify`) if it is missing or damaged."""
-    from zarr.core.sync import sync
-
     from .errors import StoreError
+    from .layout import present
 
     node = g[path]
-    key = f"{node.path}/{node.metadata.encode_chunk_key((int(index),) + (0,) * (node.ndim - 1))}"
     try:
-        present = sync(g.store.exists(key))
-        value = node[int(index)] if present else None
+        missing = present(node, [int(index)])[int(index)]
+        value = node[int(index)] if missing is None else None
     except Exception as exc:
-        present, value = True, exc
-    if not present or isinstance(value, Exception):
-        why = "its chunk is missing" if not present else _reason(value)
+        missing, value = None, exc
+    if missing is not None or isinstance(value, Exception):
+        why = ("its chunk is missing" if missing.startswith("chunk missing") else missing) if missing is not None \
+            else _reason(value)
         oid = str(g["ids"][int(index)])
         raise StoreError(f"object {oid!r}: {path} is damaged ({why}); run `t2s-data verify` on the store to mark "
                          "the damaged objects, then rerun the stage that writes it")

@@ -86,8 +86,10 @@ def sync_inputs(g, stage: str, upstream: list[str]) -> int:
     if legacy:
         from .integrity import checksummed
 
-        g.create_array(f"inputs/{stage}", shape=(n,), dtype=str, chunks=(1,), fill_value="",
-                       dimension_names=["object"], compressors=checksummed())
+        from .layout import create_object_array
+
+        create_object_array(g, f"inputs/{stage}", (n,), str, fill_value="", dimension_names=["object"],
+                            attributes={"units": "none"}, compressors=checksummed())
     if conf.get("upstream") != list(upstream):
         conf["upstream"] = list(upstream)
         stages[stage] = conf
@@ -97,19 +99,19 @@ def sync_inputs(g, stage: str, upstream: list[str]) -> int:
     cur = current_inputs(g, upstream)
     rec = _read_str(g, f"inputs/{stage}", n)
     st = g[f"status/{stage}"][:]
-    arr, status, errors = g[f"inputs/{stage}"], g[f"status/{stage}"], g[f"errors/{stage}"]
-    stale = 0
+    from .layout import put_many
+
+    stale_idx, inputs = [], {}
     for i in range(n):
         if rec[i] == cur[i]:
             continue
-        if st[i] == OK:
-            if legacy:  # a store written before inputs were recorded: its results are taken as current
-                arr[i] = cur[i]
-                continue
-            stale += 1
-            status[i] = PENDING
-            errors[i] = ""
-        arr[i] = cur[i]
+        if st[i] == OK and not legacy:  # legacy: a store written before inputs were recorded, taken as current
+            stale_idx.append(i)
+        inputs[i] = cur[i]
+    stale = len(stale_idx)
+    put_many(g, f"status/{stage}", {i: PENDING for i in stale_idx})  # per shard, under its lock
+    put_many(g, f"errors/{stage}", {i: "" for i in stale_idx})
+    put_many(g, f"inputs/{stage}", inputs)
     if legacy and (st == OK).any():
         log.warning("%s: store written before input digests were recorded; its %d ok objects are taken as "
                     "current (rerun with --force to be sure)", stage, int((st == OK).sum()))

@@ -145,8 +145,17 @@ def stage_lock(location, stage: str, config: Any, force: bool) -> Iterator[None]
                 pass
 
 
+def finish(location) -> None:
+    """After a stage: object coordinates, units and consolidated metadata for other tools (t2s_data.layout)."""
+    from .layout import finish_store
+    from .store import open_group
+
+    finish_store(open_group(location, "r+"))
+
+
 def holds_store_lock(stage_of: Callable[[Any], str]):
-    """Decorator of a stage's ``run(cfg, execution, progress)``: the run holds ``stage_lock``."""
+    """Decorator of a stage's ``run(cfg, execution, progress)``: the run holds ``stage_lock``, and a run that
+    returns leaves the store's metadata consolidated (``finish``; an interrupted one: its next run does)."""
 
     def decorate(run):
         @functools.wraps(run)
@@ -155,7 +164,9 @@ def holds_store_lock(stage_of: Callable[[Any], str]):
 
             execution = ExecConfig() if execution is None else execution
             with stage_lock(cfg.store, stage_of(cfg), config_identity(cfg), execution.force):
-                return run(cfg, execution, progress)
+                result = run(cfg, execution, progress)
+                finish(result.store if getattr(result, "store", None) is not None else cfg.store)
+                return result
 
         return wrapper
 

@@ -149,13 +149,15 @@ def open_group(location: StoreLocation, mode: str = "r"):
     ``zarr.storage.FsspecStore`` (zarr wraps a synchronous fsspec filesystem such as file:// or
     memory:// in fsspec's ``AsyncFileSystemWrapper``)."""
     zarr = _zarr()
+    # t2s reads the per-node metadata, never the consolidated copy in the root zarr.json (written for
+    # other tools at the end of each stage, t2s_data.layout): a stage adds arrays and attributes first
     if not is_url(location):
-        return zarr.open_group(str(location), mode=mode)
+        return zarr.open_group(str(location), mode=mode, use_consolidated=False)
     from zarr.storage import FsspecStore
 
     _url_fs(location)  # a typed error for an unknown protocol or a missing backend
     store = FsspecStore.from_url(location, storage_options=_storage_options(location), read_only=mode == "r")
-    return zarr.open_group(store, mode=mode)
+    return zarr.open_group(store, mode=mode, use_consolidated=False)
 
 
 def has_store(location: StoreLocation) -> bool:
@@ -261,6 +263,7 @@ def create_or_check_objects(path: StoreLocation, dataset: dict[str, Any], table:
             )
         log.warning("rebuilding store %s: object list changed (--force)", path)
     from .integrity import checksummed
+    from .layout import new_layout
 
     n = len(table.ids)
     g = open_group(path, mode="w")
@@ -270,6 +273,7 @@ def create_or_check_objects(path: StoreLocation, dataset: dict[str, Any], table:
         "objects": n,
         "package_versions": package_versions(),
         "stages": {},
+        "layout": new_layout(path),
     })
     for name, values in (("ids", table.ids), ("split", table.split), ("category", table.category),
                          ("source", table.source)):
@@ -287,14 +291,15 @@ def status_array(g, stage: str):
 def ensure_stage_arrays(g, stage: str, n: int) -> None:
     """Status (uint8) and error (str) arrays of a stage, one object per chunk."""
     from .integrity import checksummed
+    from .layout import create_object_array
 
     if f"status/{stage}" not in g:
-        g.create_array(f"status/{stage}", shape=(n,), dtype="uint8", chunks=(1,), fill_value=PENDING,
-                       dimension_names=["object"], attributes={"codes": {str(k): v for k, v in STATUS_NAMES.items()}},
-                       compressors=checksummed())
+        create_object_array(g, f"status/{stage}", (n,), "uint8", fill_value=PENDING, dimension_names=["object"],
+                            attributes={"codes": {str(k): v for k, v in STATUS_NAMES.items()}, "units": "1"},
+                            compressors=checksummed())
     if f"errors/{stage}" not in g:
-        g.create_array(f"errors/{stage}", shape=(n,), dtype=str, chunks=(1,), fill_value="",
-                       dimension_names=["object"], compressors=checksummed())
+        create_object_array(g, f"errors/{stage}", (n,), str, fill_value="", dimension_names=["object"],
+                            attributes={"units": "none"}, compressors=checksummed())
 
 
 def begin_stage(g, stage: str, config: dict[str, Any], force: bool) -> None:

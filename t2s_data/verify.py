@@ -57,15 +57,20 @@ def verify_store(location, mark: bool = True) -> dict[str, Any]:
                                                 "index": d.index, "array": d.array, "reason": d.reason})
     marked = 0
     if mark:
+        from .layout import put
         from .store import ensure_stage_arrays
 
         for s, items in objects.items():
             ensure_stage_arrays(g, s, n)
             for i in sorted({it["index"] for it in items}):
                 why = next(it for it in items if it["index"] == i)
-                g[f"errors/{s}"][i] = f"damaged: {why['array']}: {why['reason']}; rerun the stage to recompute it"
-                g[f"status/{s}"][i] = FAILED
+                put(g, f"errors/{s}", i, f"damaged: {why['array']}: {why['reason']}; rerun the stage to recompute it")
+                put(g, f"status/{s}", i, FAILED)
                 marked += 1
+    if mark and (marked or removed):
+        from .layout import consolidate
+
+        consolidate(g)  # the consolidated copy (for other tools) must not list removed nodes
     return {"store": str(location), "objects": n, "damaged": objects,
             "metadata": [{"node": rel, "reason": why} for rel, why in meta], "removed": removed, "marked": marked,
             "ok": not objects and not meta}

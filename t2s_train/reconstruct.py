@@ -171,7 +171,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     sdf_arr.attrs.update({"grid_origin": [float(x) for x in origin], "voxel_size": voxel, "units": "canonical",
                           "sign": "negative_inside", "index_order": "xyz"})
     act_arr = root.create_array("actions", shape=(M, max(len(acts), 1)), dtype="int32", chunks=(M, max(len(acts), 1)),
-                                fill_value=-1)
+                                fill_value=-1, dimension_names=["object", "grasp"])
     if acts:
         act_arr[:] = np.tile(np.asarray(acts, np.int32), (M, 1))
     status = np.zeros(M, np.uint8)
@@ -211,6 +211,9 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                       attributes={"codes": {"1": "ok", "2": "failed"}})[:] = status
     root.create_array("errors/reconstruct", shape=(M,), dtype=str, chunks=(M,), dimension_names=["object"],
                       fill_value="")[:] = np.asarray(errors, dtype=object)
+    from t2s_data.layout import finish_store
+
+    finish_store(root)  # object / x / y / z coordinates, units, consolidated metadata (docs/stores.md)
     return ReconstructResult(out, M, int((status != 1).sum()), time.perf_counter() - t0, previews)
 
 

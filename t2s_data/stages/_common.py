@@ -10,6 +10,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import MeshError
+from ..layout import put
 from ..runner import ExecConfig, run_tasks
 from ..store import FAILED, OK
 
@@ -24,8 +25,8 @@ def record_failure(g, stage: str, index: int, exc: Exception, t0: float, log: lo
     reason = " ".join(reason.split())[:500]
     if not isinstance(exc, MeshError):
         log.exception("object %d failed", index)
-    g[f"errors/{stage}"][index] = reason
-    g[f"status/{stage}"][index] = FAILED
+    put(g, f"errors/{stage}", index, reason)
+    put(g, f"status/{stage}", index, FAILED)
     return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0}
 
 
@@ -42,8 +43,8 @@ def objects_to_do(g, stage: str, sdf_status: np.ndarray) -> list[int]:
     status = g[f"status/{stage}"][:] if n else np.zeros(0, np.uint8)
     for i in np.flatnonzero((sdf_status != OK) & (status != OK)):
         why = str(g["errors/sdf"][int(i)]) or "not computed yet"
-        g[f"errors/{stage}"][int(i)] = f"skipped: no T-SDF ({why})"
-        g[f"status/{stage}"][int(i)] = FAILED
+        put(g, f"errors/{stage}", int(i), f"skipped: no T-SDF ({why})")
+        put(g, f"status/{stage}", int(i), FAILED)
     return [int(i) for i in range(n) if sdf_status[i] == OK and status[i] != OK]
 
 

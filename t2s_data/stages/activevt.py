@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, MeshError, StoreError
+from ..layout import create_object_array, put, put_object
 from ..locking import holds_store_lock
 from ..runner import ExecConfig
 from ..sensor import SensorConfig
@@ -243,9 +244,9 @@ def _array_specs(cfg: ImportConfig, n: int) -> dict[str, tuple]:
     touch = _arrays(TouchConfig(store=cfg.store, mode=MODE, patch_points=cfg.patch_points, sensor=cfg.sensor), n)
     specs = {f"touch/{MODE}/{k}": touch[k] for k in _SHARED}
     lead, dims = (n, N_ACTIONS, N_FINGERS), ["object", "action", "finger"]
-    specs[f"touch/{MODE}/rgb"] = (lead + (TOUCH_SIZE, TOUCH_SIZE, 3), "uint8", dims + ["v", "u", "rgb"],
+    specs[f"touch/{MODE}/rgb"] = (lead + (TOUCH_SIZE, TOUCH_SIZE, 3), "uint8", dims + ["v", "u", "colour"],
                                   {"meaning": "ActiveVT's tactile image (their gel model), 0 where status != 2"})
-    specs["view/rgb"] = ((n, VIEW_SIZE, VIEW_SIZE, 3), "uint8", ["object", "v", "u", "rgb"],
+    specs["view/rgb"] = ((n, VIEW_SIZE, VIEW_SIZE, 3), "uint8", ["object", "v", "u", "colour"],
                          {"meaning": "ActiveVT's initial view (images_colourful)"})
     specs["gt_points"] = ((n, GT_POINTS, 3), "float32", ["object", "point", "xyz"],
                           {"frame": "canonical", "units": "canonical",
@@ -271,8 +272,8 @@ def _ensure_arrays(g, cfg: ImportConfig, n: int) -> None:
         if path in g and (tuple(g[path].shape) != shape or str(g[path].dtype) != dtype):
             del g[path]  # only reached under --force (begin_stage refuses another config otherwise)
         if path not in g:
-            g.create_array(path, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
+            create_object_array(g, path, shape, dtype, fill_value=0, dimension_names=dims,
+                                compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
         g[path].attrs.update({**attrs, "source": SOURCE})
     g[f"touch/{MODE}"].attrs.update({
         "mode": MODE, "source": SOURCE, "sensor": cfg.sensor.as_dict(), "frame": "canonical",
@@ -322,16 +323,12 @@ def process_object(store_path: str, index: int, cfg: ImportConfig) -> dict[str, 
             count[a, f] = len(p)
         gt = canon(_resample(obj.gt_points, GT_POINTS, np.random.default_rng([cfg.seed, key])))
         base = f"touch/{MODE}"
-        g[f"{base}/sensor_pos"][index] = np.where(valid[..., None], canon(gel), 0.0)
-        g[f"{base}/sensor_rot"][index] = np.where(valid[..., None, None], srot, 0.0)
-        g[f"{base}/points"][index] = pts
-        g[f"{base}/points_count"][index] = count
-        g[f"{base}/rgb"][index] = obj.rgb
-        g["view/rgb"][index] = obj.view
-        g["gt_points"][index] = gt
-        g[f"{base}/status"][index] = obj.status
-        g[f"errors/{STAGE}"][index] = ""
-        g[f"status/{STAGE}"][index] = OK  # last: the object is done only once its data is written
+        put_object(g, index, {  # each under its shard's lock (t2s_data.layout)
+            f"{base}/sensor_pos": np.where(valid[..., None], canon(gel), 0.0),
+            f"{base}/sensor_rot": np.where(valid[..., None, None], srot, 0.0),
+            f"{base}/points": pts, f"{base}/points_count": count, f"{base}/rgb": obj.rgb,
+            "view/rgb": obj.view, "gt_points": gt, f"{base}/status": obj.status, f"errors/{STAGE}": ""})
+        put(g, f"status/{STAGE}", index, OK)  # last: the object is done only once its data is written
         return {"index": index, "status": OK, "error": "", "seconds": time.perf_counter() - t0,
                 "touches": int((obj.status == TOUCH).sum())}
     except Exception as exc:  # one object's failure must not stop the others: record it

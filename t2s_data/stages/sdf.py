@@ -14,6 +14,7 @@ import numpy as np
 
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
+from ..layout import create_object_array, grid_coordinates, put, put_object
 from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_stage, check_workers,
@@ -100,11 +101,11 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
 
     for name, (shape, dtype, chunks, dims) in specs.items():
         if name not in g:
-            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims,
-                           compressors=checksummed())
+            create_object_array(g, name, shape, dtype, chunks=chunks, fill_value=0, dimension_names=dims,
+                                compressors=checksummed())
     if "source_sha256" not in g:
-        g.create_array("source_sha256", shape=(n,), dtype=str, chunks=(1,), fill_value="", dimension_names=["object"],
-                       compressors=checksummed())
+        create_object_array(g, "source_sha256", (n,), str, fill_value="", dimension_names=["object"],
+                            compressors=checksummed())
     want = {
         "grid_origin": origin.tolist(),
         "voxel_size": h,
@@ -119,11 +120,12 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
     if "sdf" not in g:
         from zarr.codecs import BloscCodec, Crc32cCodec
 
-        g.create_array(
-            "sdf", shape=(n, R, R, R), dtype=cfg.dtype, chunks=(1, R, R, R), fill_value=0,
+        create_object_array(
+            g, "sdf", (n, R, R, R), cfg.dtype, fill_value=0,
             dimension_names=["object", "x", "y", "z"], compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()],
         )
     g["sdf"].attrs.update(want)
+    grid_coordinates(g, origin, h, R)  # x, y, z: the grid's canonical coordinates (for xarray)
     reset_damaged(g, STAGE)  # finished objects whose chunks were lost are redone
 
 
@@ -145,24 +147,19 @@ def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads:
             result = compute_tsdf(norm.to_canonical(V), F, cfg.resolution, cfg.truncation)
         if not np.isfinite(result.sdf).all():
             raise MeshError("T-SDF has non-finite values")
-        g["sdf"][index] = result.sdf.astype(cfg.dtype)
-        g["norm_center"][index] = norm.center
-        g["norm_scale"][index] = norm.scale
-        g["sim_center"][index] = norm.sim_center
-        g["sim_scale"][index] = norm.sim_scale
-        g["mesh_faces"][index] = len(F)
-        g["mesh_boundary_edges"][index] = result.boundary_edges
-        g["source_sha256"][index] = sha
-        g[f"errors/{STAGE}"][index] = ""
-        g[f"status/{STAGE}"][index] = OK  # last: the object is done only once its data is written
+        put_object(g, index, {  # each under its shard's lock (t2s_data.layout)
+            "sdf": result.sdf.astype(cfg.dtype), "norm_center": norm.center, "norm_scale": norm.scale,
+            "sim_center": norm.sim_center, "sim_scale": norm.sim_scale, "mesh_faces": len(F),
+            "mesh_boundary_edges": result.boundary_edges, "source_sha256": sha, f"errors/{STAGE}": ""})
+        put(g, f"status/{STAGE}", index, OK)  # last: the object is done only once its data is written
         return {"index": index, "status": OK, "error": "", "seconds": time.perf_counter() - t0}
     except Exception as exc:  # one object's failure must not stop the others: record it
         reason = str(exc) if isinstance(exc, MeshError) else f"internal error: {type(exc).__name__}: {exc}"
         reason = " ".join(reason.split())[:500]
         if not isinstance(exc, MeshError):
             log.exception("object %s failed", record.id)
-        g[f"errors/{STAGE}"][index] = reason
-        g[f"status/{STAGE}"][index] = FAILED
+        put(g, f"errors/{STAGE}", index, reason)
+        put(g, f"status/{STAGE}", index, FAILED)
         return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0}
 
 

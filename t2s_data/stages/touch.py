@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import ConfigError, MeshError, StoreError
 from ..hand import FINGERS, HandConfig
+from ..layout import create_object_array, put, put_object
 from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for
 from ..sensor import SensorConfig, quantise_depth
@@ -240,9 +241,10 @@ def _ensure_arrays(g, cfg: TouchConfig, n: int, force: bool) -> None:
         if path in g and (tuple(g[path].shape) != shape or str(g[path].dtype) != dtype):
             del g[path]  # only reached under --force (begin_stage refuses another config otherwise)
         if path not in g:
-            g.create_array(path, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5,
-                                                   shuffle="bitshuffle" if dtype == "uint16" else "shuffle"), Crc32cCodec()])
+            create_object_array(g, path, shape, dtype, fill_value=0, dimension_names=dims,
+                                compressors=[BloscCodec(cname="zstd", clevel=5,
+                                                        shuffle="bitshuffle" if dtype == "uint16" else "shuffle"),
+                                             Crc32cCodec()])
         g[path].attrs.update(attrs)
     g[base].attrs.update({"source": "render-touch", "mode": cfg.mode, "sensor": cfg.sensor.as_dict(), "frame": "canonical",
                           "depth_frame": "sensor camera, metres x 1e6 stored as uint16",
@@ -278,20 +280,18 @@ def process_object(store_path: str, index: int, cfg: TouchConfig, threads: int) 
         valid = res.status > 0
         pos = np.where(valid[..., None], canon(res.sensor_pos), 0.0)
         pts = np.where((res.points_count > 0)[..., None, None], canon(res.points), 0.0)
-        for name, value in (("sensor_pos", pos), ("sensor_rot", res.sensor_rot), ("depth", quantise_depth(res.depth)),
-                            ("points", pts), ("points_count", res.points_count)):
-            g[f"{base}/{name}"][index] = value
+        values = {f"{base}/sensor_pos": pos, f"{base}/sensor_rot": res.sensor_rot,
+                  f"{base}/depth": quantise_depth(res.depth), f"{base}/points": pts,
+                  f"{base}/points_count": res.points_count}
         if cfg.mode == "grasp":
             hit = np.abs(res.extra["hand_rot"]).sum(axis=(1, 2)) > 0
-            g[f"{base}/hand_pos"][index] = np.where(hit[:, None], canon(res.extra["hand_pos"]), 0.0)
-            g[f"{base}/hand_rot"][index] = res.extra["hand_rot"]
-            g[f"{base}/joint_angles"][index] = res.extra["joint_angles"]
+            values.update({f"{base}/hand_pos": np.where(hit[:, None], canon(res.extra["hand_pos"]), 0.0),
+                           f"{base}/hand_rot": res.extra["hand_rot"], f"{base}/joint_angles": res.extra["joint_angles"]})
         else:
-            g[f"{base}/direction"][index] = res.extra["direction"]
-            g[f"{base}/travel"][index] = res.extra["travel"]
-        g[f"{base}/status"][index] = res.status
-        g[f"errors/{stage}"][index] = ""
-        g[f"status/{stage}"][index] = OK  # last: the object is done only once its data is written
+            values.update({f"{base}/direction": res.extra["direction"], f"{base}/travel": res.extra["travel"]})
+        values.update({f"{base}/status": res.status, f"errors/{stage}": ""})
+        put_object(g, index, values)  # each under its shard's lock (t2s_data.layout)
+        put(g, f"status/{stage}", index, OK)  # last: the object is done only once its data is written
         return {"index": index, "status": OK, "error": "", "seconds": time.perf_counter() - t0,
                 "touches": int((res.status == TOUCH).sum())}
     except Exception as exc:  # one object's failure must not stop the others: record it

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, MeshError
+from ..layout import create_object_array, put, put_object
 from ..locking import holds_store_lock
 from ..runner import ExecConfig
 from ..store import OK, as_location, begin_stage, check_workers, open_group, open_store, stage_summary
@@ -97,9 +98,8 @@ def process_object(store_path: str, index: int, cfg: ViewConfig) -> dict[str, An
         if sha != str(g["source_sha256"][index]):
             raise MeshError("the mesh changed since its T-SDF was computed (SHA-256 differs); rerun `t2s-data sdf --force`")
         V_sim = (V - g["sim_center"][index]) * float(g["sim_scale"][index])
-        g["view/rgb"][index] = render_view(V_sim, F, cfg)
-        g[f"errors/{STAGE}"][index] = ""
-        g[f"status/{STAGE}"][index] = OK
+        put_object(g, index, {"view/rgb": render_view(V_sim, F, cfg), f"errors/{STAGE}": ""})
+        put(g, f"status/{STAGE}", index, OK)
         return {"index": index, "status": OK, "error": ""}
     except Exception as exc:  # one object's failure must not stop the others: record it
         return record_failure(g, STAGE, index, exc, t0, log)
@@ -126,9 +126,9 @@ def run(cfg: ViewConfig, execution: ExecConfig = ExecConfig(), progress=None) ->
     if "view/rgb" in g and tuple(g["view/rgb"].shape) != shape:
         del g["view/rgb"]  # only reached under --force
     if "view/rgb" not in g:
-        g.create_array("view/rgb", shape=shape, dtype="uint8", chunks=(1,) + shape[1:], fill_value=0,
-                       dimension_names=["object", "v", "u", "rgb"],
-                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
+        # the colour dimension is not named "rgb": xarray takes a dimension named like an array for its coordinate
+        create_object_array(g, "view/rgb", shape, "uint8", fill_value=0, dimension_names=["object", "v", "u", "colour"],
+                            compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
     g["view/rgb"].attrs.update({"source": "render-view", "frame": "simulator", **cfg.identity(),
                                 "camera": "pybullet computeViewMatrix(eye, target, up) + computeProjectionMatrixFOV"})
     todo = objects_to_do(g, STAGE, sdf_status)

@@ -26,6 +26,7 @@ import numpy as np
 from t2s_data.charts import SOURCES, array_name, assemble, chart_info, stage_name  # noqa: F401
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
+from t2s_data.layout import create_object_array, put, put_object
 from t2s_data.locking import holds_store_lock
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
 from t2s_data.stages.sdf import StageResult
@@ -123,8 +124,8 @@ def _process(store_path: str, indices: list[int], cfg_d: dict[str, Any], ckpt: s
     def fail(i: int, exc: Exception) -> None:
         reason = " ".join(f"{type(exc).__name__}: {exc}".split())[:500]
         log.warning("%s: object %d failed: %s", stage, i, reason)
-        g[f"errors/{stage}"][i] = reason
-        g[f"status/{stage}"][i] = FAILED
+        put(g, f"errors/{stage}", i, reason)
+        put(g, f"status/{stage}", i, FAILED)
         results[i] = reason
 
     objs: list[dict[str, Any]] = []
@@ -183,9 +184,8 @@ def _process(store_path: str, indices: list[int], cfg_d: dict[str, Any], ckpt: s
             if not np.isfinite(o["charts"]).all():
                 raise ValueError(f"{int((~np.isfinite(o['charts'])).any(axis=(1, 2)).sum())} of "
                                  f"{len(o['charts'])} charts have non-finite vertices (NaN/inf prediction)")
-            g[name][i] = assemble(o["status"], o["pos"], o["charts"])
-            g[f"errors/{stage}"][i] = ""
-            g[f"status/{stage}"][i] = OK  # last: the object is done only once its data is written
+            put_object(g, i, {name: assemble(o["status"], o["pos"], o["charts"]), f"errors/{stage}": ""})
+            put(g, f"status/{stage}", i, OK)  # last: the object is done only once its data is written
             results[i] = ""
         except Exception as exc:
             fail(i, exc)
@@ -249,9 +249,11 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     if cfg.array in g and (tuple(g[cfg.array].shape) != shape or execution.force):
         del g[cfg.array]
     if cfg.array not in g:
-        g.create_array(cfg.array, shape=shape, dtype="float32", chunks=(1, A, F, 25, 4), fill_value=0,
-                       dimension_names=["object", "action", "finger", "vertex", "channel"],
-                       compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
+        # grasp and poke charts share the root group: their dimensions are named apart (xarray needs one size per name)
+        dims = ["object", "action", "finger", "vertex", "channel"] if cfg.mode == "grasp" else \
+            ["object", f"{cfg.mode}", f"{cfg.mode}_sensor", "vertex", "channel"]
+        create_object_array(g, cfg.array, shape, "float32", fill_value=0, dimension_names=dims,
+                            compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
     g[cfg.array].attrs.update(attrs)
     begin_stage(g, cfg.stage, identity, execution.force)
     tname = f"status/touch-{cfg.mode}"
@@ -276,8 +278,8 @@ def run(cfg: ChartsConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     status = g[f"status/{cfg.stage}"][:] if n else np.zeros(0, np.uint8)
     skipped = int(((status == OK) & touch_ok).sum())
     for i in np.flatnonzero(~touch_ok):
-        g[f"errors/{cfg.stage}"][int(i)] = f"no touches: run or fix `t2s-data render-touch --mode {cfg.mode}` first"
-        g[f"status/{cfg.stage}"][int(i)] = FAILED
+        put(g, f"errors/{cfg.stage}", int(i), f"no touches: run or fix `t2s-data render-touch --mode {cfg.mode}` first")
+        put(g, f"status/{cfg.stage}", int(i), FAILED)
     todo = [int(i) for i in range(n) if touch_ok[i] and status[i] != OK]
     batches = [todo[s:s + cfg.batch_size] for s in range(0, len(todo), cfg.batch_size)]
     threads = cfg.threads or kernel_threads_for(execution)

@@ -17,6 +17,7 @@ import numpy as np
 
 from t2s_data.errors import ConfigError, StoreError
 from t2s_data.runfolder import sha256_file
+from t2s_data.layout import create_object_array, put, put_object
 from t2s_data.locking import holds_store_lock
 from t2s_data.runner import ExecConfig, kernel_threads_for, run_tasks
 from t2s_data.stages.sdf import StageResult
@@ -77,8 +78,10 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
     from zarr.codecs import BloscCodec, Crc32cCodec
 
     c, r = latent_shape[0], latent_shape[1]
-    want = {"latent": ((n, *latent_shape), "float32", (1, *latent_shape), ["object", "channel", "x", "y", "z"]),
-            "latent_codes": ((n, r, r, r), "int32", (1, r, r, r), ["object", "x", "y", "z"])}
+    # latent_* dimension names: x, y, z and channel of the root group are the T-SDF grid's and the charts' (xarray)
+    lat = ["latent_x", "latent_y", "latent_z"]
+    want = {"latent": ((n, *latent_shape), "float32", (1, *latent_shape), ["object", "latent_channel", *lat]),
+            "latent_codes": ((n, r, r, r), "int32", (1, r, r, r), ["object", *lat])}
     attrs = {"checkpoint_sha256": sha, "checkpoint": str(ckpt), "model_config": model_config,
              "index_order": "xyz", "units": "latent (un-quantised encoder output, after quant_conv)"}
     for name, (shape, dtype, chunks, dims) in want.items():
@@ -94,8 +97,8 @@ def _ensure_arrays(g, n: int, latent_shape: tuple, sha: str, model_config: dict,
                                  f"{a.attrs.get('checkpoint_sha256')[:12]}… ({a.attrs.get('checkpoint')}), not by "
                                  f"{sha[:12]}… ({ckpt}); use --force to re-encode every object with the new one")
         if name not in g:
-            g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, fill_value=0, dimension_names=dims,
-                           compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
+            create_object_array(g, name, shape, dtype, chunks=chunks, fill_value=0, dimension_names=dims,
+                                compressors=[BloscCodec(cname="zstd", clevel=5, shuffle="shuffle"), Crc32cCodec()])
         g[name].attrs.update({**attrs, **({"n_embed": model_config.get("n_embed")} if name == "latent_codes" else {})})
 
 
@@ -129,17 +132,15 @@ def process_batch(store_path: str, indices: list[int], ckpt: str, sha: str, devi
     def write(i: int, z: np.ndarray, c: np.ndarray) -> None:
         if not np.isfinite(z).all():
             raise ValueError("latent has non-finite values")
-        g["latent"][i] = z
-        g["latent_codes"][i] = c
-        g[f"errors/{STAGE}"][i] = ""
-        g[f"status/{STAGE}"][i] = OK  # last: the object is done only once its data is written
+        put_object(g, i, {"latent": z, "latent_codes": c, f"errors/{STAGE}": ""})
+        put(g, f"status/{STAGE}", i, OK)  # last: the object is done only once its data is written
         results[i] = ""
 
     def fail(i: int, exc: Exception) -> None:
         reason = " ".join(f"{type(exc).__name__}: {exc}".split())[:500]
         log.warning("encode: object %d failed: %s", i, reason)
-        g[f"errors/{STAGE}"][i] = reason
-        g[f"status/{STAGE}"][i] = FAILED
+        put(g, f"errors/{STAGE}", i, reason)
+        put(g, f"status/{STAGE}", i, FAILED)
         results[i] = reason
 
     try:
@@ -200,8 +201,8 @@ def run(cfg: EncodeConfig, execution: ExecConfig = ExecConfig(), progress=None) 
     status = g[f"status/{STAGE}"][:] if n else np.zeros(0, np.uint8)
     skipped = int(((status == OK) & (sdf_status == OK)).sum())
     for i in np.flatnonzero(sdf_status != OK):  # no T-SDF to encode: fail with the reason
-        g[f"errors/{STAGE}"][int(i)] = f"no T-SDF (sdf status {int(sdf_status[i])}): run or fix `t2s-data sdf` first"
-        g[f"status/{STAGE}"][int(i)] = FAILED
+        put(g, f"errors/{STAGE}", int(i), f"no T-SDF (sdf status {int(sdf_status[i])}): run or fix `t2s-data sdf` first")
+        put(g, f"status/{STAGE}", int(i), FAILED)
     todo = [int(i) for i in range(n) if sdf_status[i] == OK and status[i] != OK]
     batches = [todo[s:s + cfg.batch_size] for s in range(0, len(todo), cfg.batch_size)]
     threads = kernel_threads_for(execution)
