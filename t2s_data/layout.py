@@ -9,7 +9,7 @@ of two chosen so that a shard holds at most ``SHARD_BYTES`` of uncompressed data
 A shard is rewritten as a whole when one of its objects is written (zarr reads it, replaces the
 object's chunk and writes it back), so two workers writing different objects of one shard would lose
 one of the writes. ``put`` therefore writes an object's chunk of a sharded array under an exclusive
-``fcntl.flock`` lock on one of ``LOCK_STRIPES`` lock files ``<store>/.t2s-locks/shards/<k>.lock``
+``fcntl.flock`` lock on one of ``LOCK_STRIPES`` lock files ``<store>/.t2s-shard-locks/<k>.lock``
 (k from the array path and shard number), held only for the read-modify-write; zarr's LocalStore
 replaces the shard file atomically (temporary file + rename), so a reader or a SIGKILL never sees a
 half-written shard. Stores are sharded only where such locks exist: local folders and ``file://``
@@ -44,6 +44,7 @@ MAX_OBJECTS_PER_SHARD = 1024
 LOCK_STRIPES = 64
 _STR_BYTES = 64  # what a string element is taken to weigh when sizing shards
 LAYOUT_ATTR = "layout"
+SHARD_LOCK_DIR = ".t2s-shard-locks"
 
 
 # --- which stores are sharded ----------------------------------------------------------------------
@@ -119,7 +120,7 @@ def shard_lock(node, index: int) -> Iterator[None]:
     import fcntl
 
     k = zlib.crc32(f"{node.path}:{int(index) // shards[0]}".encode()) % LOCK_STRIPES
-    ldir = root / ".t2s-locks" / "shards"
+    ldir = root / SHARD_LOCK_DIR
     ldir.mkdir(parents=True, exist_ok=True)
     fd = os.open(ldir / f"{k}.lock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -193,6 +194,11 @@ _EMPTY = np.uint64(2 ** 64 - 1)
 def chunk_key(node, index: int) -> str:
     """The store key of the file holding object ``index`` of an unsharded array."""
     return f"{node.path}/{node.metadata.encode_chunk_key((int(index),) + (0,) * (node.ndim - 1))}"
+
+
+def object_key(node, index: int) -> str:
+    """The store key of the file that holds object ``index`` of a per-object array: its shard, or its chunk."""
+    return shard_key(node, index) if node.shards is not None else chunk_key(node, index)
 
 
 def shard_key(node, index: int) -> str:

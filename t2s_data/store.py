@@ -267,14 +267,17 @@ def create_or_check_objects(path: StoreLocation, dataset: dict[str, Any], table:
 
     n = len(table.ids)
     g = open_group(path, mode="w")
-    g.attrs.update({
+    attrs = {
         "t2s_schema_version": SCHEMA_VERSION,
         "dataset": dataset,
         "objects": n,
         "package_versions": package_versions(),
         "stages": {},
-        "layout": new_layout(path),
-    })
+    }
+    layout = new_layout(path)  # sharding of the per-object arrays (t2s_data.layout)
+    if layout is not None:
+        attrs["layout"] = layout
+    g.attrs.update(attrs)
     for name, values in (("ids", table.ids), ("split", table.split), ("category", table.category),
                          ("source", table.source)):
         a = g.create_array(name, shape=(n,), dtype=str, chunks=(max(n, 1),), dimension_names=["object"],

@@ -70,8 +70,9 @@ def _damage(store: Path, how: str, rnd: np.random.Generator) -> None:
     if how == "none" or not len(ok):
         return
     i = int(rnd.choice(ok))
-    a = g["sdf"]
-    chunk = store / "sdf" / a.metadata.encode_chunk_key((i, 0, 0, 0))
+    from t2s_data.layout import object_key
+
+    chunk = store / object_key(g["sdf"], i)  # its chunk, or the shard holding it (every object of the shard)
     if how == "delete_chunk":
         chunk.unlink()
     elif how == "truncate_chunk":
@@ -83,7 +84,7 @@ def _damage(store: Path, how: str, rnd: np.random.Generator) -> None:
     elif how == "corrupt_array_meta":
         (store / "sdf" / "zarr.json").write_text('{"zarr_format": 3, "node')
     elif how == "delete_status":
-        (store / "status" / "sdf" / "c" / str(i)).unlink()
+        (store / object_key(g["status/sdf"], i)).unlink()
 
 
 def _check_ok_is_right(store: Path, sources: dict[str, str]) -> None:

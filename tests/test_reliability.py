@@ -81,9 +81,10 @@ def test_sdf_force_with_new_normalisation_makes_touch_and_view_stale(tmp_path: P
 # --- item 5: checksums, missing chunks, verify ------------------------------------------------------
 
 def _chunk(store: Path, array: str, i: int) -> Path:
-    g = zarr.open_group(str(store), mode="r")
-    a = g[array]
-    return store / array / a.metadata.encode_chunk_key((i,) + (0,) * (a.ndim - 1))
+    """The file holding object i of an array: its chunk, or in a sharded store the shard of its chunk."""
+    from t2s_data.layout import object_key
+
+    return store / object_key(zarr.open_group(str(store), mode="r")[array], i)
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +95,26 @@ def small_store(tmp_path_factory):
     return store
 
 
+def legacy_layout(monkeypatch) -> None:
+    """Stores created from here on are laid out as by t2s before sharding: one file per chunk, no layout attr."""
+    monkeypatch.setattr("t2s_data.layout.new_layout", lambda location: None)
+
+
+@pytest.fixture(scope="module")
+def legacy_store(tmp_path_factory):
+    """small_store as older t2s wrote it: unsharded, no consolidated metadata."""
+    store = tmp_path_factory.mktemp("rel") / "legacy.zarr"
+    with pytest.MonkeyPatch.context() as mp:
+        legacy_layout(mp)
+        assert run_sdf(SdfConfig(dataset="demo", store=store, data=DatasetConfig(limit=3), resolution=16), LOCAL).ok == 3
+    assert run_touch(TouchConfig(store=store, **POKE), LOCAL).ok == 3
+    g = zarr.open_group(str(store), mode="r+", use_consolidated=False)
+    g.attrs["t2s_schema_version"] = 1  # rewrites the root zarr.json without its consolidated metadata
+    assert "layout" not in g.attrs and "consolidated_metadata" not in json.loads((store / "zarr.json").read_text())
+    assert g["sdf"].shards is None and g["touch/poke/depth"].shards is None  # new arrays of an old store: unsharded
+    return store
+
+
 def test_data_arrays_are_checksummed(small_store: Path):
     g = zarr.open_group(str(small_store), mode="r")
     for name in ("sdf", "norm_scale", "source_sha256", "status/sdf", "errors/sdf", "touch/poke/points",
@@ -101,7 +122,9 @@ def test_data_arrays_are_checksummed(small_store: Path):
         assert "crc32c" in json.dumps(g[name].metadata.to_dict()["codecs"]), name
 
 
-def test_deleted_truncated_and_flipped_chunks_are_found_and_recomputed(small_store: Path, tmp_path: Path):
+def test_deleted_truncated_and_flipped_chunks_are_found_and_recomputed(legacy_store: Path, tmp_path: Path):
+    """One file per chunk (a store of older t2s): each damaged file is one object's."""
+    small_store = legacy_store
     store = tmp_path / "d.zarr"
     shutil.copytree(small_store, store)
     ref = open_store(small_store)
@@ -138,6 +161,45 @@ def test_deleted_truncated_and_flipped_chunks_are_found_and_recomputed(small_sto
     assert _cli("verify", store).exit_code == 0
     g = open_store(store)
     for name in ("sdf", "touch/poke/points", "touch/poke/depth"):
+        np.testing.assert_array_equal(g[name][:], ref[name][:], err_msg=name)
+
+
+def test_damaged_shards_are_found_and_recomputed(small_store: Path, tmp_path: Path):
+    """A sharded store: a lost or truncated shard damages every object in it, a flipped bit one object."""
+    from t2s_data.layout import object_key
+
+    store = tmp_path / "d.zarr"
+    shutil.copytree(small_store, store)
+    ref = open_store(small_store)
+    assert ref["sdf"].shards[0] >= 3 and _chunk(store, "sdf", 0) == _chunk(store, "sdf", 2)  # one shard, 3 objects
+    _chunk(store, "sdf", 0).unlink()  # the shard of all three T-SDFs
+    p = _chunk(store, "touch/poke/depth", 0)
+    p.write_bytes(p.read_bytes()[:-30])  # truncated: its index (at the end) is lost
+    q = _chunk(store, "touch/poke/points", 2)
+    raw = bytearray(q.read_bytes())
+    s = ref["touch/poke/points"].shards[0]
+    index = np.frombuffer(bytes(raw[-(16 * s + 4):-4]), "<u8").reshape(s, 2)
+    raw[int(index[2, 0] + index[2, 1] // 2)] ^= 0x40  # one bit in the middle of object 2's chunk
+    q.write_bytes(bytes(raw))
+    assert object_key(ref["touch/poke/points"], 2).endswith("/c/0/0/0/0/0")
+
+    info = store_info(store)["stages"]
+    assert info["sdf"]["damaged"] == 3 and info["sdf"]["ok"] == 0  # the missing shard, found by listing
+    assert info["touch-poke"]["damaged"] == 3  # the truncated shard: its index does not decode
+    assert all("shard index" in d["reason"] for d in info["touch-poke"]["damaged_objects"])
+    out = _cli("verify", store, "--check-only", "--json")
+    rep = json.loads(out.stdout if hasattr(out, "stdout") else out.output)
+    assert out.exit_code == 1 and rep["marked"] == 0
+    points = [d for d in rep["damaged"]["touch-poke"] if d["array"] == "touch/poke/points"]
+    assert [d["index"] for d in points] == [2] and "checksum" in points[0]["reason"]
+    assert sorted({d["index"] for d in rep["damaged"]["sdf"]}) == [0, 1, 2]
+    out = _cli("verify", store)
+    assert out.exit_code == 1 and "6 objects marked failed" in out.output
+    assert (run_sdf(SdfConfig(dataset="demo", store=store, data=DatasetConfig(limit=3), resolution=16), LOCAL).ok,
+            run_touch(TouchConfig(store=store, **POKE), LOCAL).ok) == (3, 3)
+    assert _cli("verify", store).exit_code == 0
+    g = open_store(store)
+    for name in ("sdf", "norm_scale", "touch/poke/points", "touch/poke/depth", "touch/poke/sensor_pos"):
         np.testing.assert_array_equal(g[name][:], ref[name][:], err_msg=name)
 
 
