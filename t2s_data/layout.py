@@ -84,7 +84,8 @@ def create_object_array(g, path: str, shape: tuple[int, ...], dtype, **kwargs):
     shape = tuple(int(s) for s in shape)
     chunks = kwargs.pop("chunks", None) or (1,) + shape[1:]
     layout = store_layout(g)
-    if layout is not None and chunks[0] == 1 and tuple(chunks[1:]) == shape[1:]:
+    # sharded only where writers can lock a shard (a store whose attributes were copied elsewhere stays unsharded)
+    if layout is not None and chunks[0] == 1 and tuple(chunks[1:]) == shape[1:] and _local_root(g.store) is not None:
         kwargs["shards"] = (objects_per_shard(shape, dtype, layout),) + shape[1:]
     return g.create_array(path, shape=shape, dtype=dtype, chunks=chunks, **kwargs)
 
