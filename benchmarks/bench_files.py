@@ -53,7 +53,9 @@ def projection(root: Path, n_target: int) -> dict:
                 fixed += 1  # one chunk (object table, coordinates)
 
     walk(g)
-    locks = sum(len(f) for d in (".t2s-locks", ".t2s-shard-locks") for _, _, f in os.walk(root / d))
+    locks = sum(len(f) for _, _, f in os.walk(root / ".t2s-locks"))
+    if (g.attrs.get("layout") or {}).get("sharded"):
+        locks += 64  # .t2s-shard-locks/: at most t2s_data.layout.LOCK_STRIPES files, whatever N
     total = sum(r[2] for r in rows) + fixed + 1 + locks  # + the root zarr.json
     return {"objects": n_target, "files": total, "per_object_arrays": len(rows),
             "objects_per_shard": {p: s for p, s, _ in rows}}
@@ -65,7 +67,12 @@ def main() -> None:
     ap.add_argument("--store", type=Path, required=True)
     ap.add_argument("--project", type=int, default=26_100)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--count-only", action="store_true", help="count and project an existing store")
     args = ap.parse_args()
+    if args.count_only:
+        print(json.dumps({"store": str(args.store), "files": count_files(args.store),
+                          "projected": projection(args.store, args.project)}, indent=1))
+        return
     from t2s_data.datasets import DatasetConfig
     from t2s_data.runner import ExecConfig
     from t2s_data.stages.sdf import SdfConfig, run as run_sdf
