@@ -34,17 +34,12 @@ def checksummed(shuffle: str = "shuffle") -> list:
     return [BloscCodec(cname="zstd", clevel=5, shuffle=shuffle), Crc32cCodec()]
 
 
-def _walk(g, prefix: str = "") -> Iterator[tuple[str, Any]]:
-    import warnings
+def _walk(g) -> Iterator[tuple[str, Any]]:
+    """(path, array) of every array below g, from the nodes' own metadata (t2s_data.layout.tree)."""
+    from .layout import tree
 
-    with warnings.catch_warnings():  # the lock records of a running stage (.t2s-locks/) are no Zarr nodes
-        warnings.filterwarnings("ignore", message=".*not recognized as a component of a Zarr hierarchy")
-        members = list(g.members())
-    for name, node in members:
-        path = f"{prefix}{name}"
-        if hasattr(node, "members"):
-            yield from _walk(node, path + "/")
-        else:
+    for path, node in tree(g):
+        if not hasattr(node, "members"):
             yield path, node
 
 

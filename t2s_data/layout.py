@@ -309,15 +309,58 @@ def units_of(path: str, node) -> str | None:
     return None
 
 
-def _members(g, prefix: str = "") -> Iterator[tuple[str, Any]]:
-    with warnings.catch_warnings():  # .t2s-locks/ is no Zarr node
-        warnings.filterwarnings("ignore", message=".*not recognized as a component of a Zarr hierarchy")
-        members = list(g.members())
-    for name, node in members:
-        path = f"{prefix}{name}"
-        yield path, node
-        if hasattr(node, "members"):
-            yield from _members(node, path + "/")
+def tree(g) -> list[tuple[str, Any]]:
+    """(path, node) of every group and array below the root group ``g``, found by listing the store and
+    reading each node's own zarr.json: never through a consolidated copy in a child group (zarr writes
+    one there when a node is deleted through a group opened with consolidated metadata, and it then
+    hides every later child; zarr's own ``members(use_consolidated_for_children=False)`` still does
+    not descend into such a group in zarr 3.1.6)."""
+    from zarr.core.sync import sync
+
+    async def ls(prefix: str) -> list[str]:
+        return [k async for k in g.store.list_dir(prefix)]
+
+    out: list[tuple[str, Any]] = []
+
+    def walk(prefix: str) -> None:
+        for name in sorted(sync(ls(prefix))):
+            if name.startswith(".") or name == "zarr.json":
+                continue  # lock folders, the group's own metadata
+            path = f"{prefix}/{name}" if prefix else name
+            if not sync(g.store.exists(f"{path}/zarr.json")):
+                continue
+            node = g[path[len(g.path) + 1:] if g.path else path]
+            out.append((path[len(g.path) + 1:] if g.path else path, node))
+            if hasattr(node, "members"):
+                walk(path)
+
+    walk(g.path)
+    return out
+
+
+def _members(g) -> Iterator[tuple[str, Any]]:
+    yield from tree(g)
+
+
+def drop_nested_consolidated(g) -> int:
+    """Remove consolidated metadata from the zarr.json of groups below the root (stale by nature: only the
+    root's is kept current); returns how many groups had one."""
+    import json
+
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    fixed = 0
+    for path, node in tree(g):
+        if hasattr(node, "members") and node.metadata.consolidated_metadata is not None:
+            key = f"{node.path}/zarr.json"
+            meta = json.loads(sync(g.store.get(key, prototype=default_buffer_prototype())).to_bytes())
+            meta.pop("consolidated_metadata", None)
+            sync(g.store.set(key, default_buffer_prototype().buffer.from_bytes(json.dumps(meta, indent=2).encode())))
+            fixed += 1
+    if fixed:
+        log.info("removed stale consolidated metadata from %d groups", fixed)
+    return fixed
 
 
 def grid_coordinates(g, origin, voxel: float, resolution: int) -> None:
@@ -350,18 +393,16 @@ def _object_coordinate(g, group: str, ids: np.ndarray) -> None:
 
 def data_groups(g) -> list[str]:
     """Groups holding per-object data, which get an ``object`` coordinate: the root, touch/<mode>, view."""
-    out = [""]
-    if "touch" in g:
-        out += [f"touch/{name}" for name, node in g["touch"].members() if hasattr(node, "members")]
-    if "view" in g:
-        out.append("view")
-    return out
+    groups = {path for path, node in tree(g) if hasattr(node, "members")}
+    return [""] + sorted(p for p in groups if p.count("/") == 1 and p.startswith("touch/")) \
+        + (["view"] if "view" in groups else [])
 
 
 def finish_store(g) -> None:
     """Object coordinates, missing ``units`` attributes, then consolidated metadata (end of every stage)."""
     if "ids" not in g:
         return
+    drop_nested_consolidated(g)
     n = int(g["ids"].shape[0])
     ids = np.asarray([str(x) for x in g["ids"][:]], dtype=object) if n else np.zeros(0, object)
     for group in data_groups(g):

@@ -307,6 +307,9 @@ def ensure_stage_arrays(g, stage: str, n: int) -> None:
 
 def begin_stage(g, stage: str, config: dict[str, Any], force: bool) -> None:
     """Record the stage's config; refuse a different stored config unless force (which resets)."""
+    from .layout import drop_nested_consolidated
+
+    drop_nested_consolidated(g)  # a stale consolidated copy in a child group would hide its new children
     stages = dict(g.attrs.get("stages", {}))
     old = stages.get(stage)
     n = int(g.attrs["objects"])

@@ -125,6 +125,19 @@ def test_metadata_is_consolidated_and_t2s_reads_the_nodes(store, tmp_path):
     assert store_info(copy)["stages"]["touch-poke"]["ok"] == N
     assert run_touch(TouchConfig(store=copy, **POKE), LOCAL).skipped == N
     assert "status/touch-poke" in json.loads((copy / "zarr.json").read_text())["consolidated_metadata"]["metadata"]
+    # a user deletes the touches through a consolidated group: zarr leaves an (empty) consolidated copy in
+    # touch/zarr.json, which would hide every array written there later; the stage's rerun drops it
+    h = zarr.open_group(str(copy), mode="r+")
+    del h["touch"]["poke"]
+    del h["status/touch-poke"], h["errors/touch-poke"], h["inputs/touch-poke"]
+    h.attrs["stages"] = {k: v for k, v in h.attrs["stages"].items() if k != "touch-poke"}
+    assert "consolidated_metadata" in json.loads((copy / "touch" / "zarr.json").read_text())
+    assert run_touch(TouchConfig(store=copy, **POKE), LOCAL).ok == N
+    assert "consolidated_metadata" not in json.loads((copy / "touch" / "zarr.json").read_text())
+    again = zarr.open_group(str(copy), mode="r")
+    np.testing.assert_array_equal(again["touch/poke/depth"][:], g["touch/poke/depth"][:])
+    assert sorted(again["touch/poke"].keys()) == sorted(g["touch/poke"].keys())
+    np.testing.assert_array_equal(xr.open_zarr(copy, group="touch/poke")["object"].values, g["ids"][:])
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +196,8 @@ def _write_half(args) -> None:
 
 
 def test_shard_lock_keeps_every_concurrent_write(tmp_path):
-    """Two processes write the even and the odd objects of one shard at once: none is lost."""
+    """Two processes write the even and the odd objects of one shard at once: none is lost (written with
+    ``g["a"][i] = …`` instead of ``put``, 40 of these 200 writes were lost in a trial)."""
     import multiprocessing as mp
 
     from t2s_data.layout import create_object_array, new_layout
@@ -192,7 +206,7 @@ def test_shard_lock_keeps_every_concurrent_write(tmp_path):
     path = tmp_path / "s.zarr"
     g = open_group(path, "w")
     g.attrs["layout"] = new_layout(path)
-    n = 24
+    n = 200
     a = create_object_array(g, "a", (n, 64, 64), "float32", fill_value=0, dimension_names=["object", "u", "v"])
     assert a.shards == (1024, 64, 64)  # 16 KiB per object: the 1,024-object cap
     with mp.get_context("spawn").Pool(2) as pool:
