@@ -222,6 +222,7 @@ def test_gt_charts_lie_on_the_surface(touch_store):
         assert np.median(d) < voxel, (i, np.median(d) / voxel)
     # points variant: 25 raw contact points per touch, also on the surface
     assert S.run(S.ChartsConfig(store=touch_store, source="points"), LOCAL).ok == N
+    g = zarr.open_group(str(touch_store), mode="r")  # reopened: a handle keeps the consolidated metadata it opened
     p = g["charts_points"][0]
     v = p[p[..., 0, 3] == 2][..., :3].reshape(-1, 3)
     assert np.median(np.abs(S.sdf_at(g["sdf"][0], dict(g["sdf"].attrs), v))) < voxel

@@ -41,6 +41,8 @@ def _store_print(path: Path) -> dict:
         for name, arr in sorted(grp.arrays()):
             if (prefix + name).startswith(LINEAGE):
                 continue
+            if arr.attrs.get("t2s_role") == "coordinate":  # object, x, y, z for xarray: tested in test_interop.py
+                continue
             out[prefix + name] = _array_print(arr[...])
         for name, sub in sorted(grp.groups()):
             walk(sub, f"{prefix}{name}/")
