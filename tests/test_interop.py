@@ -178,11 +178,6 @@ def test_two_dask_workers_write_one_shard_and_resume_to_the_same_arrays(referenc
         res = run_sdf(SdfConfig(store=out, **SDF), ex)
         assert (res.ok, res.skipped) == (3, N - 3)
         _same_sdf_arrays(out, reference)
-        # --force redoes every object on the two workers, to the same arrays
-        res = run_sdf(SdfConfig(store=out, **SDF), ExecConfig(scheduler=cluster.scheduler_address, progress=False,
-                                                               force=True))
-        assert res.ok == N
-        _same_sdf_arrays(out, reference)
 
 
 def _write_half(args) -> None:

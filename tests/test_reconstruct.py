@@ -451,6 +451,10 @@ def test_reconstruct_writes_a_store_that_t2s_eval_scores(env, diff_run, fu_run, 
     assert set(st.tolist()) <= {1, 2} and all(("empty mesh" in str(e)) == (s == 2) for s, e in zip(st, err))
     assert (r.exit_code == 1) == bool((st == 2).any())
     assert g["actions"][0].tolist() == [0, 1] and (tmp_path / "recon-obj0.png").is_file()
+    xr = pytest.importorskip("xarray")  # consolidated, with object / x / y / z coordinates (docs/stores.md)
+    one = xr.open_zarr(out).sel(object="obj1")
+    np.testing.assert_array_equal(one["sdf"].values, g["sdf"][1])
+    np.testing.assert_array_equal(one["actions"].values, g["actions"][1])
     r = CliRunner().invoke(eval_app, ["--metric", "cd", "--pred", str(out), "--gt", str(env["store"]),
                                       "--frame", "canonical", "--units", "l2", "--points", "300", "--draws", "1",
                                       "--out", str(tmp_path / "ev")])
