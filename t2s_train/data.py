@@ -19,7 +19,7 @@ from t2s_data.store import OK, open_store
 
 from . import choices as _choices
 from .errors import ConfigError, StoreError
-from .models.latent_diffusion import CONDITIONS
+from .models.latent_diffusion import CONDITIONS, condition_source  # noqa: F401
 
 
 class StoreDataset(torch.utils.data.Dataset):
@@ -98,29 +98,31 @@ class LatentDataset(StoreDataset):
     """Item i = {"latent": (C, r, r, r) float32, <source>: raw condition, "index": int}; lazy Zarr reads.
 
     ``sources``: condition names of ``t2s_train.models.latent_diffusion.CONDITIONS`` (touch: `charts`
-    (A, F, 25, 4); view: `view/rgb` (H, W, 3) uint8); an object is used when its latent and every
-    source are ok.
+    (A, F, 25, 4), or `charts_poke` (P, 1, 25, 4) with ``touch_mode`` "poke"; view: `view/rgb`
+    (H, W, 3) uint8); an object is used when its latent and every source are ok.
     """
 
-    def __init__(self, store: Path, split: str, sources: Sequence[str]):
-        self.store, self.sources = Path(store), tuple(sources)
+    def __init__(self, store: Path, split: str, sources: Sequence[str], touch_mode: str = "grasp"):
+        self.store, self.sources, self.touch_mode = Path(store), tuple(sources), touch_mode
+        self._conds = {s: condition_source(s, touch_mode) for s in self.sources}
         g = open_store(self.store, "r")
         if "latent" not in g or "status/encode" not in g:
             raise StoreError(f"store {store} has no latents (array `latent`); run `t2s-data encode --store {store} "
                              "--checkpoint RUN` first (RUN = a `t2s-train vqvae` run folder)")
         for s in self.sources:
-            CONDITIONS[s].check(g, self.store)
+            self._conds[s].check(g, self.store)
         ok = g["status/encode"][:] == OK
         for s in self.sources:
-            m = CONDITIONS[s].ok(g)
+            m = self._conds[s].ok(g)
             ok = ok if m is None else ok & m
         names = np.asarray([str(x) for x in g["split"][:]])
         ok &= np.isin(names, SPLITS[split]) if split != "all" else True
         self.indices = np.flatnonzero(ok).astype(np.int64)
         self.latent_shape = tuple(g["latent"].shape[1:])
         self.latent_attrs = dict(g["latent"].attrs)
-        self.info = {"fingers": int(g["charts"].shape[2]) if "charts" in g else 0,
-                     "actions": int(g["charts"].shape[1]) if "charts" in g else 0,
+        charts = condition_source("touch", touch_mode).array
+        self.info = {"fingers": int(g[charts].shape[2]) if charts in g else 0,
+                     "actions": int(g[charts].shape[1]) if charts in g else 0,
                      "resolution": int(g["sdf"].shape[1]) if "sdf" in g else 0}
         self._g = None
 
@@ -129,7 +131,7 @@ class LatentDataset(StoreDataset):
         g = self.group()
         item = {"latent": torch.from_numpy(np.asarray(g["latent"][index], np.float32)), "index": index}
         for s in self.sources:
-            item[s] = torch.from_numpy(np.ascontiguousarray(CONDITIONS[s].load(g, index)))
+            item[s] = torch.from_numpy(np.ascontiguousarray(self._conds[s].load(g, index)))
         return item
 
 
@@ -198,20 +200,25 @@ def touch_points_label(source: str) -> str:
             "oracle": "ORACLE: ground-truth contact patches"}[check_touch_points(source)]
 
 
-def require_touch_points(g, store: Path, source: str = "charts") -> None:
+def require_touch_points(g, store: Path, source: str = "charts", touch_mode: str = TOUCH_MODE) -> None:
     """StoreError naming the stage to run unless the store holds what ``source`` reads: `charts`
-    (`t2s-data charts`) or the grasps' contact points and status (`t2s-data render-touch`)."""
+    (`t2s-data charts`; `charts_poke` for pokes) or the touches' contact points and status
+    (`t2s-data render-touch`)."""
+    from t2s_data.charts import array_name
+
     if check_touch_points(source) == "charts":
-        if "charts" not in g:
-            raise StoreError(f"store {store} has no `charts` (the TouchCNN's predicted touch charts, the fusion "
-                             f"decoder's touch input); run `t2s-data charts --store {store} --checkpoint RUN` first, "
-                             "or use the ground-truth contacts with --touch-points oracle")
+        arr = array_name(touch_mode, "checkpoint")
+        if arr not in g:
+            mode = "" if touch_mode == TOUCH_MODE else f" --mode {touch_mode}"
+            raise StoreError(f"store {store} has no `{arr}` (the TouchCNN's predicted touch charts, the fusion "
+                             f"decoder's touch input); run `t2s-data charts --store {store}{mode} --checkpoint RUN` "
+                             "first, or use the ground-truth contacts with --touch-points oracle")
         return
-    for a in (f"touch/{TOUCH_MODE}/points", f"touch/{TOUCH_MODE}/status"):
+    for a in (f"touch/{touch_mode}/points", f"touch/{touch_mode}/status"):
         if a not in g:
             raise StoreError(f"store {store} has no `{a}` (--touch-points oracle reads the ground-truth contact "
-                             f"patches); run `t2s-data render-touch --store {store}` first, or use the predicted "
-                             "charts (--touch-points charts)")
+                             f"patches); run `t2s-data render-touch --store {store} --mode {touch_mode}` first, or "
+                             "use the predicted charts (--touch-points charts)")
 
 
 def points_of(touch: np.ndarray, actions: Sequence[int], source: str = "charts", status: np.ndarray | None = None,
@@ -234,14 +241,18 @@ def points_of(touch: np.ndarray, actions: Sequence[int], source: str = "charts",
     return pts[st == 2].reshape(-1, 3)
 
 
-def touch_points(g, index: int, actions: Sequence[int], source: str = "charts", seed: int = 0) -> np.ndarray:
-    """Touch points (P, 3) canonical of the valid touches of ``actions`` of object ``index`` (``points_of``)."""
+def touch_points(g, index: int, actions: Sequence[int], source: str = "charts", seed: int = 0,
+                 touch_mode: str = TOUCH_MODE) -> np.ndarray:
+    """Touch points (P, 3) canonical of the valid touches of ``actions`` of object ``index`` (``points_of``);
+    ``touch_mode`` "poke": ``actions`` are pokes (`charts_poke`, `touch/poke/…`)."""
+    from t2s_data.charts import array_name
+
     if not len(list(actions)):
         return np.zeros((0, 3), np.float32)
     if check_touch_points(source) == "charts":
-        return points_of(np.asarray(g["charts"][index]), actions, source, seed=seed)
-    return points_of(np.asarray(g[f"touch/{TOUCH_MODE}/points"][index]), actions, source,
-                     np.asarray(g[f"touch/{TOUCH_MODE}/status"][index]))
+        return points_of(np.asarray(g[array_name(touch_mode, "checkpoint")][index]), actions, source, seed=seed)
+    return points_of(np.asarray(g[f"touch/{touch_mode}/points"][index]), actions, source,
+                     np.asarray(g[f"touch/{touch_mode}/status"][index]))
 
 
 def grid_of(g) -> tuple[np.ndarray, float, int]:

@@ -35,13 +35,14 @@ def loss_draws(generator_seed: int, draws: int, T: int, latent_shape: Sequence[i
 
 def _condition(model, g, index: int, grasps: int | None) -> dict[str, np.ndarray] | None:
     from .inference import touch_condition
-    from .models.latent_diffusion import MODES
+    from .models.latent_diffusion import MODES, condition_source
 
     if grasps is None:
         return None
     cond: dict[str, np.ndarray] = {}
-    if "touch" in MODES[model.mode]:
-        cond["touch"] = touch_condition(np.asarray(g["charts"][index]), list(range(grasps)),
+    if "touch" in MODES[model.mode]:  # `charts`, or `charts_poke` for a poke model (grasps = pokes)
+        charts = condition_source("touch", getattr(model, "touch_mode", "grasp")).array
+        cond["touch"] = touch_condition(np.asarray(g[charts][index]), list(range(grasps)),
                                         int(model.token_cfg["max_grasps"]))[None]
     if "view" in MODES[model.mode]:
         cond["view"] = np.asarray(g["view/rgb"][index])[None]

@@ -328,6 +328,18 @@ class Touch2ShapePipeline:
         return int(self.diffusion.token_cfg["max_grasps"])
 
     @property
+    def touch_mode(self) -> str:
+        """The touches the diffusion's touch condition reads: "grasp" (`charts`) or "poke" (`charts_poke`)."""
+        return self.diffusion.touch_mode
+
+    @property
+    def charts_array(self) -> str:
+        """The store array of the touch condition's charts (`charts` or `charts_poke`)."""
+        from .models.latent_diffusion import condition_source
+
+        return condition_source("touch", self.touch_mode).array
+
+    @property
     def fingers(self) -> int | None:
         """Charts per grasp the touch tokens expect (None without a touch condition)."""
         return touch_fingers(self.diffusion.model_config())
@@ -366,13 +378,15 @@ class Touch2ShapePipeline:
                     raise CheckpointError(f"the VQ-VAE decodes {self.vqvae.config.resolution}³, store {store} holds "
                                           f"{R}³ T-SDFs")
         if "touch" in self.sources:
-            if "charts" not in g and fingers is None:
-                raise StoreError(f"mode {self.mode} needs `charts` but store {store} has none; run "
-                                 f"`t2s-data charts --store {store} --checkpoint RUN` first")
-            want_f, have_f = self.fingers, int(g["charts"].shape[2]) if "charts" in g else int(fingers)
+            arr = self.charts_array
+            if arr not in g and fingers is None:
+                poke = " --mode poke" if self.touch_mode == "poke" else ""
+                raise StoreError(f"mode {self.mode} ({self.touch_mode} touches) needs `{arr}` but store {store} has "
+                                 f"none; run `t2s-data charts --store {store}{poke} --checkpoint RUN` first")
+            want_f, have_f = self.fingers, int(g[arr].shape[2]) if arr in g else int(fingers)
             if want_f != have_f:
-                raise CheckpointError(f"the diffusion's touch tokens expect {want_f} charts per grasp, store "
-                                      f"{store} has {have_f}")
+                raise CheckpointError(f"the diffusion's touch tokens expect {want_f} charts per "
+                                      f"{self.touch_mode}, store {store}'s `{arr}` has {have_f}")
         if "view" in self.sources and "view/rgb" not in g:
             raise StoreError(f"mode {self.mode} needs `view/rgb` but store {store} has none; run "
                              f"`t2s-data render-view --store {store}` first")

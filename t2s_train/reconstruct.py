@@ -4,6 +4,8 @@ Per object of ``split`` (issue 6, "Reconstruction"):
 
 1. the condition of the diffusion's mode from the first ``touches`` grasps (actions 0…n−1, or
    spread over the 50 actions with ``actions="spread"``): touch charts (`charts`), view (`view/rgb`);
+   a diffusion trained with ``--touch-mode poke`` reads the first ``touches`` pokes' charts
+   (`charts_poke`, one chart per poke) instead (``touch_mode``: None = the diffusion's);
 2. a latent sampled by DDIM (``steps``, η = 0) with classifier-free guidance ``guidance``
    (``t2s_train.inference.Touch2ShapePipeline``), seeded per batch by its first object;
 3. decoded by the VQ-VAE the diffusion was trained with, or by the fusion decoder (Eq. 4) with the
@@ -34,6 +36,8 @@ from ._cli_util import TOUCH_POINTS_HELP, guarded
 from t2s_data.choices import FRAMES, MESH_FORMATS
 from t2s_data.cli_common import version_option
 
+from t2s_data.choices import TOUCH_MODES
+
 from .choices import ACTION_CHOICES, TOUCH_POINTS, choice
 from .errors import ConfigError, StoreError
 
@@ -63,11 +67,14 @@ class ReconstructConfig:
     refine_lr: float = 0.05
     refine_prior: float = 1.0
     touch_points: str = "charts"  # data.TOUCH_POINTS: fusion / refinement input; "oracle" = GT contact patches
+    touch_mode: str | None = None  # TOUCH_MODES: grasps (`charts`) or pokes (`charts_poke`); None = the diffusion's
 
     def validate(self) -> None:
         from .data import check_touch_points
 
         check_touch_points(self.touch_points)
+        if self.touch_mode is not None and self.touch_mode not in TOUCH_MODES:
+            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
         if self.refine_steps < 0 or self.refine_lr <= 0 or self.refine_prior < 0:
             raise ConfigError(f"--refine-steps ≥ 0, --refine-lr > 0 and --refine-prior ≥ 0 expected, got "
                               f"{self.refine_steps}, {self.refine_lr}, {self.refine_prior}")
@@ -104,6 +111,7 @@ def chosen_actions(n: int, total: int, how: str = "first") -> list[int]:
 def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) -> ReconstructResult:
     from contextlib import nullcontext
 
+    from t2s_data.charts import array_name, stage_name
     from t2s_data.store import OK, open_store
 
     from .checkpoint import resolve_device
@@ -128,28 +136,39 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     pipe = Touch2ShapePipeline.from_runs(cfg.diffusion, cfg.fusion, cfg.vqvae, device)
     mode, sources, max_grasps, fusion, vq_path = pipe.mode, pipe.sources, pipe.max_grasps, pipe.fusion, pipe.vqvae_path
     origin, voxel, R = grid_of(g)
+    touch_mode = pipe.touch_mode
+    if cfg.touch_mode is not None and "touch" in sources and cfg.touch_mode != touch_mode:
+        raise ConfigError(f"--touch-mode {cfg.touch_mode}: the diffusion {cfg.diffusion} was trained on "
+                          f"{touch_mode} touches (t2s-train diffusion --touch-mode)")
+    if cfg.touch_mode is not None and "touch" not in sources:
+        touch_mode = cfg.touch_mode  # mode V: the touches only feed the refinement
+    charts_arr = array_name(touch_mode, "checkpoint")
+    if fusion is not None and touch_mode != "grasp":
+        raise ConfigError(f"--fusion: the fusion decoder is trained on grasp touches; a {touch_mode} "
+                          "reconstruction decodes with the VQ-VAE (leave --fusion out)")
     pipe.check_store(g, cfg.store)
     uses_points = fusion is not None or cfg.refine_steps > 0
     if uses_points:
-        require_touch_points(g, cfg.store, cfg.touch_points)
+        require_touch_points(g, cfg.store, cfg.touch_points, touch_mode)
     trained_on = pipe.fusion_touch_points
     if fusion is not None and trained_on != cfg.touch_points:
         log.warning("the fusion decoder %s was trained on %s; this reconstruction gives it %s", cfg.fusion,
                     touch_points_label(trained_on), touch_points_label(cfg.touch_points))
+    touch_word = "pokes" if touch_mode == "poke" else "grasps"
     if "touch" in sources and cfg.touches > max_grasps:
-        raise ConfigError(f"--touches {cfg.touches}: the diffusion was trained with at most {max_grasps} grasps")
-    n_actions = int(g["charts"].shape[1]) if "charts" in g else int(g["touch/grasp/status"].shape[1]) \
-        if "touch/grasp/status" in g else 0
+        raise ConfigError(f"--touches {cfg.touches}: the diffusion was trained with at most {max_grasps} {touch_word}")
+    n_actions = int(g[charts_arr].shape[1]) if charts_arr in g else int(g[f"touch/{touch_mode}/status"].shape[1]) \
+        if f"touch/{touch_mode}/status" in g else 0
     acts = chosen_actions(cfg.touches, n_actions, cfg.actions)
 
     ids_all = [str(x) for x in g["ids"][:]]
     sel = split_mask(g["split"][:], cfg.split)
     sel &= g["status/sdf"][:] == OK
-    for s, st in (("touch", "charts"), ("view", "view")):
+    for s, st in (("touch", stage_name(touch_mode, "checkpoint")), ("view", "view")):
         if s in sources and f"status/{st}" in g:
             sel &= g[f"status/{st}"][:] == OK
     if uses_points and acts:  # the objects whose touch points are read
-        st = "charts" if cfg.touch_points == "charts" else "touch-grasp"
+        st = stage_name(touch_mode, "checkpoint") if cfg.touch_points == "charts" else f"touch-{touch_mode}"
         if f"status/{st}" in g:
             sel &= g[f"status/{st}"][:] == OK
     idx = np.flatnonzero(sel)[: cfg.limit]
@@ -161,10 +180,12 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     M = len(idx)
     root = zarr.open_group(str(out), mode="w")
     root.attrs.update({"t2s_schema_version": 1, "kind": "reconstruction", "gt_store": str(cfg.store),
-                       "method": f"touch2shape-{mode}" + ("+fusion" if fusion is not None else "")
+                       "method": f"touch2shape-{mode}" + ("-poke" if touch_mode == "poke" else "")
+                       + ("+fusion" if fusion is not None else "")
                        + (f"+refine{cfg.refine_steps}" if cfg.refine_steps > 0 else "")
                        + ("+oracle-contacts" if uses_points and cfg.touch_points == "oracle" else ""),
                        "touch_points": cfg.touch_points if uses_points else None,
+                       "touch_mode": touch_mode,
                        "settings": {**cfg.to_dict(), "mode": mode, "actions_used": acts,
                                     "vqvae": str(vq_path)}})
     ids_arr = root.create_array("ids", shape=(M,), dtype=str, chunks=(M,), dimension_names=["object"], fill_value="")
@@ -184,10 +205,11 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     with (progress(M) if progress is not None else nullcontext(lambda n=1: None)) as advance:
         for b0 in range(0, M, cfg.batch_size):
             rows = list(range(b0, min(M, b0 + cfg.batch_size)))
-            charts = [g["charts"][int(idx[r])] for r in rows] if "touch" in sources else None
+            charts = [g[charts_arr][int(idx[r])] for r in rows] if "touch" in sources else None
             view = np.stack([np.asarray(g["view/rgb"][int(idx[r])]) for r in rows]) if "view" in sources else None
             need_pts = fusion is not None or (cfg.refine_steps > 0 and acts)
-            pts = [touch_points(g, int(idx[r]), acts, cfg.touch_points) for r in rows] if need_pts else None
+            pts = [touch_points(g, int(idx[r]), acts, cfg.touch_points, touch_mode=touch_mode) for r in rows] \
+                if need_pts else None
             sdf = pipe(charts=charts, view=view, actions=acts, steps=cfg.steps, guidance=cfg.guidance,
                        seed=cfg.seed * 1_000_003 + int(idx[rows[0]]), touch_points=pts, grid=(origin, voxel),
                        refine=refine, refine_seed=cfg.seed + int(idx[rows[0]])).sdf
@@ -204,7 +226,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                 if r < cfg.previews:
                     previews.append(_preview(s, np.asarray(g["sdf"][int(idx[r])]), origin, voxel,
                                              out.with_name(f"{out.stem}-{ids_all[idx[r]].replace('/', '_')}.png"),
-                                             f"{ids_all[idx[r]]}: {mode}, {len(acts)} grasps"
+                                             f"{ids_all[idx[r]]}: {mode}, {len(acts)} {touch_word}"
                                              + (" + fusion" if fusion is not None else "")
                                              + (" + refined" if cfg.refine_steps > 0 and acts else "")
                                              + (" (ORACLE contacts)" if need_pts and cfg.touch_points == "oracle"
@@ -239,7 +261,7 @@ def reconstruct(
     out: Path = typer.Option(..., "--out", "-o", help="reconstruction store to write (docs/stores.md); PNGs beside it"),
     fusion: Optional[Path] = typer.Option(None, "--fusion", help="t2s-train fusion run: decode with touch fusion"),
     vqvae: Optional[Path] = typer.Option(None, "--vqvae", help="VQ-VAE run (default: the one the diffusion names)"),
-    touches: int = typer.Option(5, "--touches", "-n", help="grasps given per object"),
+    touches: int = typer.Option(5, "--touches", "-n", help="grasps (pokes with --touch-mode poke) given per object"),
     actions: choice(ACTION_CHOICES) = typer.Option("first", "--actions",
                                                    help="first (actions 0…n−1) or spread (round(i·50/n))"),
     split: str = typer.Option("test", "--split", help="train, val, test, all, or a comma list"),
@@ -257,6 +279,9 @@ def reconstruct(
     refine_lr: float = typer.Option(0.05, "--refine-lr", help="refinement Adam learning rate (latent units)"),
     refine_prior: float = typer.Option(1.0, "--refine-prior", help="weight of the stay-near-the-sample term"),
     touch_points: choice(TOUCH_POINTS) = typer.Option("charts", "--touch-points", help=TOUCH_POINTS_HELP),
+    touch_mode: Optional[choice(TOUCH_MODES)] = typer.Option(
+        None, "--touch-mode", help="grasp (`charts`) or poke (`charts_poke`, one chart per poke); default: the "
+                                   "touches the diffusion was trained on (another one is refused)"),
     export_meshes: Annotated[Path | None, typer.Option(
         "--export-meshes", help="also write the reconstructions as meshes (and the given grasps' contact points / "
                                 "charts) to this folder, as `t2s-data export` does")] = None,
@@ -279,7 +304,7 @@ def reconstruct(
                             out.expanduser().absolute(), fusion.expanduser().absolute() if fusion else None,
                             vqvae.expanduser().absolute() if vqvae else None, touches, actions, split, steps,
                             guidance, seed, batch_size, previews, limit, device, force, refine_steps, refine_lr,
-                            refine_prior, touch_points)
+                            refine_prior, touch_points, touch_mode)
     import functools
 
     res = run(cfg, progress=functools.partial(progress_bar, "reconstruct"))

@@ -11,6 +11,10 @@ Written by the pipeline's ``report`` step (pipelines/demo.toml) from what the ea
   the CD-vs-grasps plot and a gallery (ground truth + the reconstruction after each number of grasps).
   The table names the touch points each reconstruction's fusion decoder / refinement got
   (``touch_input``): points on the predicted charts, or ORACLE ground-truth contact patches;
+- the EMD table (``emd``): one ``t2s-eval --metric emd --out DIR`` folder per reconstruction (its store's
+  attrs give the diffusion mode and the number of touches), per category (the id's synset prefix) and
+  averaged over the categories, in the layout of Touch2Shape's Table 2 beside the paper's numbers
+  (``emd_paper`` = "shapenet-touchsdf": ``PAPER_EMD``);
 - optionally a policy report (``t2s-eval policy``), linked.
 
 Nothing is recomputed here except the pictures; every number comes from a file an earlier step wrote.
@@ -48,10 +52,15 @@ class ReportConfig:
     gallery: int = 4  # objects (rows) of the reconstruction gallery
     policy: Path | None = None  # a `t2s-eval policy` report folder (index.md) or file, linked
     title: str = "t2s report"
+    emd: tuple[Path, ...] = ()  # `t2s-eval --metric emd --out DIR` folders, one per (mode, number of touches)
+    emd_paper: str = ""  # the paper table printed beside them: a key of PAPER_EMD ("" = none)
 
     def validate(self) -> None:
         if self.previews < 0 or self.gallery < 0:
             raise ConfigError(f"previews and gallery must be ≥ 0, got {self.previews}, {self.gallery}")
+        if self.emd_paper and self.emd_paper not in PAPER_EMD:
+            raise ConfigError(f"emd_paper must be one of {', '.join(sorted(PAPER_EMD))} or empty, got "
+                              f"{self.emd_paper!r}")
 
 
 def _fingerprint_file(p: Path) -> str | None:
@@ -69,6 +78,9 @@ def inputs_fingerprint(cfg: ReportConfig) -> dict[str, Any]:
     fp["curve"] = [_fingerprint_file(Path(c) / "cd_summary.json") for c in cfg.curve]
     if cfg.curve_paper:
         fp["curve_paper"] = [_fingerprint_file(Path(c) / "cd_summary.json") for c in cfg.curve_paper]
+    if cfg.emd:
+        fp["emd"] = [_fingerprint_file(Path(c) / "emd_summary.json") for c in cfg.emd]
+        fp["emd_paper"] = cfg.emd_paper
     if cfg.policy is not None:
         p = Path(cfg.policy)
         fp["policy"] = _fingerprint_file(p / "index.md" if p.is_dir() else p)
@@ -305,6 +317,8 @@ def write_report(cfg: ReportConfig) -> Path:
             lines += ["Reconstructions after 0… grasps (first column: ground truth):", "",
                       f"![gallery](gallery{suffix}.png)", ""]
 
+    if cfg.emd:
+        lines += emd_section(read_emd(cfg.emd), cfg.emd_paper)
     if cfg.policy is not None:
         p = Path(cfg.policy)
         target = p / "index.md" if p.is_dir() else p
@@ -318,6 +332,141 @@ def write_report(cfg: ReportConfig) -> Path:
                                                  "seconds": time.perf_counter() - t0}, indent=2) + "\n")
     log.info("report written to %s", index)
     return index
+
+
+# ---------------------------------------------------------------------------------------------------
+# EMD per category and number of touches (Touch2Shape's Table 2 layout)
+
+PAPER_EMD: dict[str, dict[str, Any]] = {
+    # Touch2Shape (CVPR 2025), Table 2: ShapeNet, TouchSDF's 1,650 objects, pokes; EMD at 2,048 points
+    # (docs/protocols.md, "ShapeNet pokes"). Per category: {touches: (TouchSDF, Touch2Shape-T, Touch2Shape-TV)}.
+    "shapenet-touchsdf": {
+        "methods": ("TouchSDF", "Touch2Shape-T", "Touch2Shape-TV"),
+        "categories": {
+            "02876657": {1: (0.113, 0.110, 0.036), 10: (0.082, 0.042, 0.034), 20: (0.047, 0.041, 0.033)},
+            "03797390": {1: (0.091, 0.118, 0.042), 10: (0.072, 0.050, 0.042), 20: (0.066, 0.049, 0.042)},
+            "02880940": {1: (0.085, 0.128, 0.046), 10: (0.073, 0.051, 0.045), 20: (0.048, 0.049, 0.040)},
+            "02942699": {1: (0.131, 0.132, 0.055), 10: (0.101, 0.058, 0.052), 20: (0.092, 0.056, 0.050)},
+            "03467517": {1: (0.195, 0.139, 0.059), 10: (0.177, 0.067, 0.056), 20: (0.155, 0.064, 0.045)},
+            "03593526": {1: (0.164, 0.122, 0.048), 10: (0.136, 0.059, 0.046), 20: (0.071, 0.055, 0.045)},
+        },
+        "average": {1: (0.136, 0.124, 0.048), 10: (0.112, 0.056, 0.046), 20: (0.081, 0.053, 0.042)},
+    },
+}
+"""Published EMD tables the report prints beside ours (the paper's own rounding, 3 decimals)."""
+
+
+@dataclass(frozen=True)
+class EmdPoint:
+    """One `t2s-eval --metric emd` folder: the reconstruction's method label, touches, per-category means."""
+
+    method: str
+    touches: int
+    objects: int
+    degenerate: int
+    per_category: dict[str, float]
+    points: int
+    pred: Path
+
+
+def read_emd(dirs: tuple[Path, ...]) -> list[EmdPoint]:
+    """One point per `t2s-eval --metric emd --out DIR` folder; the method is the reconstruction store's
+    diffusion mode (``settings.mode``) and decoder, the touches its ``settings.touches``."""
+    import zarr
+
+    pts = []
+    for d in dirs:
+        path = Path(d) / "emd_summary.json"
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise StoreError(f"report: cannot read {path} ({exc}); run its eval-metric step (metric emd) first") from None
+        s = doc["summary"]
+        if s.get("metric") != "emd":
+            raise StoreError(f"report: {path} holds a {s.get('metric')} summary, not EMD")
+        pred = Path(s["pred"])
+        try:
+            attrs = dict(zarr.open_group(str(pred), mode="r").attrs)
+        except (FileNotFoundError, ValueError, OSError):
+            raise StoreError(f"report: {path} scores {pred}, which is not a reconstruction store") from None
+        settings = dict(attrs.get("settings", {}))
+        if "touches" not in settings or "mode" not in settings:
+            raise StoreError(f"report: {pred} does not record its mode and touches (attrs settings.mode, .touches)")
+        method = str(attrs.get("method") or f"touch2shape-{settings['mode']}")
+        cats = {c: float(v["mean"]) for c, v in s.get("per_category", {}).items() if v.get("mean") is not None}
+        pts.append(EmdPoint(method, int(settings["touches"]), int(s["objects"]), len(s.get("degenerate", [])),
+                            cats, int(s["points"]), pred))
+    return sorted(pts, key=lambda p: (p.method, p.touches))
+
+
+def _category_name(c: str) -> str:
+    from t2s_data.datasets.shapenet import SYNSETS
+
+    names = {v: k for k, v in SYNSETS.items()}
+    return f"{names[c]} ({c})" if c in names else c
+
+
+def _ours_label(method: str) -> str:
+    """"touch2shape-TV-poke+refine20" → "t2s TV (+refine20)": what a row of ours is."""
+    base, _, extra = method.partition("+")
+    mode = base.removeprefix("touch2shape-").removesuffix("-poke")
+    return f"t2s {mode}" + (f" (+{extra})" if extra else "")
+
+
+def emd_section(points: list[EmdPoint], paper: str = "") -> list[str]:
+    """Markdown of the EMD tables: the paper's layout (rows: categories and their average; column groups:
+    touches, each with the paper's methods then ours) and a summary (rows: methods; columns: touches)."""
+    if not points:
+        return []
+    ref = PAPER_EMD.get(paper) if paper else None
+    methods = sorted({p.method for p in points})
+    touches = sorted({p.touches for p in points} | (set(ref["average"]) if ref else set()))
+    cats = sorted({c for p in points for c in p.per_category} | (set(ref["categories"]) if ref else set()))
+    by = {(p.method, p.touches): p for p in points}
+    paper_names = list(ref["methods"]) if ref else []
+    cols = [f"{n} (paper)" for n in paper_names] + [_ours_label(m) for m in methods]
+
+    def ours(m: str, t: int, c: str | None) -> float | None:
+        p = by.get((m, t))
+        if p is None:
+            return None
+        if c is not None:
+            return p.per_category.get(c)
+        vals = list(p.per_category.values())
+        return float(np.mean(vals)) if vals else None
+
+    def row(label: str, c: str | None) -> str:
+        cells = []
+        for t in touches:
+            if ref:
+                src = ref["average"] if c is None else ref["categories"].get(c, {})
+                cells += [_fmt(v, 3) for v in src.get(t, (None,) * len(paper_names))]
+            cells += [_fmt(ours(m, t, c), 3) for m in methods]
+        return f"| {label} | " + " | ".join(cells) + " |"
+
+    n = len(cols)
+    lines = ["## EMD per category and number of touches", "",
+             f"Earth Mover's distance (exact assignment, {points[0].points} surface points per shape, canonical frame, "
+             "lower is better) of each reconstruction; a category is the ids' synset prefix, **Average** is the mean "
+             "of the category means (the paper's average of its six categories). Degenerate (empty) reconstructions "
+             "are scored with the documented penalty and counted below."
+             + (" Paper columns: Touch2Shape (CVPR 2025) Table 2, ShapeNet (TouchSDF's 1,650 objects); ours come "
+                "from this run's store and models, not the paper's." if ref else ""), "",
+             "| Category | " + " | ".join(f"{t} touch{'es' * (t != 1)}: {c}" for t in touches for c in cols) + " |",
+             "|---|" + "---:|" * (n * len(touches))]
+    lines += [row(_category_name(c), c) for c in cats]
+    lines += [row("**Average**", None), ""]
+    lines += ["Average over categories by method (rows) and number of touches (columns):", "",
+              "| method | " + " | ".join(str(t) for t in touches) + " |", "|---|" + "---:|" * len(touches)]
+    for k, name in enumerate(paper_names):
+        lines.append(f"| {name} (paper) | " + " | ".join(_fmt(ref["average"].get(t, (None,) * 3)[k], 3)
+                                                        for t in touches) + " |")
+    for m in methods:
+        lines.append(f"| {_ours_label(m)} (this run) | " + " | ".join(_fmt(ours(m, t, None), 3) for t in touches) + " |")
+    lines += ["", "| reconstruction | touches | objects | degenerate | store |", "|---|---:|---:|---:|---|"]
+    lines += [f"| {_ours_label(p.method)} | {p.touches} | {p.objects} | {p.degenerate} | `{p.pred.name}` |"
+              for p in points]
+    return lines + [""]
 
 
 _TOUCH_LABEL = {"charts": "predicted charts", "oracle": "**ORACLE** (ground-truth contacts)"}

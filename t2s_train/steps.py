@@ -127,15 +127,20 @@ def _touch(cfg: Any, mode: str = "grasp") -> list[Resource]:
 
 
 def _fusion_touch(cfg: Any) -> list[Resource]:
-    """The fusion decoder's touch input: the predicted `charts`, or the grasps themselves for the oracle."""
-    return _store(cfg, "charts") if getattr(cfg, "touch_points", "charts") == "charts" else _touch(cfg)
+    """The fusion decoder's (or refinement's) touch input: the predicted `charts` (`charts_poke` for a
+    poke reconstruction), or the touches themselves for the oracle."""
+    mode = getattr(cfg, "touch_mode", None) or "grasp"
+    if getattr(cfg, "touch_points", "charts") == "charts":
+        return _store(cfg, "charts" if mode == "grasp" else f"charts-{mode}")
+    return _touch(cfg, mode)
 
 
 def _diffusion_needs(cfg: Any) -> list[Resource]:
     from .recipes.diffusion import MODES
 
     sources = MODES.get(cfg.mode, ())
-    stages = ["encode"] + (["charts"] if "touch" in sources else []) + (["view"] if "view" in sources else [])
+    charts = "charts" if getattr(cfg, "touch_mode", "grasp") == "grasp" else f"charts-{cfg.touch_mode}"
+    stages = ["encode"] + ([charts] if "touch" in sources else []) + (["view"] if "view" in sources else [])
     return _store(cfg, *stages) + _run(cfg.vqvae) + _run(cfg.touch_encoder) + _run(getattr(cfg, "view_encoder", None))
 
 
@@ -271,7 +276,7 @@ def _report_build(opts: dict[str, Any]) -> Any:
     from .report import ReportConfig
 
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
-    for key in ("curve", "curve_paper"):
+    for key in ("curve", "curve_paper", "emd"):
         if key in kw:
             kw[key] = tuple(Path(p) for p in kw[key])
     cfg = ReportConfig(**kw)
@@ -296,6 +301,7 @@ def _report_needs(cfg: Any) -> list[Resource]:
     if cfg.vqvae_eval is not None:
         out.append(Resource("file", Path(cfg.vqvae_eval)))
     out += [Resource("file", Path(p) / "cd_summary.json") for p in (*cfg.curve, *cfg.curve_paper)]
+    out += [Resource("file", Path(p) / "emd_summary.json") for p in cfg.emd]
     if cfg.policy is not None:  # a `t2s-eval policy` folder (its index.md) or the Markdown file itself
         p = Path(cfg.policy)
         out.append(Resource("file", p if p.suffix == ".md" else p / "index.md"))
@@ -508,8 +514,8 @@ EVAL_METRIC = StepKind(
     lambda: {**options_from_dataclass(resolve("t2s_train.metric_eval:MetricConfig")), "out": Opt("path", required=True)},
     _metric_build, _metric_run, _metric_needs, lambda s: [Resource("file", s.summary)], _metric_state, data=False)
 REPORT = StepKind(
-    "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE and CD tables, plots",
+    "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE, CD and EMD tables, plots",
     lambda: {**options_from_dataclass(resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ()),
-             "curve_paper": Opt("paths", ())},
+             "curve_paper": Opt("paths", ()), "emd": Opt("paths", ())},
     _report_build, _report_run, _report_needs,
     lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False)

@@ -24,6 +24,10 @@ from ..errors import ConfigError, StoreError
 MODES: dict[str, tuple[str, ...]] = {"T": ("touch",), "V": ("view",), "TV": ("touch", "view")}
 """Diffusion modes: the condition sources (``CONDITIONS``) each one concatenates."""
 
+TOUCH_MODES = ("grasp", "poke")
+"""Which touches the touch condition reads: ActiveVT grasps (`charts`) or TouchSDF single-sensor pokes
+(`charts_poke`); the model records a non-default one in its ``token_cfg`` ("touch_mode")."""
+
 CONDITIONING = ("crossattn", "hybrid")
 """How the touch condition enters the UNet: ``crossattn`` = tokens by cross-attention (the paper);
 ``hybrid`` = LDM's hybrid: also a spatial touch grid (models/touch_grid.py) concatenated to z_t."""
@@ -77,10 +81,24 @@ class ConditionSource:
 
 
 class TouchCondition(ConditionSource):
-    """`charts` (N, A, F, 25, 4) → touch tokens (one per chart of max_grasps grasps × F fingers)."""
+    """`charts` (N, A, F, 25, 4) → touch tokens (one per chart of max_grasps grasps × F fingers).
 
-    name, array, status = "touch", "charts", "charts"
+    ``touch_mode`` "poke" reads `charts_poke` (N, P, 1, 25, 4) instead: one poke = one action of one
+    chart, so max_grasps counts pokes (docs/protocols.md, "ShapeNet pokes")."""
+
+    name = "touch"
     stage_hint = "t2s-data charts --store {store}"
+
+    def __init__(self, touch_mode: str = "grasp"):
+        from t2s_data.charts import array_name, stage_name
+
+        if touch_mode not in TOUCH_MODES:
+            raise ConfigError(f"touch mode must be one of {', '.join(TOUCH_MODES)}, got {touch_mode!r}")
+        self.touch_mode = touch_mode
+        self.array = array_name(touch_mode, "checkpoint")  # charts / charts_poke
+        self.status = stage_name(touch_mode, "checkpoint")  # status/charts / status/charts-poke
+        if touch_mode != "grasp":
+            self.stage_hint = f"t2s-data charts --store {{store}} --mode {touch_mode} --checkpoint RUN"
 
     def build(self, cfg, dim, info):
         from .touch_tokens import TouchTokenConfig, TouchTokenizer
@@ -123,6 +141,18 @@ class ViewCondition(ConditionSource):
 
 CONDITIONS: dict[str, ConditionSource] = {"touch": TouchCondition(), "view": ViewCondition()}
 """Registry of condition sources by name; a mode (``MODES``) lists the sources it concatenates."""
+
+_POKE_TOUCH = TouchCondition("poke")
+
+
+def condition_source(name: str, touch_mode: str = "grasp") -> ConditionSource:
+    """The source ``name`` of ``CONDITIONS``, its touch charts read from the ``touch_mode``'s array
+    (grasp: `charts`, poke: `charts_poke`); tokens are made the same way for both."""
+    if name == "touch" and touch_mode != "grasp":
+        if touch_mode != "poke":
+            raise ConfigError(f"touch mode must be one of {', '.join(TOUCH_MODES)}, got {touch_mode!r}")
+        return _POKE_TOUCH
+    return CONDITIONS[name]
 
 
 
@@ -197,6 +227,11 @@ class LatentDiffusion(nn.Module):
                  "view": lambda d: ViewTokenizer(ViewTokenConfig.from_dict(d))}
         self.encoders = nn.ModuleDict({n: build[n](encoders[n]) for n in MODES[mode]})
         self.register_buffer("latent_scale", torch.tensor(float(latent_scale)))
+
+    @property
+    def touch_mode(self) -> str:
+        """The touches its touch condition was trained on (``TOUCH_MODES``; absent in token_cfg = grasp)."""
+        return str(self.token_cfg.get("touch_mode", "grasp"))
 
     @property
     def spatial_channels(self) -> int:
@@ -289,6 +324,9 @@ def build_model(cfg, info: dict[str, Any], latent_shape: Sequence[int], latent_s
     spatial = None
     if hybrid:  # the T-SDF resolution the latent grid covers (the store's `sdf`; 4 × latent by default)
         spatial = {"channels": SPATIAL_CHANNELS, "resolution": int(info.get("resolution") or 4 * int(latent_shape[1]))}
-    return LatentDiffusion(cfg.mode, unet, {n: enc[n] for n in names},
-                           {"max_grasps": cfg.max_grasps, "min_grasps": cfg.min_grasps}, latent_scale,
+    token_cfg = {"max_grasps": cfg.max_grasps, "min_grasps": cfg.min_grasps}
+    touch_mode = getattr(cfg, "touch_mode", "grasp")
+    if touch_mode != "grasp" and "touch" in names:  # grasp models keep the model config they always had
+        token_cfg["touch_mode"] = touch_mode
+    return LatentDiffusion(cfg.mode, unet, {n: enc[n] for n in names}, token_cfg, latent_scale,
                            conditioning="hybrid" if hybrid else "crossattn", spatial=spatial)

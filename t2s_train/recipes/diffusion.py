@@ -38,7 +38,8 @@ from torch import nn
 
 from ..data import LatentDataset
 from ..errors import CheckpointError, ConfigError, StoreError
-from ..models.latent_diffusion import CONDITIONING, MODES, TOKEN_PRESETS, LatentDiffusion, build_model
+from ..models.latent_diffusion import (CONDITIONING, MODES, TOKEN_PRESETS, TOUCH_MODES, LatentDiffusion,
+                                       build_model, condition_source)
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
@@ -82,8 +83,11 @@ class DiffusionTrainConfig(TrainingOptions):
     log_every: int = option(10, "a metrics.csv row every N steps")
     p_uncond: float = option(0.1, "condition dropout for classifier-free guidance")
     p_modality: float = option(0.5, "TV: one modality dropped with this probability (PROTOCOLS.md)")
-    max_grasps: int = option(5, "touch condition: at most this many grasps per object (reconstruction and the "
-                                   "policy can use no more)")
+    touch_mode: str = option("grasp", "touch condition: grasp (`charts`, ActiveVT's 4-finger grasps) or poke "
+                                      "(`charts_poke`, TouchSDF's single-sensor pokes: one touch = one chart)",
+                             TOUCH_MODES)
+    max_grasps: int = option(5, "touch condition: at most this many grasps (pokes with --touch-mode poke) per "
+                                   "object (reconstruction and the policy can use no more)")
     min_grasps: int = option(1, "touch condition: the fewest grasps drawn per object")
     deterministic: bool = option(True, "torch's deterministic algorithms (bit-identical reruns on CPU)")
     touch_encoder: Path | None = field(default=None, metadata={
@@ -124,6 +128,8 @@ class DiffusionTrainConfig(TrainingOptions):
                               f"{self.p_modality}")
         if not 0 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 0 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
+        if self.touch_mode not in TOUCH_MODES:
+            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
         if self.conditioning not in CONDITIONING:
             raise ConfigError(f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")
         if self.conditioning == "hybrid" and "touch" not in MODES.get(self.mode, ()):
@@ -227,21 +233,23 @@ class DiffusionRecipe(Recipe):
 
     def __init__(self, cfg: DiffusionTrainConfig):
         super().__init__(cfg)
-        self.reads = ("encode", *(["charts"] if "touch" in MODES[cfg.mode] else []),
+        self.reads = ("encode", *([condition_source("touch", cfg.touch_mode).status] if "touch" in MODES[cfg.mode]
+                                  else []),
                       *(["view"] if "view" in MODES[cfg.mode] else []))
 
     def prepare(self, t: Trainer) -> None:
         from ..runs import vqvae_for_latents
 
         cfg = self.cfg
-        ds = self.ds = LatentDataset(cfg.store, "train", MODES[cfg.mode])
+        ds = self.ds = LatentDataset(cfg.store, "train", MODES[cfg.mode], touch_mode=cfg.touch_mode)
         if len(ds) == 0:
             raise StoreError(f"store {cfg.store} has no object in the train split with an ok latent"
                              f"{' and ' + ', '.join(MODES[cfg.mode]) + ' condition' if MODES[cfg.mode] else ''}; "
                              "see `t2s-data info`")
         self.vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
         if "touch" in MODES[cfg.mode] and cfg.max_grasps > ds.info["actions"]:
-            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
+            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} "
+                              f"{'pokes' if cfg.touch_mode == 'poke' else 'actions'}")
         if len(ds) < t.dist.world_size:
             raise ConfigError(f"{len(ds)} training objects cannot be shared by {t.dist.world_size} data-parallel "
                               "ranks")

@@ -1,0 +1,156 @@
+"""pipelines/shapenet-touchsdf.toml end to end (issue 16, item 5): pokes → TouchCNN (poke) → poke charts →
+T and TV diffusion on poke charts → reconstructions from the first 1 / 2 / 4 pokes → EMD per category →
+the report's table in the paper's layout; on a ShapeNetCore.v2-layout fixture of simple meshes."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+PIPELINE = Path(__file__).parent.parent / "pipelines" / "shapenet-touchsdf.toml"
+BOTTLE, MUG = "02876657", "03797390"
+
+
+def _shapenet_fixture(root: Path) -> Path:
+    """<root>/<synset>/<model_id>/models/model_normalized.obj: 2 categories × 4 simple closed meshes."""
+    import trimesh
+
+    meshes = {
+        BOTTLE: {"b0": trimesh.creation.cylinder(0.12, 0.8, sections=24),
+                 "b1": trimesh.creation.capsule(0.6, 0.15, count=[12, 12]),
+                 "b2": trimesh.creation.cylinder(0.2, 0.6, sections=24),
+                 "b3": trimesh.creation.cone(0.2, 0.7, sections=24)},
+        MUG: {"m0": trimesh.creation.box((0.5, 0.5, 0.4)),
+              "m1": trimesh.creation.cylinder(0.3, 0.35, sections=24),
+              "m2": trimesh.creation.icosphere(2, 0.3),
+              "m3": trimesh.creation.annulus(0.12, 0.3, 0.3, sections=24)},
+    }
+    for synset, objs in meshes.items():
+        for mid, mesh in objs.items():
+            d = root / synset / mid / "models"
+            d.mkdir(parents=True)
+            mesh.export(d / "model_normalized.obj")
+    return root
+
+
+TINY = {  # every step small: tiny presets, 4 pokes, a few optimiser steps, small views, few DDIM steps
+    "model_config": "tiny", "vqvae_config": "tiny", "categories": "bottle,mug", "pokes": 4,
+    "touches_low": 1, "touches_mid": 2, "touches_high": 4, "touchcnn_steps": 3, "vqvae_steps": 3,
+    "diffusion_steps": 4, "view_size": 32, "sample_steps": 3, "split": "all", "emd_points": 256, "device": "cpu",
+}
+
+
+@pytest.fixture(scope="module")
+def protocol(tmp_path_factory, one_thread_module):
+    from t2s_data.pipeline import load, run
+
+    tmp = tmp_path_factory.mktemp("shapenet")
+    root = _shapenet_fixture(tmp / "ShapeNetCore.v2")
+    work = tmp / "w"
+    p = load(PIPELINE, {**TINY, "root": str(root), "workdir": str(work)})
+    res = run(p)
+    assert res.failed is None, res.failed and res.failed.error
+    return p, work
+
+
+def test_the_pipeline_declares_the_poke_protocol():
+    """The file's defaults: 20 pokes, TouchCNN and charts in poke mode, T and TV diffusion on poke charts
+    (up to 20 pokes), reconstructions from 1 / 10 / 20 pokes without fusion, EMD at 2,048 points, report."""
+    from t2s_data.pipeline import load
+
+    p = load(PIPELINE, {"root": str(Path(__file__).parent), "workdir": "/nonexistent/w"})
+    kinds = [s.kind.name for s in p.steps]
+    assert kinds[:8] == ["sdf", "render-touch", "render-view", "train-touch-cnn", "charts", "train-vqvae",
+                         "encode", "eval-vqvae"]
+    touch, tcnn, charts = (p.steps[i].config for i in (1, 3, 4))
+    assert (touch.mode, touch.pokes, tcnn.config.mode, charts.mode) == ("poke", 20, "poke", "poke")
+    diff = [s.config.config for s in p.steps if s.kind.name == "train-diffusion"]
+    assert sorted(d.mode for d in diff) == ["T", "TV"]
+    assert {(d.touch_mode, d.max_grasps, d.preset, d.steps) for d in diff} == {("poke", 20, "paper", 1_000_000)}
+    recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
+    assert sorted((Path(c.diffusion).name, c.touches) for c in recon) == sorted(
+        (f"diffusion-{m}", n) for m in ("T", "TV") for n in (1, 10, 20))
+    assert all(c.touch_mode == "poke" and c.fusion is None and c.split == "test" for c in recon)
+    emd = [s.config.metric for s in p.steps if s.kind.name == "eval-metric"]
+    assert len(emd) == 6 and {(m.metric, m.points, m.frame) for m in emd} == {("emd", 2048, "canonical")}
+    report = p.steps[-1].config
+    assert kinds[-1] == "report" and len(report.emd) == 6 and report.emd_paper == "shapenet-touchsdf"
+
+
+@pytest.mark.slow
+def test_poke_protocol_runs_end_to_end_and_reports_emd_per_category(protocol):
+    _, work = protocol
+    import zarr
+
+    g = zarr.open_group(str(work / "shapenet.zarr"), mode="r")
+    assert g["charts_poke"].shape == (8, 4, 1, 25, 4) and "charts" not in g
+    assert (g["status/charts-poke"][:] == 1).all()
+    for mode in ("T", "TV"):
+        for n in (1, 2, 4):
+            rec = zarr.open_group(str(work / "recon" / f"{mode}-{n}.zarr"), mode="r")
+            assert rec.attrs["touch_mode"] == "poke" and rec.attrs["method"] == f"touch2shape-{mode}-poke"
+            assert rec.attrs["settings"]["actions_used"] == list(range(n))  # the first n pokes
+            s = json.loads((work / "eval" / f"emd-{mode}-{n}" / "emd_summary.json").read_text())["summary"]
+            assert s["objects"] == 8 and s["points"] == 256
+            assert set(s["per_category"]) == {BOTTLE, MUG}
+            for c in (BOTTLE, MUG):
+                assert s["per_category"][c]["count"] == 4
+                assert math.isfinite(s["per_category"][c]["mean"]) and s["per_category"][c]["mean"] > 0
+    text = (work / "report" / "index.md").read_text()
+    assert "## EMD per category and number of touches" in text
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| ((?:bottle|mug) \(\d{8}\)|\*\*Average\*\*) \|(.*)\|$",
+                                                         text, re.M)}
+    assert set(rows) == {f"bottle ({BOTTLE})", f"mug ({MUG})", "**Average**"}
+    # columns: touches 1, 2, 4 (ours) and 10, 20 (the paper's), each TouchSDF / T / TV (paper) + t2s T / TV
+    header = next(line for line in text.splitlines() if line.startswith("| Category |"))
+    assert header.count("|") - 2 == 5 * 5
+    for label, cells in rows.items():
+        vals = [c.strip() for c in cells.split("|")]
+        assert len(vals) == 25
+        ours = [vals[5 * k + 3: 5 * k + 5] for k in (0, 1, 3)]  # touches 1, 2, 4: t2s T, t2s TV
+        for v in (x for pair in ours for x in pair):
+            assert math.isfinite(float(v)) and float(v) > 0, (label, v)
+        assert vals[5 * 2 + 3] == vals[5 * 4 + 3] == "—"  # we ran no 10 / 20 touches here
+    # the paper's numbers beside ours: bottle, 1 touch (TouchSDF 0.113, T 0.110, TV 0.036); average at 20 touches
+    assert [v.strip() for v in rows[f"bottle ({BOTTLE})"].split("|")][:3] == ["0.113", "0.11", "0.036"]
+    assert [v.strip() for v in rows["**Average**"].split("|")][20:23] == ["0.081", "0.053", "0.042"]
+    # the average row of ours is the mean of the two category means
+    s = json.loads((work / "eval" / "emd-T-1" / "emd_summary.json").read_text())["summary"]
+    want = np.mean([s["per_category"][c]["mean"] for c in (BOTTLE, MUG)])
+    assert float(rows["**Average**"].split("|")[3]) == pytest.approx(want, rel=5e-3)
+
+
+@pytest.mark.slow
+def test_poke_conditioning_reaches_the_model(protocol):
+    """The held-out loss of the T and TV diffusion differs between the first poke and the first 4, and the
+    DDIM sample from the same noise moves: the poke charts reach the model through their tokens."""
+    _, work = protocol
+    import torch
+    import zarr
+
+    from t2s_train.diffusion_eval import condition_losses
+    from t2s_train.inference import Touch2ShapePipeline
+
+    g = zarr.open_group(str(work / "shapenet.zarr"), mode="r")
+    rows = list(range(8))
+    for mode in ("T", "TV"):
+        pipe = Touch2ShapePipeline.from_runs(work / f"diffusion-{mode}", decoder=False)
+        assert pipe.touch_mode == "poke" and pipe.charts_array == "charts_poke" and pipe.max_grasps == 4
+        assert pipe.fingers == 1
+        one = condition_losses(pipe.diffusion, pipe.scheduler, g, rows, grasps=1, draws=4)
+        four = condition_losses(pipe.diffusion, pipe.scheduler, g, rows, grasps=4, draws=4)
+        assert np.isfinite(one).all() and np.isfinite(four).all()
+        assert np.abs(one - four).max() > 1e-6 * np.abs(one).max(), (mode, one, four)
+        charts = np.asarray(g["charts_poke"][0:2])
+        view = np.asarray(g["view/rgb"][0:2]) if mode == "TV" else None
+        z1 = pipe(charts=charts, view=view, actions=[0], steps=3, seed=5, decode=False).latents
+        z4 = pipe(charts=charts, view=view, actions=[0, 1, 2, 3], steps=3, seed=5, decode=False).latents
+        assert float((z1 - z4).abs().max()) > 1e-6 * float(z1.abs().max())
+        with pytest.raises(Exception, match="at most 4"):
+            pipe(charts=charts, view=view, actions=[0, 1, 2, 3, 0], steps=1, decode=False)
+        assert torch.isfinite(z1).all()
