@@ -41,7 +41,7 @@ def _shapenet_fixture(root: Path) -> Path:
 TINY = {  # every step small: tiny presets, 4 pokes, a few optimiser steps, small views, few DDIM steps
     "model_config": "tiny", "vqvae_config": "tiny", "categories": "bottle,mug", "pokes": 4,
     "touches_low": 1, "touches_mid": 2, "touches_high": 4, "touchcnn_steps": 3, "vqvae_steps": 3,
-    "diffusion_steps": 4, "view_size": 32, "sample_steps": 3, "split": "all", "emd_points": 256, "device": "cpu",
+    "diffusion_steps": 2, "preview_objects": 0, "view_size": 32, "sample_steps": 3, "split": "all", "emd_points": 256, "device": "cpu",
 }
 
 
