@@ -399,6 +399,11 @@ def read_emd(dirs: tuple[Path, ...]) -> list[EmdPoint]:
     return sorted(pts, key=lambda p: (p.method, p.touches))
 
 
+def _paper(v: float | None) -> str:
+    """A paper number as printed there (3 decimals)."""
+    return "—" if v is None else f"{v:.3f}"
+
+
 def _category_name(c: str) -> str:
     from t2s_data.datasets.shapenet import SYNSETS
 
@@ -440,7 +445,7 @@ def emd_section(points: list[EmdPoint], paper: str = "") -> list[str]:
         for t in touches:
             if ref:
                 src = ref["average"] if c is None else ref["categories"].get(c, {})
-                cells += [_fmt(v, 3) for v in src.get(t, (None,) * len(paper_names))]
+                cells += [_paper(v) for v in src.get(t, (None,) * len(paper_names))]
             cells += [_fmt(ours(m, t, c), 3) for m in methods]
         return f"| {label} | " + " | ".join(cells) + " |"
 
@@ -459,7 +464,7 @@ def emd_section(points: list[EmdPoint], paper: str = "") -> list[str]:
     lines += ["Average over categories by method (rows) and number of touches (columns):", "",
               "| method | " + " | ".join(str(t) for t in touches) + " |", "|---|" + "---:|" * len(touches)]
     for k, name in enumerate(paper_names):
-        lines.append(f"| {name} (paper) | " + " | ".join(_fmt(ref["average"].get(t, (None,) * 3)[k], 3)
+        lines.append(f"| {name} (paper) | " + " | ".join(_paper(ref["average"].get(t, (None,) * 3)[k])
                                                         for t in touches) + " |")
     for m in methods:
         lines.append(f"| {_ours_label(m)} (this run) | " + " | ".join(_fmt(ours(m, t, None), 3) for t in touches) + " |")

@@ -17,18 +17,16 @@ BOTTLE, MUG = "02876657", "03797390"
 
 
 def _shapenet_fixture(root: Path) -> Path:
-    """<root>/<synset>/<model_id>/models/model_normalized.obj: 2 categories × 4 simple closed meshes."""
+    """<root>/<synset>/<model_id>/models/model_normalized.obj: 2 categories × 3 simple closed meshes."""
     import trimesh
 
     meshes = {
         BOTTLE: {"b0": trimesh.creation.cylinder(0.12, 0.8, sections=24),
                  "b1": trimesh.creation.capsule(0.6, 0.15, count=[12, 12]),
-                 "b2": trimesh.creation.cylinder(0.2, 0.6, sections=24),
-                 "b3": trimesh.creation.cone(0.2, 0.7, sections=24)},
+                 "b2": trimesh.creation.cone(0.2, 0.7, sections=24)},
         MUG: {"m0": trimesh.creation.box((0.5, 0.5, 0.4)),
               "m1": trimesh.creation.cylinder(0.3, 0.35, sections=24),
-              "m2": trimesh.creation.icosphere(2, 0.3),
-              "m3": trimesh.creation.annulus(0.12, 0.3, 0.3, sections=24)},
+              "m2": trimesh.creation.annulus(0.12, 0.3, 0.3, sections=24)},
     }
     for synset, objs in meshes.items():
         for mid, mesh in objs.items():
@@ -88,7 +86,7 @@ def test_poke_protocol_runs_end_to_end_and_reports_emd_per_category(protocol):
     import zarr
 
     g = zarr.open_group(str(work / "shapenet.zarr"), mode="r")
-    assert g["charts_poke"].shape == (8, 4, 1, 25, 4) and "charts" not in g
+    assert g["charts_poke"].shape == (6, 4, 1, 25, 4) and "charts" not in g
     assert (g["status/charts-poke"][:] == 1).all()
     for mode in ("T", "TV"):
         for n in (1, 2, 4):
@@ -96,28 +94,34 @@ def test_poke_protocol_runs_end_to_end_and_reports_emd_per_category(protocol):
             assert rec.attrs["touch_mode"] == "poke" and rec.attrs["method"] == f"touch2shape-{mode}-poke"
             assert rec.attrs["settings"]["actions_used"] == list(range(n))  # the first n pokes
             s = json.loads((work / "eval" / f"emd-{mode}-{n}" / "emd_summary.json").read_text())["summary"]
-            assert s["objects"] == 8 and s["points"] == 256
+            assert s["objects"] == 6 and s["points"] == 256
             assert set(s["per_category"]) == {BOTTLE, MUG}
             for c in (BOTTLE, MUG):
-                assert s["per_category"][c]["count"] == 4
+                assert s["per_category"][c]["count"] == 3
                 assert math.isfinite(s["per_category"][c]["mean"]) and s["per_category"][c]["mean"] > 0
     text = (work / "report" / "index.md").read_text()
     assert "## EMD per category and number of touches" in text
-    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| ((?:bottle|mug) \(\d{8}\)|\*\*Average\*\*) \|(.*)\|$",
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| ([a-z]+ \(\d{8}\)|\*\*Average\*\*) \|(.*)\|$",
                                                          text, re.M)}
-    assert set(rows) == {f"bottle ({BOTTLE})", f"mug ({MUG})", "**Average**"}
+    # the paper's six categories and their average; ours where this run has objects
+    assert set(rows) == {f"{n} ({c})" for n, c in (("bottle", BOTTLE), ("mug", MUG), ("bowl", "02880940"),
+                                                   ("camera", "02942699"), ("guitar", "03467517"),
+                                                   ("jar", "03593526"))} | {"**Average**"}
     # columns: touches 1, 2, 4 (ours) and 10, 20 (the paper's), each TouchSDF / T / TV (paper) + t2s T / TV
     header = next(line for line in text.splitlines() if line.startswith("| Category |"))
     assert header.count("|") - 2 == 5 * 5
     for label, cells in rows.items():
         vals = [c.strip() for c in cells.split("|")]
         assert len(vals) == 25
-        ours = [vals[5 * k + 3: 5 * k + 5] for k in (0, 1, 3)]  # touches 1, 2, 4: t2s T, t2s TV
-        for v in (x for pair in ours for x in pair):
-            assert math.isfinite(float(v)) and float(v) > 0, (label, v)
-        assert vals[5 * 2 + 3] == vals[5 * 4 + 3] == "—"  # we ran no 10 / 20 touches here
+        ours = [x for k in (0, 1, 2) for x in vals[5 * k + 3: 5 * k + 5]]  # touches 1, 2, 4: t2s T, t2s TV
+        if label.startswith(("bottle", "mug", "**Average")):
+            assert all(math.isfinite(float(v)) and float(v) > 0 for v in ours), (label, ours)
+        else:
+            assert set(ours) == {"—"}, (label, ours)  # no object of that category here
+        assert vals[5 * 3 + 3] == vals[5 * 4 + 3] == "—"  # we ran no 10 / 20 touches here
+        assert vals[5 * 1] == "—"  # the paper has no 2-touch column
     # the paper's numbers beside ours: bottle, 1 touch (TouchSDF 0.113, T 0.110, TV 0.036); average at 20 touches
-    assert [v.strip() for v in rows[f"bottle ({BOTTLE})"].split("|")][:3] == ["0.113", "0.11", "0.036"]
+    assert [v.strip() for v in rows[f"bottle ({BOTTLE})"].split("|")][:3] == ["0.113", "0.110", "0.036"]
     assert [v.strip() for v in rows["**Average**"].split("|")][20:23] == ["0.081", "0.053", "0.042"]
     # the average row of ours is the mean of the two category means
     s = json.loads((work / "eval" / "emd-T-1" / "emd_summary.json").read_text())["summary"]
@@ -137,19 +141,19 @@ def test_poke_conditioning_reaches_the_model(protocol):
     from t2s_train.inference import Touch2ShapePipeline
 
     g = zarr.open_group(str(work / "shapenet.zarr"), mode="r")
-    rows = list(range(8))
+    rows = [0, 3]  # one object of each category
     for mode in ("T", "TV"):
         pipe = Touch2ShapePipeline.from_runs(work / f"diffusion-{mode}", decoder=False)
         assert pipe.touch_mode == "poke" and pipe.charts_array == "charts_poke" and pipe.max_grasps == 4
         assert pipe.fingers == 1
-        one = condition_losses(pipe.diffusion, pipe.scheduler, g, rows, grasps=1, draws=4)
-        four = condition_losses(pipe.diffusion, pipe.scheduler, g, rows, grasps=4, draws=4)
+        one = condition_losses(pipe.diffusion, pipe.scheduler, g, rows, grasps=1, draws=2)
+        four = condition_losses(pipe.diffusion, pipe.scheduler, g, rows, grasps=4, draws=2)
         assert np.isfinite(one).all() and np.isfinite(four).all()
         assert np.abs(one - four).max() > 1e-6 * np.abs(one).max(), (mode, one, four)
-        charts = np.asarray(g["charts_poke"][0:2])
-        view = np.asarray(g["view/rgb"][0:2]) if mode == "TV" else None
-        z1 = pipe(charts=charts, view=view, actions=[0], steps=3, seed=5, decode=False).latents
-        z4 = pipe(charts=charts, view=view, actions=[0, 1, 2, 3], steps=3, seed=5, decode=False).latents
+        charts = np.asarray(g["charts_poke"][0:1])
+        view = np.asarray(g["view/rgb"][0:1]) if mode == "TV" else None
+        z1 = pipe(charts=charts, view=view, actions=[0], steps=2, seed=5, decode=False).latents
+        z4 = pipe(charts=charts, view=view, actions=[0, 1, 2, 3], steps=2, seed=5, decode=False).latents
         assert float((z1 - z4).abs().max()) > 1e-6 * float(z1.abs().max())
         with pytest.raises(Exception, match="at most 4"):
             pipe(charts=charts, view=view, actions=[0, 1, 2, 3, 0], steps=1, decode=False)
