@@ -133,7 +133,13 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     g = open_store(cfg.store, "r")
     if "sdf" not in g or "status/sdf" not in g:
         raise StoreError(f"store {cfg.store} has no T-SDFs; run `t2s-data sdf --store {cfg.store}` first")
-    pipe = Touch2ShapePipeline.from_runs(cfg.diffusion, cfg.fusion, cfg.vqvae, device)
+    from .runs import load_run
+
+    d_run = load_run(cfg.diffusion, device, kind="diffusion")
+    if cfg.fusion is not None and d_run.model.touch_mode != "grasp":
+        raise ConfigError(f"--fusion: the fusion decoder is trained on grasp touches; the diffusion {cfg.diffusion} "
+                          f"reads {d_run.model.touch_mode} touches, decoded with the VQ-VAE (leave --fusion out)")
+    pipe = Touch2ShapePipeline.from_runs(d_run, cfg.fusion, cfg.vqvae, device)
     mode, sources, max_grasps, fusion, vq_path = pipe.mode, pipe.sources, pipe.max_grasps, pipe.fusion, pipe.vqvae_path
     origin, voxel, R = grid_of(g)
     touch_mode = pipe.touch_mode
@@ -143,7 +149,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     if cfg.touch_mode is not None and "touch" not in sources:
         touch_mode = cfg.touch_mode  # mode V: the touches only feed the refinement
     charts_arr = array_name(touch_mode, "checkpoint")
-    if fusion is not None and touch_mode != "grasp":
+    if fusion is not None and touch_mode != "grasp":  # mode V with --touch-mode poke
         raise ConfigError(f"--fusion: the fusion decoder is trained on grasp touches; a {touch_mode} "
                           "reconstruction decodes with the VQ-VAE (leave --fusion out)")
     pipe.check_store(g, cfg.store)

@@ -158,3 +158,13 @@ def test_poke_conditioning_reaches_the_model(protocol):
         with pytest.raises(Exception, match="at most 4"):
             pipe(charts=charts, view=view, actions=[0, 1, 2, 3, 0], steps=1, decode=False)
         assert torch.isfinite(z1).all()
+    # t2s-reconstruct reads the diffusion's touch mode and refuses another one, and fusion with pokes
+    from t2s_train.errors import ConfigError
+    from t2s_train.reconstruct import ReconstructConfig, run
+
+    store, diff = work / "shapenet.zarr", work / "diffusion-T"
+    with pytest.raises(ConfigError, match="trained on poke touches"):
+        run(ReconstructConfig(store, diff, work / "refused.zarr", touch_mode="grasp", touches=1))
+    with pytest.raises(ConfigError, match="fusion decoder is trained on grasp"):
+        run(ReconstructConfig(store, diff, work / "refused.zarr", fusion=work / "vqvae", touches=1))
+    assert not (work / "refused.zarr").exists()
