@@ -430,16 +430,11 @@ def frame_warning(pred: np.ndarray, gt: np.ndarray, grid_box: tuple[np.ndarray, 
 _POOL_STATE: tuple | None = None  # (cfg, pred_src, gt_src) of a worker process, opened by _init_worker
 
 
-def _init_worker(cfg: MetricConfig) -> None:
+def _init_worker(cfg: MetricConfig, stored_points: bool) -> None:
     global _POOL_STATE
-    _POOL_STATE = (cfg, open_source(cfg.pred), _gt_source(cfg))
-
-
-def _gt_source(cfg: MetricConfig):
-    """The ground-truth source of a config whose ``gt_points`` is resolved (stored | mesh)."""
-    src = open_source(cfg.gt)
-    src.stored_points = cfg.gt_points == "stored"
-    return src
+    gt = open_source(cfg.gt)
+    gt.stored_points = stored_points  # resolve_gt_points's answer in the parent process
+    _POOL_STATE = (cfg, open_source(cfg.pred), gt)
 
 
 def resolve_gt_points(cfg: MetricConfig, gt_src) -> str:
@@ -453,7 +448,7 @@ def resolve_gt_points(cfg: MetricConfig, gt_src) -> str:
 
 def gt_points_label(cfg: MetricConfig, gt_src) -> str:
     """What the ground-truth side samples, in words (the summary's and the report's)."""
-    if cfg.gt_points == "stored":
+    if getattr(gt_src, "stored_points", False):
         n = int(gt_src.g["gt_points"].shape[1])
         return (f"the GT store's own ground-truth points (`gt_points`: ActiveVT's point_cloud_info, {n:,} per "
                 f"object; {min(cfg.points, n):,} used)")
@@ -485,7 +480,8 @@ def _evaluate_all(cfg: MetricConfig, ids: list[str], pred_src, gt_src):
             yield evaluate_object(cfg, oid, pred_src, gt_src)
         return
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    with mp.get_context(method).Pool(jobs, initializer=_init_worker, initargs=(cfg,)) as pool:
+    with mp.get_context(method).Pool(jobs, initializer=_init_worker,
+                                     initargs=(cfg, bool(getattr(gt_src, "stored_points", False)))) as pool:
         yield from pool.imap(_evaluate_pooled, ids, chunksize=1)
 
 
@@ -500,10 +496,8 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         on_start: Callable[[int], None] | None = None) -> MetricResult:
     cfg = cfg.resolved()
     pred_src, gt_src = open_source(cfg.pred), open_source(cfg.gt)
-    from dataclasses import replace
-
-    cfg = replace(cfg, gt_points=resolve_gt_points(cfg, gt_src))
-    gt_src.stored_points = cfg.gt_points == "stored"
+    gt_mode = resolve_gt_points(cfg, gt_src)  # the config keeps what was asked ("auto"): steps compare it
+    gt_src.stored_points = gt_mode == "stored"
     pf = cfg.pred_frame
     if pf is not None and gt_src.kind != "store":
         raise ConfigError(f"--pred-frame {pf} maps predictions with a t2s store's per-object transforms; --gt "
@@ -544,7 +538,7 @@ def run(cfg: MetricConfig, progress: Callable[[int], None] | None = None,
         "metric": cfg.metric, "unit": cfg.unit, "frame": cfg.frame, "units": cfg.units,
         "exact": cfg.approx_eps is None, "points": cfg.points, "draws": cfg.draws, "seed": cfg.seed,
         "pred": str(cfg.pred), "gt": str(cfg.gt), "pred_kind": pred_src.kind, "gt_kind": gt_src.kind,
-        "gt_points": cfg.gt_points, "gt_samples": gt_points_label(cfg, gt_src),
+        "gt_points": gt_mode, "gt_samples": gt_points_label(cfg, gt_src),
         "objects": len(rows),
         "all": _stats([r["value"] for r in scored]),
         "ok_only": _stats([r["value"] for r in ok]),

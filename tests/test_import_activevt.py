@@ -241,6 +241,10 @@ def test_chamfer_against_activevt_gt_points(imported, tmp_path):
     cfg = MetricConfig("cd", store, store, points=n_gt, frame="canonical", units="l2", draws=2, jobs=1)
     res = run_metric(cfg)
     assert res.summary["gt_points"] == "stored" and "gt_points" in res.summary["gt_samples"]
+    from dataclasses import replace
+
+    two = run_metric(replace(cfg, jobs=2))  # worker processes get the resolved choice too
+    assert [r["value"] for r in two.rows] == [r["value"] for r in res.rows]
     src = StoreSource(store)
     ok_rows = [r for r in res.rows if r["status"] == "ok"]
     assert ok_rows
@@ -261,7 +265,8 @@ def test_chamfer_against_activevt_gt_points(imported, tmp_path):
     # (the 16³ T-SDF's mesh is not exactly their surface)
     assert mesh.summary["all"]["mean"] < res.summary["all"]["mean"]
     write(res, tmp_path / "cd")
-    assert json.loads((tmp_path / "cd" / "cd_summary.json").read_text())["summary"]["gt_points"] == "stored"
+    doc = json.loads((tmp_path / "cd" / "cd_summary.json").read_text())
+    assert doc["summary"]["gt_points"] == "stored" and doc["config"]["gt_points"] == "auto"  # as asked
     plain = tmp_path / "plain.zarr"  # a store without gt_points: auto = mesh, stored is refused
     run_sdf(SdfConfig(dataset="demo", store=plain, data=DatasetConfig(limit=1), resolution=16), SERIAL)
     assert run_metric(MetricConfig("cd", plain, plain, points=500, jobs=1)).summary["gt_points"] == "mesh"
