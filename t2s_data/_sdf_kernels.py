@@ -446,6 +446,39 @@ FAR_BUDGET = 0.25
 """... as long as the bounds left so summed stay below this (the uncertainty U of the column)"""
 WALL_RESID = 0.02 * 4.0 * math.pi
 """summed width (steradians) of the wall bounds below which an anchor evaluates no further group"""
+ZIP_BOUND = 0.02
+"""a near zipper component whose bound A / (4 pi (d - radius)^2) at a grid point is at most this is
+left unevaluated at that point..."""
+ZIP_BUDGET = 0.1
+"""... as long as the point's zipper bounds so summed (its own uncertainty) stay below this"""
+
+
+@njit(cache=True, inline="always")
+def _zip_point_bound(px, py, pz, apex, radius, area, m, inv4pi):
+    """Far-field bound A / (4 pi (|p - c| - r)^2) of component m's winding number at p (inf within its sphere)."""
+    dx = apex[m, 0] - px
+    dy = apex[m, 1] - py
+    dz = apex[m, 2] - pz
+    r = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[m]
+    return area[m] * inv4pi / (r * r) if r > 0 else np.inf
+
+
+@njit(cache=True)
+def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K, is_cone, w):
+    """w minus the exact winding numbers of the near zipper components left to a bound at p (the
+    same choices as in ``open_winding_sign``'s base loop, replayed in the same order)."""
+    inv4pi = 1.0 / (4.0 * math.pi)
+    u = 0.0
+    for q in range(nfar, K):
+        m = order[q]
+        if is_cone[m]:
+            continue
+        bk = _zip_point_bound(px, py, pz, apex, radius, area, m, inv4pi)
+        if bk <= ZIP_BOUND and u + bk <= ZIP_BUDGET:
+            u += bk
+            for t in range(comp_start[m], comp_start[m + 1]):
+                w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+    return w
 
 
 @njit(cache=True, inline="always")
@@ -546,6 +579,22 @@ def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
     return w
 
 
+@njit(cache=True)
+def _far_exact_until(px, py, pz, V, Fc, comp_start, far, nfar, bnd, U, Ukk, slack, w):
+    """w minus the exact winding numbers of the far components, largest bound first, stopping as
+    soon as w is farther from 1/2 than the bounds left (plus Ukk, the point's zipper bounds).
+    Returns (w, the bounds left: 0 once every far component is summed)."""
+    inv4pi = 1.0 / (4.0 * math.pi)
+    for q in range(nfar - 1, -1, -1):
+        if abs(w - 0.5) > U + Ukk + slack:
+            return w, U
+        m = far[q]
+        for t in range(comp_start[m], comp_start[m + 1]):
+            w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+        U -= bnd[m]
+    return w, 0.0
+
+
 @njit(cache=True, parallel=True)
 def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend, gcomp, gbox, glen, wint, origin, h, R):
     """Inside mask (R,R,R) bool of an open mesh: w_M = wint - w_C >= 1/2, decided column by column.
@@ -557,7 +606,10 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
 
     Per column, a component is *far* if its bound A / (4 pi (r - radius)^2) over the whole column
     is at most FAR_BOUND, while the far bounds summed (the uncertainty U) stay below FAR_BUDGET;
-    it is not evaluated. A near zipper component is summed exactly at every point of the column.
+    it is not evaluated. A near zipper component is summed exactly at the points of the column where
+    its own bound A / (4 pi (d - radius)^2) (d: the distance to its centre) exceeds ZIP_BOUND or
+    would lift the point's summed zipper bounds Uk above ZIP_BUDGET; elsewhere it adds its bound
+    to Uk, the point's own uncertainty beside U.
     A near cone is traded for its walls: the vertical strips hanging from its boundary edges down
     to z = -inf, which span the same boundary, so w_cone = w_walls + (crossings of that cone above
     the point). A wall is planar and vertical, so along a column its solid angle keeps one sign
@@ -568,8 +620,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     evaluating anything. An interval with undecided points gets an anchor midway between its
     first and last undecided point; there only the wall groups whose bounds are widest are
     evaluated, until the anchor is decided with a margin (or the summed width is below
-    WALL_RESID). A point still within U of 1/2 after exact walls gets the far components summed
-    exactly. A column that passes through the xy projection of a near boundary edge (a wall seen
+    WALL_RESID). A point still within U + Uk of 1/2 after exact walls gets the far components
+    summed exactly, largest bound first until it is decided, then its deferred zipper components. A column that passes through the xy projection of a near boundary edge (a wall seen
     edge-on from inside) is summed exactly over every cap.
     """
     inside = np.empty((R, R, R), np.bool_)
@@ -594,6 +646,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
         wg = np.empty(G, np.int64)
         width = np.empty(G)
         base = np.empty(R)
+        Uk = np.empty(R)  # per point: the summed bounds of the near zipper components left unevaluated
         stack = np.empty(4 * R + 8, np.int64)
         px = origin[0] + i * h
         for j in range(R):
@@ -622,11 +675,16 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
             # zipper components' exact winding numbers
             for k in range(R):
                 base[k] = wint[i, j, k]
+                Uk[k] = 0.0
             for q in range(nfar, K):
                 m = order[q]
                 if not is_cone[m]:
                     for k in range(R):
                         pz = origin[2] + k * h
+                        bk = _zip_point_bound(px, py, pz, apex, radius, area, m, inv4pi)
+                        if bk <= ZIP_BOUND and Uk[k] + bk <= ZIP_BUDGET:
+                            Uk[k] += bk  # left to the bound (replayed by _zip_deferred_exact)
+                            continue
                         for t in range(comp_start[m], comp_start[m + 1]):
                             base[k] -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
             nG = 0
@@ -706,9 +764,9 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 last = -1
                 for x in range(a + 1, b):
                     c = base[x - 1]
-                    if c + lo >= 0.5:
+                    if c + lo - Uk[x - 1] >= 0.5:
                         inside[i, j, x - 1] = True
-                    elif c + hi < 0.5:
+                    elif c + hi + Uk[x - 1] < 0.5:
                         inside[i, j, x - 1] = False
                     else:
                         if first < 0:
@@ -739,8 +797,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 if tot > WALL_RESID:
                     srt = np.argsort(-width[:nG])
                     for qq in range(nG):
-                        wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U
-                        wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U
+                        wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U - Uk[k]
+                        wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U + Uk[k]
                         if tot <= WALL_RESID or wl - 0.5 >= wh - wl or 0.5 - wh >= wh - wl:
                             break
                         q = srt[qq]
@@ -755,8 +813,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                         lo_m[q, m] = sm
                         hi_m[q, m] = sm
                         tot -= width[q]
-                wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U - slack
-                wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U + slack
+                wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U - Uk[k] - slack
+                wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U + Uk[k] + slack
                 if wl >= 0.5:
                     inside[i, j, k] = True
                 elif wh < 0.5:
@@ -780,8 +838,12 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                     S4[2, m] = sm
                     S4[3, m] = sm
                     w = c - (sp - sm) * inv4pi
-                    if abs(w - 0.5) <= U + slack:
-                        w = _caps_exact(px, py, pz, V, Fc, comp_start, far, nfar, w)
+                    u_left = U
+                    if abs(w - 0.5) <= U + Uk[k] + slack:
+                        w, u_left = _far_exact_until(px, py, pz, V, Fc, comp_start, far, nfar, bnd, U, Uk[k], slack, w)
+                    if abs(w - 0.5) <= u_left + Uk[k] + slack:  # then every far component is summed (u_left = 0)
+                        w = _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K,
+                                                is_cone, w)
                     inside[i, j, k] = w >= 0.5
                 stack[ns] = a
                 stack[ns + 1] = m
