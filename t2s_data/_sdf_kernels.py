@@ -446,6 +446,8 @@ FAR_BUDGET = 0.25
 """... as long as the bounds left so summed stay below this (the uncertainty U of the column)"""
 WALL_RESID = 0.02 * 4.0 * math.pi
 """summed width (steradians) of the wall bounds below which an anchor evaluates no further group"""
+FAR_SLAB = 8
+"""grid points per z slab of a column for the far components' bounds"""
 ZIP_BOUND = 0.02
 """a near zipper component whose bound A / (4 pi (d - radius)^2) at a grid point is at most this is
 left unevaluated at that point..."""
@@ -579,10 +581,25 @@ def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
     return w
 
 
+@njit(cache=True, inline="always")
+def _slab_bound(px, py, zlo, zhi, apex, radius, area, m, inv4pi):
+    """Far-field bound A / (4 pi (r - radius)^2) of component m over the column segment z in [zlo, zhi]."""
+    dz = 0.0
+    if apex[m, 2] < zlo:
+        dz = zlo - apex[m, 2]
+    elif apex[m, 2] > zhi:
+        dz = apex[m, 2] - zhi
+    dx = apex[m, 0] - px
+    dy = apex[m, 1] - py
+    r = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[m]
+    return area[m] * inv4pi / (r * r) if r > 0 else np.inf
+
+
 @njit(cache=True)
-def _far_exact_until(px, py, pz, V, Fc, comp_start, far, nfar, bnd, U, Ukk, slack, w):
-    """w minus the exact winding numbers of the far components, largest bound first, stopping as
-    soon as w is farther from 1/2 than the bounds left (plus Ukk, the point's zipper bounds).
+def _far_exact_until(px, py, pz, zlo, zhi, V, Fc, comp_start, apex, radius, area, far, nfar, U, Ukk, slack, w):
+    """w minus the exact winding numbers of the far components, largest column bound first,
+    stopping as soon as w is farther from 1/2 than the bounds left (their bounds over the point's
+    slab [zlo, zhi], which sum to U, plus Ukk, the point's zipper bounds).
     Returns (w, the bounds left: 0 once every far component is summed)."""
     inv4pi = 1.0 / (4.0 * math.pi)
     for q in range(nfar - 1, -1, -1):
@@ -591,7 +608,7 @@ def _far_exact_until(px, py, pz, V, Fc, comp_start, far, nfar, bnd, U, Ukk, slac
         m = far[q]
         for t in range(comp_start[m], comp_start[m + 1]):
             w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
-        U -= bnd[m]
+        U -= _slab_bound(px, py, zlo, zhi, apex, radius, area, m, inv4pi)
     return w, 0.0
 
 
@@ -605,8 +622,9 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     gst, gend, gcomp, gbox, glen: ``build_wall_groups``; wint: integer winding of mesh + caps.
 
     Per column, a component is *far* if its bound A / (4 pi (r - radius)^2) over the whole column
-    is at most FAR_BOUND, while the far bounds summed (the uncertainty U) stay below FAR_BUDGET;
-    it is not evaluated. A near zipper component is summed exactly at the points of the column where
+    is at most FAR_BOUND, while the far bounds summed stay below FAR_BUDGET; it is not evaluated.
+    The far bounds are then summed again per slab of FAR_SLAB points (the distance to the slab,
+    not to the whole column): U, the uncertainty of a point, is its slab's sum. A near zipper component is summed exactly at the points of the column where
     its own bound A / (4 pi (d - radius)^2) (d: the distance to its centre) exceeds ZIP_BOUND or
     would lift the point's summed zipper bounds Uk above ZIP_BUDGET; elsewhere it adds its bound
     to Uk, the point's own uncertainty beside U.
@@ -621,8 +639,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     first and last undecided point; there only the wall groups whose bounds are widest are
     evaluated, until the anchor is decided with a margin (or the summed width is below
     WALL_RESID). A point still within U + Uk of 1/2 after exact walls gets the far components
-    summed exactly, largest bound first until it is decided, then its deferred zipper components. A column that passes through the xy projection of a near boundary edge (a wall seen
-    edge-on from inside) is summed exactly over every cap.
+    summed exactly, largest bound first until it is decided, then its deferred zipper components. A column that passes through the xy projection of a near
+    boundary edge (a wall seen edge-on from inside) is summed exactly over every cap.
     """
     inside = np.empty((R, R, R), np.bool_)
     inv4pi = 1.0 / (4.0 * math.pi)
@@ -647,6 +665,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
         width = np.empty(G)
         base = np.empty(R)
         Uk = np.empty(R)  # per point: the summed bounds of the near zipper components left unevaluated
+        nslab = (R + FAR_SLAB - 1) // FAR_SLAB
+        Us = np.empty(nslab)  # per slab of the column: the far components' bounds summed
         stack = np.empty(4 * R + 8, np.int64)
         px = origin[0] + i * h
         for j in range(R):
@@ -671,6 +691,13 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 nfar += 1
             for q in range(nfar, K):
                 near[order[q]] = True
+            # the far bounds again, per slab of FAR_SLAB points: tighter than over the whole column
+            for s in range(nslab):
+                Us[s] = 0.0
+                zlo = origin[2] + s * FAR_SLAB * h
+                zhi = origin[2] + min(R - 1, s * FAR_SLAB + FAR_SLAB - 1) * h
+                for q in range(nfar):
+                    Us[s] += _slab_bound(px, py, zlo, zhi, apex, radius, area, far[q], inv4pi)
             # base = wint minus the near cones' crossings above each point, minus the near
             # zipper components' exact winding numbers
             for k in range(R):
@@ -758,15 +785,16 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 if b - a <= 1:
                     continue
                 # S+ and S- do not increase with z: S(b) <= S(x) <= S(a) for a < x < b
-                lo = -(S4[1, a] - S4[2, b]) * inv4pi - U - slack
-                hi = -(S4[0, b] - S4[3, a]) * inv4pi + U + slack
+                lo = -(S4[1, a] - S4[2, b]) * inv4pi - slack
+                hi = -(S4[0, b] - S4[3, a]) * inv4pi + slack
                 first = -1
                 last = -1
                 for x in range(a + 1, b):
                     c = base[x - 1]
-                    if c + lo - Uk[x - 1] >= 0.5:
+                    u = Us[(x - 1) // FAR_SLAB] + Uk[x - 1]
+                    if c + lo - u >= 0.5:
                         inside[i, j, x - 1] = True
-                    elif c + hi + Uk[x - 1] < 0.5:
+                    elif c + hi + u < 0.5:
                         inside[i, j, x - 1] = False
                     else:
                         if first < 0:
@@ -797,8 +825,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 if tot > WALL_RESID:
                     srt = np.argsort(-width[:nG])
                     for qq in range(nG):
-                        wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U - Uk[k]
-                        wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U + Uk[k]
+                        wl = c - (S4[1, m] - S4[2, m]) * inv4pi - Us[k // FAR_SLAB] - Uk[k]
+                        wh = c - (S4[0, m] - S4[3, m]) * inv4pi + Us[k // FAR_SLAB] + Uk[k]
                         if tot <= WALL_RESID or wl - 0.5 >= wh - wl or 0.5 - wh >= wh - wl:
                             break
                         q = srt[qq]
@@ -813,8 +841,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                         lo_m[q, m] = sm
                         hi_m[q, m] = sm
                         tot -= width[q]
-                wl = c - (S4[1, m] - S4[2, m]) * inv4pi - U - Uk[k] - slack
-                wh = c - (S4[0, m] - S4[3, m]) * inv4pi + U + Uk[k] + slack
+                wl = c - (S4[1, m] - S4[2, m]) * inv4pi - Us[k // FAR_SLAB] - Uk[k] - slack
+                wh = c - (S4[0, m] - S4[3, m]) * inv4pi + Us[k // FAR_SLAB] + Uk[k] + slack
                 if wl >= 0.5:
                     inside[i, j, k] = True
                 elif wh < 0.5:
@@ -838,9 +866,12 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                     S4[2, m] = sm
                     S4[3, m] = sm
                     w = c - (sp - sm) * inv4pi
-                    u_left = U
-                    if abs(w - 0.5) <= U + Uk[k] + slack:
-                        w, u_left = _far_exact_until(px, py, pz, V, Fc, comp_start, far, nfar, bnd, U, Uk[k], slack, w)
+                    u_left = Us[k // FAR_SLAB]
+                    if abs(w - 0.5) <= u_left + Uk[k] + slack:
+                        s0 = (k // FAR_SLAB) * FAR_SLAB
+                        w, u_left = _far_exact_until(px, py, pz, origin[2] + s0 * h, origin[2] + min(R - 1, s0 + FAR_SLAB - 1) * h,
+                                                     V, Fc, comp_start, apex, radius, area, far, nfar, u_left, Uk[k],
+                                                     slack, w)
                     if abs(w - 0.5) <= u_left + Uk[k] + slack:  # then every far component is summed (u_left = 0)
                         w = _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K,
                                                 is_cone, w)

@@ -52,7 +52,15 @@ def _cases():
                                                                  -0.6 + 1.1 * w + 0.1 * r], -1)) for r in (0.3, 0.5, 0.7)])
     bowls = _merge([(v * r, f[(v[f].mean(axis=1)[:, 2]) < 0.7 * r * z]) for r, z in ((1.2, 0.3), (0.8, -0.1))])
     holes = (v, f[~np.isin(np.arange(len(f)), rng.choice(len(f), 120, replace=False))])
+    box = trimesh.creation.box(extents=[0.9, 0.9, 0.3]).subdivide().subdivide()
+    seat = _sheet(20, 20, lambda u, w: np.stack([u - 0.5, w - 0.5, 0.05 * np.sin(3 * u) - 0.1 + 0 * w], -1))
+    legs = [_sheet(17, 6, lambda u, w, x=x, y=y: np.stack([x + 0.05 * np.cos(2 * np.pi * u),
+                                                            y + 0.05 * np.sin(2 * np.pi * u), -0.8 + 0.7 * w], -1))
+            for x in (-0.4, 0.4) for y in (-0.4, 0.4)]
+    cushion = _patches(np.asarray(box.vertices) + [0, 0, 0.1], np.asarray(box.faces), 6, 1e-3, 5)
     return {
+        # ShapeNet-like: a single-sided sheet (w near 1/2 all around it), open tubes, a seam-split box
+        "chair": _merge([seat, *legs, cushion]),
         "seams": _patches(v, f, 10, 1e-4, 1),  # unwelded UV seams: zipper caps
         "seams-wide": _patches(v, f, 6, 3e-3, 2),  # gaps wider than the snap radius in places
         "holes": holes,
