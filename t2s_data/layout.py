@@ -51,7 +51,7 @@ SHARD_LOCK_DIR = ".t2s-shard-locks"
 
 def shardable(location) -> bool:
     """Whether a store at this location gets sharded arrays: local folders and file:// URLs (flock works)."""
-    from .store import is_url, url_protocols
+    from .locations import is_url, url_protocols
 
     if not is_url(location):
         return True

@@ -16,7 +16,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 
@@ -27,8 +27,7 @@ log = logging.getLogger(__name__)
 SCHEMA_VERSION = 1
 from .status_codes import FAILED, OK, PENDING, STATUS_NAMES  # noqa: E402,F401  (re-exported: store.OK, …)
 
-StoreLocation = Union[Path, str]
-"""A local store folder (Path) or an fsspec URL (str containing ``://``)."""
+from .locations import StoreLocation, is_url, url_protocols  # noqa: E402,F401  (re-exported: the store's API)
 
 
 def _zarr():
@@ -95,11 +94,6 @@ def decode_source(text: str) -> Path:
 
 # --- locations: local folders and fsspec URLs ------------------------------------------------------
 
-def is_url(location: StoreLocation) -> bool:
-    """True for an fsspec URL (``scheme://…``, chained ``a::b://…`` too); a Path is never one."""
-    return isinstance(location, str) and "://" in location
-
-
 def store_location(value: str | Path) -> StoreLocation:
     """A ``--store`` value as a location: a URL is kept as given (less a trailing ``/``), anything else
     becomes an absolute Path (``~`` expanded). Pass a URL as ``str``: ``Path("s3://b/x")`` loses a ``/``."""
@@ -111,11 +105,6 @@ def store_location(value: str | Path) -> StoreLocation:
 
 def as_location(value: StoreLocation) -> StoreLocation:
     return value if is_url(value) else Path(value)
-
-
-def url_protocols(url: str) -> list[str]:
-    """The protocols of a URL, outermost first: ``simplecache::s3://b/x`` -> ['simplecache', 's3']."""
-    return [part.split("://", 1)[0] for part in url.split("::")]
 
 
 def in_process_only(location: StoreLocation) -> bool:

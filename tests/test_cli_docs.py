@@ -153,7 +153,8 @@ def test_version_and_completion(program: str):
     assert out.stdout.strip() == f"t2s {version('t2s')}"
     cmd = typer.main.get_command(app)
     assert {"--install-completion", "--show-completion"} <= _options(cmd)
-    out = CliRunner().invoke(app, ["--show-completion", "bash"], prog_name=program)
+    # the script of the user's shell ($SHELL; under make it may be sh, which click cannot complete)
+    out = CliRunner().invoke(app, ["--show-completion"], prog_name=program, env={"SHELL": "/bin/bash"})
     assert out.exit_code == 0 and "complete" in out.stdout and program.replace("-", "_") in out.stdout, out.output
 
 

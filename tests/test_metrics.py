@@ -192,7 +192,7 @@ def _invoke(args):
 
     from t2s_train.eval_cli import app
 
-    r = CliRunner().invoke(app, args)
+    r = CliRunner().invoke(app, args, env={"COLUMNS": "200"})  # error panels unwrapped
     return r, r.output + (r.stderr if hasattr(r, "stderr") and r.stderr_bytes is not None else "")
 
 
@@ -281,7 +281,7 @@ def test_cli_subcommands_kept(tmp_path):
     r, text = _invoke(["--metric", "emd", "--pred", str(tmp_path / "nope"), "--gt", str(tmp_path)])
     assert r.exit_code == 2 and "does not exist" in text
     r, text = _invoke(["--metric", "iou", "--pred", str(tmp_path), "--gt", str(tmp_path)])
-    assert r.exit_code == 2 and "not known" in text
+    assert r.exit_code == 2 and "'iou' is not one of 'cd', 'emd'" in text, text  # a choice
 
 
 # ----------------------------------------------------------------------------- --pred-frame (issue 20)
@@ -342,7 +342,7 @@ def test_pred_frame_size_warning_and_refusals(stores, tmp_path):
     r, text = _invoke(["--metric", "emd", "--pred", str(rec), "--gt", str(gt), "--pred-frame", "source"])
     assert r.exit_code == 2 and "drop --pred-frame" in text
     r, text = _invoke(["--metric", "emd", "--pred", str(tmp_path / "small"), "--gt", str(gt), "--pred-frame", "metres"])
-    assert r.exit_code == 2 and "not known" in text
+    assert r.exit_code == 2 and "'metres' is not one of 'canonical', 'sim', 'source'" in text, text
     r, text = _invoke(["--metric", "emd", "--pred", str(tmp_path / "small"), "--gt", str(tmp_path / "close"),
                        "--pred-frame", "source"])
     assert r.exit_code == 2 and "is a folder" in text
