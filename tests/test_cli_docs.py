@@ -146,15 +146,16 @@ def test_option_tables_of_cli_md_name_real_options():
 
 
 @pytest.mark.parametrize("program", PROGRAMS)
-def test_version_and_completion(program: str):
+def test_version_and_completion(program: str, monkeypatch):
     app = _apps()[program]
     out = CliRunner().invoke(app, ["--version"])
     assert out.exit_code == 0, out.output
     assert out.stdout.strip() == f"t2s {version('t2s')}"
     cmd = typer.main.get_command(app)
     assert {"--install-completion", "--show-completion"} <= _options(cmd)
-    # the script of the user's shell ($SHELL; under make it may be sh, which click cannot complete)
-    out = CliRunner().invoke(app, ["--show-completion"], prog_name=program, env={"SHELL": "/bin/bash"})
+    # the shell is named, not detected from the process tree (under make it is sh, which has no completion)
+    monkeypatch.setenv("_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION", "1")
+    out = CliRunner().invoke(app, ["--show-completion", "bash"], prog_name=program)
     assert out.exit_code == 0 and "complete" in out.stdout and program.replace("-", "_") in out.stdout, out.output
 
 
