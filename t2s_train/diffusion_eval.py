@@ -33,7 +33,8 @@ def loss_draws(generator_seed: int, draws: int, T: int, latent_shape: Sequence[i
     return t.clamp_(0, T - 1), eps
 
 
-def _condition(model, g, index: int, grasps: int | None) -> dict[str, np.ndarray] | None:
+def _condition(model, g, index: int, grasps: int | None, actions: Sequence[int] | None = None
+               ) -> dict[str, np.ndarray] | None:
     from .inference import touch_condition
     from .models.latent_diffusion import MODES, condition_source
 
@@ -42,8 +43,8 @@ def _condition(model, g, index: int, grasps: int | None) -> dict[str, np.ndarray
     cond: dict[str, np.ndarray] = {}
     if "touch" in MODES[model.mode]:  # `charts`, or `charts_poke` for a poke model (grasps = pokes)
         charts = condition_source("touch", getattr(model, "touch_mode", "grasp")).array
-        cond["touch"] = touch_condition(np.asarray(g[charts][index]), list(range(grasps)),
-                                        int(model.token_cfg["max_grasps"]))[None]
+        acts = list(range(grasps)) if actions is None else [int(a) for a in actions]
+        cond["touch"] = touch_condition(np.asarray(g[charts][index]), acts, int(model.token_cfg["max_grasps"]))[None]
     if "view" in MODES[model.mode]:
         cond["view"] = np.asarray(g["view/rgb"][index])[None]
     return cond
@@ -51,9 +52,11 @@ def _condition(model, g, index: int, grasps: int | None) -> dict[str, np.ndarray
 
 @torch.no_grad()
 def condition_losses(model, scheduler, store: Path | Any, rows: Sequence[int], grasps: int | None = 5,
-                     draws: int = 16, seed: int = 0, condition_of: Sequence[int] | None = None) -> np.ndarray:
+                     draws: int = 16, seed: int = 0, condition_of: Sequence[int] | None = None,
+                     actions_of: Sequence[Sequence[int]] | None = None) -> np.ndarray:
     """L(i, c) (len(rows),) float64 of the module docstring for the objects ``rows`` of a store (path or
-    open group) holding `latent` and the model's conditions."""
+    open group) holding `latent` and the model's conditions. ``actions_of[k]``: the actions whose charts
+    condition row k (default: the first ``grasps``; ignored for the null condition, ``grasps=None``)."""
     import zarr
 
     g = store if hasattr(store, "array_keys") else zarr.open_group(str(store), mode="r")
@@ -64,13 +67,15 @@ def condition_losses(model, scheduler, store: Path | Any, rows: Sequence[int], g
     cond_rows = rows if condition_of is None else [int(j) for j in condition_of]
     if len(cond_rows) != len(rows):
         raise ValueError(f"condition_of has {len(cond_rows)} entries for {len(rows)} rows")
+    if actions_of is not None and len(actions_of) != len(rows):
+        raise ValueError(f"actions_of has {len(actions_of)} entries for {len(rows)} rows")
     out = np.zeros(len(rows))
     try:
         for k, (i, j) in enumerate(zip(rows, cond_rows)):
             z0 = torch.from_numpy(np.asarray(g["latent"][i], np.float32))[None].to(p.device) * model.latent_scale
             t, eps = loss_draws(int(seed) * 1_000_003 + i * 7 + 2, draws, scheduler.T, z0.shape[1:])
             z0, eps = z0.expand(draws, *z0.shape[1:]), eps.to(p.device)
-            cond = _condition(model, g, j, grasps)
+            cond = _condition(model, g, j, grasps, None if actions_of is None else actions_of[k])
             ctx = None
             if cond is not None:
                 ctx = model.context({n: torch.as_tensor(v) for n, v in cond.items()}).repeat_interleave(draws)

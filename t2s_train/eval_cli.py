@@ -160,6 +160,57 @@ def vqvae(
 
 @app.command()
 @guarded
+def condition(
+    store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents and grasp charts"),
+    diffusion: Path = typer.Option(..., "--diffusion", help="t2s-train diffusion run (mode T or TV; its latest checkpoint)"),
+    split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
+    grasps: str = typer.Option("0,1,5", "--grasps", help="comma list of grasp counts n in the condition"),
+    actions: choice(ACTION_CHOICES) = typer.Option(
+        "random", "--actions", help="which n grasps, as t2s-reconstruct --actions (random: seeded per object id)"),
+    draws: int = typer.Option(16, "--draws", help="(t, ε) draws per object, t stratified over [0, T)"),
+    seed: int = typer.Option(0, "--seed", help="seed of the draws and the random grasps"),
+    limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:N"),
+    threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default; 1 on a busy machine)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o",
+                                       help="folder: condition.csv, condition_summary.json, condition.png"),
+) -> None:
+    """Held-out diffusion loss under n grasps, the null condition and another object's grasps (same draws)."""
+    import torch
+    from rich.table import Table
+
+    from t2s_data.errors import ConfigError
+    from t2s_data.ui import console
+
+    from .condition_eval import ConditionEvalConfig, run, write
+
+    try:
+        counts = tuple(int(x) for x in grasps.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"--grasps must be a comma list of integers, got {grasps!r}") from None
+    if threads > 0:
+        torch.set_num_threads(threads)
+    res = run(ConditionEvalConfig(store.expanduser().absolute(), diffusion.expanduser().absolute(), split, counts,
+                                  actions, draws, seed, limit, device))
+    s = res.summary
+    t = Table(title=escape(f"held-out loss, mode {s['mode']}, split {split}: {s['objects']} objects"))
+    for col in ("condition", "mean loss", "± s.e.", "/ null"):
+        t.add_column(col, justify="right" if col != "condition" else "left")
+    names = [(f"grasps_{n}", f"{n} own grasps ({actions})") for n in counts] + [
+        ("null", "null condition"), ("other", f"another object's {max(counts)} grasps")]
+    for k, label in names:
+        t.add_row(escape(label), f"{s['mean'][k]:.5g}", f"{s['sem'][k]:.2g}", f"{s['ratio_to_null'][k]:.3f}")
+    console.print(t)
+    console.print(f"other / own ({max(counts)} grasps) = {s['other_over_own']:.3f}; other above own for "
+                  f"{s['objects_other_above_own']} of {s['objects']} objects; own below null for "
+                  f"{s['objects_own_below_null']}; {s['prediction']}-prediction, {draws} draws per object")
+    if out is not None:
+        for p in write(res, out):
+            console.print(f"wrote [green]{escape(str(p))}[/]")
+
+
+@app.command()
+@guarded
 def ablation(
     store: Path = typer.Option(..., "--store", "-s", help="t2s store with latents, charts, views and grasps"),
     vqvae: Path = typer.Option(..., "--vqvae", help="the t2s-train vqvae run that encoded the latents"),

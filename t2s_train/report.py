@@ -54,6 +54,7 @@ class ReportConfig:
     title: str = "t2s report"
     emd: tuple[Path, ...] = ()  # `t2s-eval --metric emd --out DIR` folders, one per (mode, number of touches)
     emd_paper: str = ""  # the paper table printed beside them: a key of PAPER_EMD ("" = none)
+    condition: tuple[Path, ...] = ()  # `t2s-eval condition --out DIR` folders (one per diffusion run)
 
     def validate(self) -> None:
         if self.previews < 0 or self.gallery < 0:
@@ -81,6 +82,8 @@ def inputs_fingerprint(cfg: ReportConfig) -> dict[str, Any]:
     if cfg.emd:
         fp["emd"] = [_fingerprint_file(Path(c) / "emd_summary.json") for c in cfg.emd]
         fp["emd_paper"] = cfg.emd_paper
+    if cfg.condition:
+        fp["condition"] = [_fingerprint_file(Path(c) / "condition_summary.json") for c in cfg.condition]
     if cfg.policy is not None:
         p = Path(cfg.policy)
         fp["policy"] = _fingerprint_file(p / "index.md" if p.is_dir() else p)
@@ -316,6 +319,9 @@ def write_report(cfg: ReportConfig) -> Path:
                   f"| {s.get('objects')} | {_fmt(s.get('iou_mean'), 3)} | {_fmt(s.get('iou_min'), 3)} | "
                   f"{_fmt(s.get('chamfer_mean'))} | {_fmt(s.get('chamfer_median'))} | {s.get('chamfer_unit', '')} |", ""]
 
+    if cfg.condition:
+        lines += condition_section(cfg.condition, out)
+
     curves = [(cfg.curve_label, tuple(cfg.curve), ""),
               ("paper pipeline: diffusion → VQ-VAE decoder (no fusion, no refinement)", tuple(cfg.curve_paper),
                "-paper")]
@@ -370,6 +376,37 @@ def write_report(cfg: ReportConfig) -> Path:
                                                  "seconds": time.perf_counter() - t0}, indent=2) + "\n")
     log.info("report written to %s", index)
     return index
+
+
+def condition_section(dirs: tuple[Path, ...], out: Path) -> list[str]:
+    """Markdown: per `t2s-eval condition` folder the held-out loss under n grasps, the null condition and
+    another object's grasps, with the ratios to the null condition; its plot copied beside the report."""
+    import shutil
+
+    lines = ["## Does the diffusion use its touches?", "",
+             "Held-out diffusion loss per object on the same fixed (t, ε) draws under each condition "
+             "(`t2s-eval condition`); below 1 in the last columns = the touches help.", "",
+             "| run | mode | objects | grasps: loss (/ null) | null | another object's grasps (/ own) |",
+             "|---|---|---:|---|---:|---:|"]
+    plots = []
+    for k, d in enumerate(dirs):
+        try:
+            s = json.loads((Path(d) / "condition_summary.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise StoreError(f"report: cannot read {d}/condition_summary.json ({exc}); run its eval-condition "
+                             "step first") from None
+        n_max = max(s["grasps"])
+        per_n = ", ".join(f"{n}: {_fmt(s['mean'][f'grasps_{n}'])} ({s['ratio_to_null'][f'grasps_{n}']:.3f})"
+                          for n in s["grasps"])
+        lines.append(f"| `{Path(d).name}` | {s['mode']} | {s['objects']} | {per_n} | {_fmt(s['mean']['null'])} | "
+                     f"{_fmt(s['mean']['other'])} ({s['other_over_own']:.3f}; higher for "
+                     f"{s['objects_other_above_own']} of {s['objects']}; {n_max} grasps) |")
+        src = Path(d) / "condition.png"
+        if src.exists():
+            name = f"condition-{k}-{Path(d).name}.png"
+            shutil.copyfile(src, out / name)
+            plots.append(f"![held-out loss vs grasps, {Path(d).name}]({name})")
+    return lines + [""] + [x for p in plots for x in (p, "")]
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -276,7 +276,7 @@ def _report_build(opts: dict[str, Any]) -> Any:
     from .report import ReportConfig
 
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in opts.items()}
-    for key in ("curve", "curve_paper", "emd"):
+    for key in ("curve", "curve_paper", "emd", "condition"):
         if key in kw:
             kw[key] = tuple(Path(p) for p in kw[key])
     cfg = ReportConfig(**kw)
@@ -302,6 +302,7 @@ def _report_needs(cfg: Any) -> list[Resource]:
         out.append(Resource("file", Path(cfg.vqvae_eval)))
     out += [Resource("file", Path(p) / "cd_summary.json") for p in (*cfg.curve, *cfg.curve_paper)]
     out += [Resource("file", Path(p) / "emd_summary.json") for p in cfg.emd]
+    out += [Resource("file", Path(p) / "condition_summary.json") for p in cfg.condition]
     if cfg.policy is not None:  # a `t2s-eval policy` folder (its index.md) or the Markdown file itself
         p = Path(cfg.policy)
         out.append(Resource("file", p if p.suffix == ".md" else p / "index.md"))
@@ -455,6 +456,57 @@ def _eval_run(step: _EvalStep, execution: Any, progress: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------------
+# Condition evaluation (t2s-eval condition --out OUT)
+
+
+@dataclass(frozen=True)
+class _ConditionStep:
+    eval: Any  # t2s_train.condition_eval.ConditionEvalConfig
+    out: Path
+
+    @property
+    def json(self) -> Path:
+        return self.out / "condition_summary.json"
+
+
+def _condition_build(opts: dict[str, Any]) -> Any:
+    from .condition_eval import ConditionEvalConfig
+
+    out = Path(opts.pop("out"))
+    if "grasps" in opts and opts["grasps"] is not None:
+        opts["grasps"] = tuple(int(n) for n in opts["grasps"])
+    cfg = ConditionEvalConfig(**{k: v for k, v in opts.items() if v is not None})
+    cfg.validate()
+    return _ConditionStep(cfg, out)
+
+
+def _condition_state(step: _ConditionStep) -> StepState:
+    ckpt = latest_checkpoint(Path(step.eval.diffusion))
+    try:
+        summary = json.loads(step.json.read_text())
+    except (OSError, ValueError):
+        return StepState("pending")
+    if summary.get("config") != step.eval.as_json() or ckpt is None or summary.get("checkpoint") != str(ckpt.absolute()):
+        return StepState("pending", detail=f"{step.json} is of another checkpoint or options")
+    r = summary.get("ratio_to_null", {})
+    n = max(step.eval.grasps)
+    return StepState("done", detail=f"{summary.get('objects')} objects, loss({n}) / null {r.get(f'grasps_{n}', float('nan')):.3f}")
+
+
+def _condition_run(step: _ConditionStep, execution: Any, progress: Any) -> Any:
+    from .condition_eval import run, write
+
+    res = run(step.eval)
+    write(res, step.out)
+    return res
+
+
+def _condition_options() -> dict[str, Opt]:
+    opts = options_from_dataclass(resolve("t2s_train.condition_eval:ConditionEvalConfig"))
+    return {**opts, "out": Opt("path", required=True)}
+
+
+# ---------------------------------------------------------------------------------------------------
 # The kinds (entry points of the ``t2s.steps`` group in pyproject.toml)
 
 CHARTS = data_stage_kind(
@@ -513,9 +565,14 @@ EVAL_METRIC = StepKind(
     "eval-metric", "Chamfer / EMD of predictions against ground truth (t2s-eval --metric cd|emd --out OUT)",
     lambda: {**options_from_dataclass(resolve("t2s_train.metric_eval:MetricConfig")), "out": Opt("path", required=True)},
     _metric_build, _metric_run, _metric_needs, lambda s: [Resource("file", s.summary)], _metric_state, data=False)
+EVAL_CONDITION = StepKind(
+    "eval-condition", "held-out diffusion loss under n grasps vs the null condition (t2s-eval condition --out OUT)",
+    _condition_options, _condition_build, _condition_run,
+    lambda s: [Resource("stage", store_loc(s.eval.store), "encode"), Resource("run", Path(s.eval.diffusion))],
+    lambda s: [Resource("file", s.json)], _condition_state, data=False)
 REPORT = StepKind(
     "report", "report/index.md: stage summary, T-SDF / touch / chart previews, VQ-VAE, CD and EMD tables, plots",
     lambda: {**options_from_dataclass(resolve("t2s_train.report:ReportConfig")), "curve": Opt("paths", ()),
-             "curve_paper": Opt("paths", ()), "emd": Opt("paths", ())},
+             "curve_paper": Opt("paths", ()), "emd": Opt("paths", ()), "condition": Opt("paths", ())},
     _report_build, _report_run, _report_needs,
     lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False)

@@ -149,3 +149,33 @@ def test_paper_schedule_and_conditioning_show_both_defects(world, tmp_path):
     print({k: np.round(v, 4).tolist() for k, v in L.items()}, spread, own_iou, best_iou)
     assert L["own"].mean() > 0.9 * L["null"].mean(), L
     assert own_iou.mean() < 0.5, own_iou
+
+
+def test_eval_condition_cli_measures_the_same_losses(learnt, world, tmp_path):
+    """`t2s-eval condition` (the protocol's eval-condition step) reports the losses of diffusion_eval on
+    the same draws, the ratio to the null condition and the other-object check, and writes its files."""
+    import csv
+    import json
+
+    from typer.testing import CliRunner
+
+    from t2s_train.eval_cli import app
+
+    out = tmp_path / "cond"
+    r = CliRunner().invoke(app, ["condition", "--store", str(world[0]), "--diffusion", str(learnt.path.parent),
+                                 "--split", "train", "--grasps", "0,5", "--actions", "first", "--draws", "32",
+                                 "--device", "cpu", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    s = json.loads((out / "condition_summary.json").read_text())
+    L = _condition_losses(learnt, world)
+    np.testing.assert_allclose(s["mean"]["grasps_5"], L["own"].mean(), rtol=1e-5)
+    np.testing.assert_allclose(s["mean"]["null"], L["null"].mean(), rtol=1e-5)
+    np.testing.assert_allclose(s["mean"]["other"], L["other"].mean(), rtol=1e-5)
+    assert s["objects"] == N_OBJ and s["ratio_to_null"]["grasps_5"] < 0.8, s
+    assert s["objects_other_above_own"] >= N_OBJ - 1, s
+    rows = list(csv.DictReader(open(out / "condition.csv")))
+    assert len(rows) == N_OBJ and {"grasps_0", "grasps_5", "null", "other"} <= set(rows[0])
+    assert (out / "condition.png").stat().st_size > 10_000
+    bad = CliRunner().invoke(app, ["condition", "--store", str(world[0]), "--diffusion", str(learnt.path.parent),
+                                   "--split", "train", "--grasps", "9"])
+    assert bad.exit_code != 0 and "at most 5" in bad.output, bad.output

@@ -79,6 +79,7 @@ class PolicyTrainConfig(TrainingOptions):
     fusion: Path | None = field(default=None, metadata={
         "help": "--reward cd: decode the reconstructions with this t2s-train fusion run"})
     split: str = option("train", "objects trained on (train, val, test, all; comma list)")
+    limit: int | None = option(None, "first N objects of the split only (an epoch is one episode per object)")
     seed: int = option(0, "seed of the Q network, ε-greedy, replay draws and x_T")
     device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
     ckpt_every: int = option(1, "checkpoint every N rounds (and at the end)")
@@ -96,6 +97,8 @@ class PolicyTrainConfig(TrainingOptions):
         self.validate_training()
         from ..policy.env import ReconSettings
 
+        if self.limit is not None and self.limit < 1:
+            raise ConfigError(f"--limit must be ≥ 1, got {self.limit}")
         for k in ("budget", "epochs", "envs", "batch_size", "replay_size", "updates_per_step", "target_every",
                   "hidden", "action_dim", "ckpt_every"):
             if getattr(self, k) < 1:
@@ -200,7 +203,7 @@ class PolicyRecipe(Recipe):
                                    need_decoder=cfg.reward == "cd", fusion=cfg.fusion,
                                    device=t.device, simulate=SimulateConfig.from_dict(cfg.simulate))
         self.env = GraspEnv(self.recon, cfg.budget, reward=cfg.reward)
-        self.objs = self.recon.objects(cfg.split)
+        self.objs = self.recon.objects(cfg.split)[: cfg.limit]
         if not len(self.objs):
             raise StoreError(f"store {cfg.store} has no ok object (T-SDF, latent, charts) in split {cfg.split!r}; "
                              "see `t2s-data info`")
