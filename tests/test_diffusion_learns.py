@@ -179,3 +179,50 @@ def test_eval_condition_cli_measures_the_same_losses(learnt, world, tmp_path):
     bad = CliRunner().invoke(app, ["condition", "--store", str(world[0]), "--diffusion", str(learnt.path.parent),
                                    "--split", "train", "--grasps", "9"])
     assert bad.exit_code != 0 and "at most 5" in bad.output, bad.output
+
+    # the pipeline step of the protocol and the report's section: the same numbers; a rerun skips
+    from t2s_data.pipeline import load, run
+
+    import shutil
+
+    import zarr
+
+    store = tmp_path / "s.zarr"  # a copy that names its stages, as a store written by t2s-data does
+    shutil.copytree(world[0], store)
+    g = zarr.open_group(str(store), mode="r+")
+    g.attrs["stages"] = {"sdf": {}, "encode": {}, "charts": {}}
+    f = tmp_path / "c.toml"
+    f.write_text(CONDITION_PIPELINE.format(store=store, run=learnt.path.parent, w=tmp_path / "w"))
+    assert [o.action for o in run(load(f)).outcomes] == ["ran", "ran"]
+    s2 = json.loads((tmp_path / "w/cond/condition_summary.json").read_text())
+    np.testing.assert_allclose(s2["mean"]["grasps_5"], L["own"].mean(), rtol=1e-5)
+    text = (tmp_path / "w/report/index.md").read_text()
+    row = next(ln for ln in text.splitlines() if ln.startswith("| `cond` |"))
+    assert f"5: {s2['mean']['grasps_5']:.4g} ({s2['ratio_to_null']['grasps_5']:.3f})" in row, row
+    assert "](condition-0-cond.png)" in text and (tmp_path / "w/report/condition-0-cond.png").exists()
+    assert [o.action for o in run(load(f)).outcomes] == ["skipped", "skipped"]
+
+
+CONDITION_PIPELINE = """\
+[vars]
+workdir = "{w}"
+
+[[step]]
+stage = "eval-condition"
+store = "{store}"
+diffusion = "{run}"
+split = "train"
+grasps = [0, 5]
+actions = "first"
+draws = 32
+device = "cpu"
+out = "cond"
+
+[[step]]
+stage = "report"
+store = "{store}"
+out = "report"
+previews = 0
+gallery = 0
+condition = ["cond"]
+"""
