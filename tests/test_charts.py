@@ -291,3 +291,20 @@ def test_recipe_one_rank_ddp_path_equals_the_plain_run(touch_store, tmp_path, re
     a, b = (load_checkpoint(tmp_path / x / "step-000000002.ckpt")["model"] for x in ("plain", "ddp"))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6, msg=k)
+
+
+def test_validation_subset_takes_whole_objects_spread_over_the_split():
+    """``val_touches``: about n touches from objects spread over the split, each object whole."""
+    from t2s_train.recipes.touchcnn import TouchSet, subset_objects
+
+    rng = np.random.default_rng(0)
+    rows = [np.stack([np.full(k, o), np.arange(k), np.zeros(k, int)], 1) for o, k in
+            zip(range(0, 300, 2), rng.integers(150, 200, 150))]
+    full = TouchSet(None, "grasp", np.concatenate(rows).astype(np.int64))
+    sub = subset_objects(full, 2000)
+    objs, counts = np.unique(sub.where[:, 0], return_counts=True)
+    whole = dict(zip(*np.unique(full.where[:, 0], return_counts=True)))
+    assert all(whole[o] == c for o, c in zip(objs, counts))  # whole objects
+    assert 1500 <= len(sub) <= 2600 and objs[0] == 0 and objs[-1] == 298  # ≈ n, first to last object
+    assert (np.diff(sub.where[:, 0]) >= 0).all()  # the original order
+    assert len(subset_objects(full, 10 ** 9)) == len(full)

@@ -72,6 +72,8 @@ class TouchTrainConfig(TrainingOptions):
     ckpt_every: int = option(50, "checkpoint every N steps (and at the end)")
     log_every: int = option(10, "a metrics.csv row every N steps")
     val_every: int = option(50, "validation Chamfer every N steps (and at the end)")
+    val_touches: int = option(0, "validate on about this many val touches, from objects spread over the split "
+                                 "(0 = every val touch)")
     preview_touches: int = option(6, "validation touches in the preview PNG")
     deterministic: bool = option(True, "torch's deterministic algorithms (bit-identical reruns on CPU)")
     threads: int = option(0, "torch CPU threads (0 = torch's default; 1 is 3× faster on a shared, busy machine)")
@@ -103,6 +105,8 @@ class TouchTrainConfig(TrainingOptions):
             raise ConfigError(f"lr in (0, 1) expected, got {self.lr}")
         if self.cache_objects < 1:
             raise ConfigError(f"cache_objects ≥ 1 expected, got {self.cache_objects}")
+        if self.val_touches < 0:
+            raise ConfigError(f"--val-touches must be ≥ 0, got {self.val_touches}")
         self.validate_training()
 
     def to_dict(self) -> dict[str, Any]:
@@ -129,7 +133,7 @@ class TouchTrainConfig(TrainingOptions):
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the stored one (steps may grow; device, threads, cadences,
         retention and the cache may change; the store is checked by the Trainer's run.json)."""
-        return identity_of(self, ("steps", "out", "store", "threads", "cache_objects"))
+        return identity_of(self, ("steps", "out", "store", "threads", "cache_objects", "val_touches"))
 
 
 _RENAMED = {"lr_final": "lr_min_ratio"}
@@ -244,6 +248,17 @@ def load_touches(store: Path, split: str, mode: str = "grasp", cache_objects: in
     return TouchSet(g, mode, where, cache_objects)
 
 
+def subset_objects(touches: TouchSet, n: int) -> TouchSet:
+    """The touches of objects spread evenly over ``touches``' objects, about ``n`` touches in all (whole
+    objects, so a validation reads few objects from the store), in the original order."""
+    objs = np.unique(touches.where[:, 0])
+    per = len(touches) / len(objs)
+    k = max(1, min(len(objs), int(np.ceil(n / per))))
+    chosen = objs[np.linspace(0, len(objs) - 1, k).round().astype(int)]
+    return TouchSet(touches.g, touches.mode, touches.where[np.isin(touches.where[:, 0], chosen)],
+                    touches.cache_objects)
+
+
 # --- loss and validation ---------------------------------------------------------------------------
 
 def chart_chamfer_mm2(offsets, gt_points, n_samples: int, generator):
@@ -346,6 +361,8 @@ class TouchCNNRecipe(Recipe):
         self.mcfg = cfg.model_config()
         self.train = load_touches(cfg.store, "train", cfg.mode, cfg.cache_objects)
         self.val = load_touches(cfg.store, "val", cfg.mode, cfg.cache_objects)
+        if cfg.val_touches and len(self.val) > cfg.val_touches:
+            self.val = subset_objects(self.val, cfg.val_touches)
         if len(self.train) == 0:
             raise ConfigError(f"store {cfg.store} has no valid touch (status 2) in the train split; "
                               "see `t2s-data info` and `t2s-data render-touch`")
