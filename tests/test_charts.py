@@ -308,3 +308,42 @@ def test_validation_subset_takes_whole_objects_spread_over_the_split():
     assert 1500 <= len(sub) <= 2600 and objs[0] == 0 and objs[-1] == 298  # ≈ n, first to last object
     assert (np.diff(sub.where[:, 0]) >= 0).all()  # the original order
     assert len(subset_objects(full, 10 ** 9)) == len(full)
+
+
+def test_batchnorm_recalibration_gives_eval_mode_the_data_statistics():
+    """Precise BN (``recalibrate_batchnorm``): with stale running statistics eval-mode charts are far from
+    the batch-statistics ones; re-estimated on the same images they agree (the unbiased variance of
+    ≥ 192 values per channel: within 1 %), and the weights and the train / eval mode are unchanged."""
+    from t2s_train.models.touchcnn import TouchCNN, get_preset
+    from t2s_train.recipes.touchcnn import recalibrate_batchnorm, to_input
+
+    torch.manual_seed(0)
+    m = TouchCNN(get_preset("tiny"))
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0.0, 0.3)
+    imgs = np.random.default_rng(0).integers(0, 256, (48, 3, 121, 121), dtype=np.uint8)
+    x = to_input(imgs, "cpu")
+    with torch.no_grad():
+        ref = m.train()(x)
+        bns = [b for b in m.modules() if isinstance(b, torch.nn.BatchNorm2d)]
+        for b in bns:
+            b.running_mean.fill_(3.0)
+            b.running_var.fill_(40.0)
+        stale = m.eval()(x)
+    weights = {k: v.clone() for k, v in m.state_dict().items() if "running" not in k and "num_batches" not in k}
+
+    class Touches:
+        images = imgs
+
+        def __len__(self):
+            return len(imgs)
+
+    recalibrate_batchnorm(m, Touches(), "cpu", batches=1, batch_size=48, seed=0)
+    assert not m.training and all(b.momentum == 0.1 for b in bns)
+    with torch.no_grad():
+        good = m(x)
+    scale = float(ref.abs().mean())
+    assert float((stale - ref).abs().mean()) > 0.3 * scale
+    assert float((good - ref).abs().mean()) < 0.01 * scale, (float((good - ref).abs().mean()), scale)
+    assert all(torch.equal(v, m.state_dict()[k]) for k, v in weights.items())

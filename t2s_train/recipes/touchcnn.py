@@ -72,6 +72,9 @@ class TouchTrainConfig(TrainingOptions):
     ckpt_every: int = option(50, "checkpoint every N steps (and at the end)")
     log_every: int = option(10, "a metrics.csv row every N steps")
     val_every: int = option(50, "validation Chamfer every N steps (and at the end)")
+    bn_batches: int = option(16, "train batches that re-estimate BatchNorm's statistics (a plain average, the "
+                                 "weights fixed) before each validation and so in every validated checkpoint; "
+                                 "0 = keep the running averages")
     val_touches: int = option(0, "validate on about this many val touches, from objects spread over the split "
                                  "(0 = every val touch)")
     preview_touches: int = option(6, "validation touches in the preview PNG")
@@ -105,6 +108,8 @@ class TouchTrainConfig(TrainingOptions):
             raise ConfigError(f"lr in (0, 1) expected, got {self.lr}")
         if self.cache_objects < 1:
             raise ConfigError(f"cache_objects ≥ 1 expected, got {self.cache_objects}")
+        if self.bn_batches < 0:
+            raise ConfigError(f"--bn-batches must be ≥ 0, got {self.bn_batches}")
         if self.val_touches < 0:
             raise ConfigError(f"--val-touches must be ≥ 0, got {self.val_touches}")
         self.validate_training()
@@ -246,6 +251,36 @@ def load_touches(store: Path, split: str, mode: str = "grasp", cache_objects: in
             where.append(np.stack([np.full(len(a), int(i)), a, f], 1))
     where = np.concatenate(where).astype(np.int64) if where else np.zeros((0, 3), np.int64)
     return TouchSet(g, mode, where, cache_objects)
+
+
+def recalibrate_batchnorm(model, touches: TouchSet, device, batches: int, batch_size: int, seed: int) -> None:
+    """Re-estimate every BatchNorm layer's running mean and variance as the plain average over ``batches``
+    random batches of ``touches`` (weights unchanged; "precise BN").
+
+    Why: the momentum averages that BatchNorm keeps while training lag behind the weights; on the CPU
+    protocol's 1,200-object store the step-400 TouchCNN's val charts were no better than the flat
+    template in eval mode (median Chamfer 59 mm² against 63), and 12× better (5.1) with batch statistics.
+    Training itself is unaffected (train mode normalises by the batch), so resumed runs stay exact."""
+    import torch
+
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not bns or batches < 1 or len(touches) == 0:
+        return
+    was, momenta = model.training, [m.momentum for m in bns]
+    rng = np.random.default_rng(seed)
+    try:
+        for m in bns:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average over the batches below
+        model.train()
+        with torch.no_grad():
+            for _ in range(batches):
+                idx = np.sort(rng.choice(len(touches), size=min(batch_size, len(touches)), replace=False))
+                model(to_input(touches.images[idx], device))
+    finally:
+        for m, mom in zip(bns, momenta):
+            m.momentum = mom
+        model.train(was)
 
 
 def subset_objects(touches: TouchSet, n: int) -> TouchSet:
@@ -425,6 +460,9 @@ class TouchCNNRecipe(Recipe):
         return {"step": step, "epoch": t.epoch(step), "lr": m.get("lr", self.cfg.lr), **m}
 
     def validate(self, t: Trainer, step: int) -> dict[str, Any]:
+        # every rank re-estimates (the same draws), so the replicas stay equal
+        recalibrate_batchnorm(t.model, self.train, t.device, self.cfg.bn_batches, self.cfg.batch_size,
+                              seed=self.cfg.seed * 1_000_003 + step)
         return evaluate(t.model, self.val, t.device, self.cfg.chart_samples) if t.dist.is_main else {}
 
     def preview(self, t: Trainer, step: int) -> Path | None:
