@@ -11,7 +11,8 @@ condition of the object):
 The n actions of object i are those ``t2s-reconstruct --actions`` would give it (``first``, ``spread`` or
 ``random``, seeded per object id), so the losses and the reconstructions of a protocol use the same
 grasps. A model that uses its touches has L(i, n) falling with n, below L(i, null), and L(i, other) above
-L(i, n_max). The view of modes V / TV is always the object's own.
+L(i, n_max). In mode TV the grasp conditions carry the object's own view, and the other-object condition
+that object's view as well (its whole condition).
 
 Outputs in ``out``: ``condition.csv`` (one row per object), ``condition_summary.json`` (means, ratios to
 the null condition, the config) and ``condition.png`` (mean loss ± s.e. against n).
