@@ -8,6 +8,8 @@ fusion decoder's latent, T-SDF and touches), and the store readers of the grasps
 
 from __future__ import annotations
 
+import copy
+
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -294,6 +296,14 @@ class FusionDataset(StoreDataset):
         self.origin, self.voxel, self.resolution = grid_of(g)
         self.actions = int((g["charts"] if self.source == "charts" else g[f"touch/{TOUCH_MODE}/status"]).shape[1])
         self._g = None
+
+    def spread(self, n: int) -> "FusionDataset":
+        """A copy holding ``n`` of the objects, spread evenly over this one's (in order; all if n ≥ len)."""
+        out = copy.copy(self)
+        if 0 < n < len(self.indices):
+            out.indices = self.indices[np.linspace(0, len(self.indices) - 1, n).round().astype(np.int64)]
+        out._g = None
+        return out
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         j, g = int(self.indices[i]), self.group()

@@ -392,6 +392,28 @@ def test_fusion_training_reduces_loss(env, tmp_path):
     env["fusion"] = tmp_path / "fu"
 
 
+def test_fusion_val_objects_validates_on_an_even_spread_of_the_split(env):
+    """``--val-objects n``: n val objects spread evenly over the split, in order; the config checks it and a
+    resumed run may change it (not part of the run's identity)."""
+    from t2s_train.data import FusionDataset
+    from t2s_train.errors import ConfigError
+    from t2s_train.recipes.fusion import FusionTrainConfig
+
+    ds = FusionDataset(env["store"], "all")
+    assert len(ds) >= 5
+    sub = ds.spread(3)
+    assert len(sub) == 3 and len(ds) == len(ds.indices)  # a copy: the original keeps every object
+    want = ds.indices[[0, int(np.rint((len(ds) - 1) / 2)), len(ds) - 1]]
+    np.testing.assert_array_equal(sub.indices, want)
+    np.testing.assert_array_equal(sub[1]["latent"].numpy(), ds[int(np.flatnonzero(ds.indices == want[1])[0])]
+                                  ["latent"].numpy())
+    assert len(ds.spread(0)) == len(ds) == len(ds.spread(10 * len(ds)))
+    cfg = FusionTrainConfig.for_preset("tiny", env["store"], Path("out"), env["vq"], val_objects=3)
+    assert cfg.identity() == FusionTrainConfig.for_preset("tiny", env["store"], Path("out"), env["vq"]).identity()
+    with pytest.raises(ConfigError, match="val-objects"):
+        FusionTrainConfig.for_preset("tiny", env["store"], Path("out"), env["vq"], val_objects=-1).validate()
+
+
 def test_fusion_one_rank_ddp_path_equals_the_plain_run(env, tmp_path, request):
     """The fusion recipe under torchrun with one process (gloo): the same weights as a plain run."""
     from t2s_train.checkpoint import load_checkpoint

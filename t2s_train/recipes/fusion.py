@@ -74,6 +74,8 @@ class FusionTrainConfig(TrainingOptions):
     device: str = option("auto", "auto (cuda if available, else cpu), cpu, cuda, cuda:N")
     ckpt_every: int = option(100, "checkpoint every N steps (and at the end)")
     val_every: int = option(100, "validation L1 every N steps (and at the end)")
+    val_objects: int = option(0, "validate on this many val objects spread evenly over the split (0 = every val "
+                                 "object; one object costs ~3 decoder passes)")
     log_every: int = option(5, "a metrics.csv row every N steps")
     max_grasps: int = option(5, "a random min-grasps…N grasps' touches per object and step")
     min_grasps: int = option(1, "the fewest grasps drawn per object")
@@ -100,6 +102,8 @@ class FusionTrainConfig(TrainingOptions):
                 raise ConfigError(f"--{name.replace('_', '-')} must be ≥ 1, got {getattr(self, name)}")
         if not 0 < self.lr < 1:
             raise ConfigError(f"--lr must be in (0, 1), got {self.lr}")
+        if self.val_objects < 0:
+            raise ConfigError(f"--val-objects must be ≥ 0, got {self.val_objects}")
         if not 0 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 0 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
         if not 0 <= self.latent_mix <= 1:
@@ -131,7 +135,7 @@ class FusionTrainConfig(TrainingOptions):
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the stored one (steps may grow; device, cadences and the
         retention may change; the store is checked by the Trainer's run.json)."""
-        return identity_of(self, ("steps", "out", "store", "vqvae"))
+        return identity_of(self, ("steps", "out", "store", "vqvae", "val_objects"))
 
 
 @dataclass(frozen=True)
@@ -280,6 +284,8 @@ class FusionRecipe(Recipe):
         cfg = self.cfg
         ds = self.ds = FusionDataset(cfg.store, "train", cfg.touch_points)
         self.val = FusionDataset(cfg.store, "val", cfg.touch_points)
+        if cfg.val_objects and len(self.val) > cfg.val_objects:
+            self.val = self.val.spread(cfg.val_objects)
         if len(ds) == 0:
             raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and "
                              f"{'charts' if cfg.touch_points == 'charts' else 'grasps'}; see `t2s-data info`")
