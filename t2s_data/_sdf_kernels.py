@@ -455,16 +455,6 @@ ZIP_BUDGET = 0.1
 """... as long as the point's zipper bounds so summed (its own uncertainty) stay below this"""
 
 
-@njit(cache=True, inline="always")
-def _zip_point_bound(px, py, pz, apex, radius, area, m, inv4pi):
-    """Far-field bound A / (4 pi (|p - c| - r)^2) of component m's winding number at p (inf within its sphere)."""
-    dx = apex[m, 0] - px
-    dy = apex[m, 1] - py
-    dz = apex[m, 2] - pz
-    r = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[m]
-    return area[m] * inv4pi / (r * r) if r > 0 else np.inf
-
-
 @njit(cache=True)
 def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K, is_cone, w):
     """w minus the exact winding numbers of the near zipper components left to a bound at p (the
@@ -475,7 +465,7 @@ def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order
         m = order[q]
         if is_cone[m]:
             continue
-        bk = _zip_point_bound(px, py, pz, apex, radius, area, m, inv4pi)
+        bk = _slab_bound(px, py, pz, pz, apex, radius, area, m, inv4pi)
         if bk <= ZIP_BOUND and u + bk <= ZIP_BUDGET:
             u += bk
             for t in range(comp_start[m], comp_start[m + 1]):
@@ -583,7 +573,8 @@ def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
 
 @njit(cache=True, inline="always")
 def _slab_bound(px, py, zlo, zhi, apex, radius, area, m, inv4pi):
-    """Far-field bound A / (4 pi (r - radius)^2) of component m over the column segment z in [zlo, zhi]."""
+    """Far-field bound A / (4 pi (r - radius)^2) of component m over the column segment z in [zlo, zhi]
+    (zlo = zhi = pz: the bound at the point p; inf within the component's sphere)."""
     dz = 0.0
     if apex[m, 2] < zlo:
         dz = zlo - apex[m, 2]
@@ -708,7 +699,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 if not is_cone[m]:
                     for k in range(R):
                         pz = origin[2] + k * h
-                        bk = _zip_point_bound(px, py, pz, apex, radius, area, m, inv4pi)
+                        bk = _slab_bound(px, py, pz, pz, apex, radius, area, m, inv4pi)
                         if bk <= ZIP_BOUND and Uk[k] + bk <= ZIP_BUDGET:
                             Uk[k] += bk  # left to the bound (replayed by _zip_deferred_exact)
                             continue
