@@ -156,16 +156,17 @@ QUERY_MODALITIES = ("touch", "view")
 class ChartLatentDataset(torch.utils.data.Dataset):
     """Item i = {"latent": (C, r, r, r), <modality>: raw query input, "index": int} of one split.
 
-    The query input is "touch" (A, F, 25, 4) charts or "view" (H, W, 3) uint8 (`view/rgb`); an object
-    is used when its latent and that input are ok (status/encode, status/charts or status/view).
+    The query input is "touch" (A, F, 25, 4) charts (``touch_mode`` "poke": `charts_poke`, (P, 1, 25, 4))
+    or "view" (H, W, 3) uint8 (`view/rgb`); an object is used when its latent and that input are ok
+    (status/encode, status/charts (status/charts-poke) or status/view).
     """
 
-    def __init__(self, store: Path, split: str, modality: str = "touch"):
+    def __init__(self, store: Path, split: str, modality: str = "touch", touch_mode: str = "grasp"):
         if modality not in QUERY_MODALITIES:
             raise ConfigError(f"modality must be one of {', '.join(QUERY_MODALITIES)}, got {modality!r}")
-        self.modality = modality
+        self.modality, self.touch_mode = modality, touch_mode
         try:
-            self._ds = LatentDataset(store, split, (modality,))
+            self._ds = LatentDataset(store, split, (modality,), touch_mode=touch_mode)
         except StoreError as exc:  # names the missing array's stage (t2s-data encode / charts / render-view)
             raise StoreError(f"t2s-train contrastive --modality {modality}: {exc}") from None
         self.indices, self.latent_shape, self.latent_attrs, self.info = (

@@ -49,10 +49,14 @@ def init_touch_encoder(diffusion_model, path: Path, latent_shape, fingers: int, 
     """Load the CL touch encoder of ``path`` into ``diffusion_model.encoders["touch"]``; returns the checkpoint path.
 
     Refused (ConfigError / CheckpointError) when the diffusion has no touch condition, the run is a
-    view encoder, the token configs differ (width, n_freqs, dim = the UNet's context_dim), or the CL
+    view encoder, it was trained on another touch mode (grasp / poke) than the diffusion's, the token configs differ (width, n_freqs, dim = the UNet's context_dim), or the CL
     was trained on latents of another size / another VQ-VAE or on charts with another finger count.
     """
     cl, payload = _query_encoder_for(diffusion_model, path, "touch", latent_shape, latent_sha256)
+    cl_mode, mode = str(payload.get("touch_mode", "grasp")), diffusion_model.touch_mode
+    if cl_mode != mode:
+        raise CheckpointError(f"--touch-encoder {path} was trained on {cl_mode} touches, the diffusion reads {mode} "
+                              f"touches; train it with `t2s-train contrastive --touch-mode {mode}`")
     if int(payload.get("fingers", fingers)) != int(fingers):
         raise CheckpointError(f"--touch-encoder {path} was trained on charts of {payload.get('fingers')} fingers per "
                               f"grasp, the store has {fingers}")

@@ -135,12 +135,17 @@ def _fusion_touch(cfg: Any) -> list[Resource]:
     return _touch(cfg, mode)
 
 
+def _charts_stage(cfg: Any) -> str:
+    """The charts stage of a config's ``touch_mode`` (grasp: charts, poke: charts-poke)."""
+    mode = getattr(cfg, "touch_mode", "grasp")
+    return "charts" if mode == "grasp" else f"charts-{mode}"
+
+
 def _diffusion_needs(cfg: Any) -> list[Resource]:
     from .recipes.diffusion import MODES
 
     sources = MODES.get(cfg.mode, ())
-    charts = "charts" if getattr(cfg, "touch_mode", "grasp") == "grasp" else f"charts-{cfg.touch_mode}"
-    stages = ["encode"] + ([charts] if "touch" in sources else []) + (["view"] if "view" in sources else [])
+    stages = ["encode"] + ([_charts_stage(cfg)] if "touch" in sources else []) + (["view"] if "view" in sources else [])
     return _store(cfg, *stages) + _run(cfg.vqvae) + _run(cfg.touch_encoder) + _run(getattr(cfg, "view_encoder", None))
 
 
@@ -531,7 +536,7 @@ TRAIN_CONTRASTIVE = training_kind(
     "train-contrastive", "contrastive touch or view / latent encoders, Eq. 3 (t2s-train contrastive)",
     "t2s_train.recipes.contrastive:ContrastiveTrainConfig", "t2s_train.recipes.contrastive:run",
     positional=("store", "out", "vqvae"),
-    needs=lambda cfg: _store(cfg, "encode", "view" if cfg.modality == "view" else "charts") + _run(cfg.vqvae))
+    needs=lambda cfg: _store(cfg, "encode", "view" if cfg.modality == "view" else _charts_stage(cfg)) + _run(cfg.vqvae))
 TRAIN_DIFFUSION = training_kind(
     "train-diffusion", "touch/view-conditioned latent diffusion, Eq. 2 (t2s-train diffusion)",
     "t2s_train.recipes.diffusion:DiffusionTrainConfig", "t2s_train.recipes.diffusion:run",

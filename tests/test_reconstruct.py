@@ -220,6 +220,9 @@ def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_
         init_touch_encoder(model, cl_run, (3, 4, 4, 4), FINGERS)
     with pytest.raises(CheckpointError, match="fingers"):
         init_touch_encoder(model, cl_run, (3, 8, 8, 8), FINGERS + 1)
+    poke = build_model(dcfg(tmp_path / "p", mode="T", touch_mode="poke"), info, (3, 8, 8, 8), 1.0)
+    with pytest.raises(CheckpointError, match="trained on grasp touches.*--touch-mode poke"):
+        init_touch_encoder(poke, cl_run, (3, 8, 8, 8), FINGERS)  # a grasp encoder for a poke diffusion
     wide = build_model(dcfg(tmp_path / "y", mode="T", touch={"width": 8}), info, (3, 8, 8, 8), 1.0)
     with pytest.raises(ConfigError, match="differs"):
         init_touch_encoder(wide, cl_run, (3, 8, 8, 8), FINGERS)

@@ -168,3 +168,44 @@ def test_poke_conditioning_reaches_the_model(protocol):
     with pytest.raises(ConfigError, match="fusion decoder is trained on grasp"):
         run(ReconstructConfig(store, diff, work / "refused.zarr", fusion=work / "vqvae", touches=1))
     assert not (work / "refused.zarr").exists()
+
+
+MICRO_UNET = {"model_channels": 8, "ch_mult": [1, 2], "num_res_blocks": 1, "attention_ds": [2], "num_heads": 2,
+              "context_dim": 16, "norm_groups": 4}
+
+
+def test_poke_contrastive_encoder_initialises_a_poke_diffusion(protocol, tmp_path):
+    """`t2s-train contrastive --touch-mode poke`: queries from `charts_poke` (one chart per poke); the run
+    records its touch mode, its touch encoder initialises a poke diffusion (and stays fixed there), a grasp
+    run on a store without grasp charts names the missing array."""
+    _, work = protocol
+    import torch
+
+    from t2s_train.checkpoint import load_checkpoint
+    from t2s_train.errors import StoreError
+    from t2s_train.recipes.contrastive import ContrastiveTrainConfig, run as run_cl
+    from t2s_train.recipes.diffusion import DiffusionTrainConfig, run as run_diff
+    from t2s_train.runs import load_run
+
+    store, vq = work / "shapenet.zarr", work / "vqvae"
+
+    def cl_cfg(out, **kw):
+        return ContrastiveTrainConfig.for_preset(
+            "tiny", store, out, vq, steps=3, batch_size=2, ckpt_every=3, val_every=3, log_every=1, device="cpu",
+            max_grasps=4, touch={"width": 4, "dim": 16}, latent={"width": 4, "levels": 1, "dim": 16},
+            moco={"proj_dim": 8, "queue_size": 4}, **kw)
+
+    res = run_cl(cl_cfg(tmp_path / "cl", touch_mode="poke"))
+    ck = load_checkpoint(res.checkpoint)
+    assert res.step == 3 and ck["touch_mode"] == "poke" and ck["fingers"] == 1 and ck["actions"] == 4
+    assert np.isfinite(res.metrics["loss"])
+    with pytest.raises(StoreError, match="charts"):
+        run_cl(cl_cfg(tmp_path / "cl-grasp"))  # the store has `charts_poke` only
+    d = DiffusionTrainConfig.for_preset("tiny", store, tmp_path / "d", vq, mode="T", touch_mode="poke", max_grasps=4,
+                                        steps=2, batch_size=2, ckpt_every=2, device="cpu", unet=MICRO_UNET,
+                                        touch={"width": 4}, touch_encoder=tmp_path / "cl", lr=1e-2)
+    assert run_diff(d).step == 2
+    cl, diff = load_run(tmp_path / "cl").model, load_run(tmp_path / "d").model
+    assert diff.touch_mode == "poke"
+    for k, v in cl.touch.state_dict().items():  # loaded, and fixed while the diffusion trained
+        assert torch.equal(diff.encoders["touch"].state_dict()[k], v), k

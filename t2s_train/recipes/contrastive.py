@@ -36,6 +36,7 @@ from typing import Any, Callable
 import torch
 
 from ..data import QUERY_MODALITIES, ChartLatentDataset
+from ..models.latent_diffusion import TOUCH_MODES, condition_source
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
@@ -45,7 +46,8 @@ MODEL_NAME = "contrastive"
 METRIC_COLUMNS = ["step", "epoch", "lr", "loss", "loss_touch", "loss_view", "loss_latent", "acc", "val_top1",
                   "val_chance", "seconds"]
 MODALITIES = QUERY_MODALITIES  # the query encoder: touch charts or the initial RGB view (models.contrastive)
-SOURCES = {"touch": "charts", "view": "view/rgb"}  # the store array each modality's queries read
+SOURCES = {"touch": "charts", "view": "view/rgb"}  # the store array each modality's queries read (touch:
+# `charts_poke` with touch_mode poke)
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     # GPU scale (our choice; the paper gives no CL hyper-parameters): MoCo's K = 4096, τ = 0.07, m = 0.999
@@ -97,6 +99,9 @@ class ContrastiveTrainConfig(TrainingOptions):
     modality: str = option("touch", "query encoder: touch (charts) or view (the initial RGB view; for diffusion "
                                     "--view-encoder); a config.json without it is a touch run", QUERY_MODALITIES)
     view: dict[str, Any] = field(default_factory=dict)  # ViewTokenConfig (modality view; {} for touch)
+    touch_mode: str = option("grasp", "touch queries: grasp (`charts`, 4-finger grasps) or poke (`charts_poke`, one "
+                                      "chart per poke; --max-grasps then counts pokes); for a diffusion "
+                                      "--touch-encoder of the same --touch-mode", TOUCH_MODES)
 
     @classmethod
     def for_preset(cls, preset: str, store: Path, out: Path, vqvae: Path, **overrides) -> "ContrastiveTrainConfig":
@@ -130,6 +135,10 @@ class ContrastiveTrainConfig(TrainingOptions):
             raise ConfigError(f"--lr must be in (0, 1), got {self.lr}")
         if not 1 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 1 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
+        if self.touch_mode not in TOUCH_MODES:
+            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
+        if self.modality == "view" and self.touch_mode != "grasp":
+            raise ConfigError("--touch-mode poke is for touch queries; a --modality view run reads no touches")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -286,23 +295,26 @@ class ContrastiveRecipe(Recipe):
 
     def __init__(self, cfg: "ContrastiveTrainConfig"):
         super().__init__(cfg)
-        self.reads = ("encode", "view" if cfg.modality == "view" else "charts")
+        touch = condition_source("touch", cfg.touch_mode)
+        self.reads = ("encode", "view" if cfg.modality == "view" else touch.status)
+        self.source = SOURCES["view"] if cfg.modality == "view" else touch.array  # what the queries read
 
     def prepare(self, t: Trainer) -> None:
         from ..runs import vqvae_for_latents
 
         cfg = self.cfg
-        ds = self.ds = ChartLatentDataset(cfg.store, "train", cfg.modality)
-        what = f"an ok latent and {SOURCES[cfg.modality]}"
+        ds = self.ds = ChartLatentDataset(cfg.store, "train", cfg.modality, cfg.touch_mode)
+        what = f"an ok latent and {self.source}"
         if len(ds) == 0:
             raise StoreError(f"store {cfg.store} has no object in the train split with {what}; see `t2s-data info`")
         if len(ds) < 2:
             raise StoreError(f"store {cfg.store} has {len(ds)} train object with {what}; contrastive "
                              "training needs at least 2 (negatives, BatchNorm)")
-        self.val = ChartLatentDataset(cfg.store, "val", cfg.modality)
+        self.val = ChartLatentDataset(cfg.store, "val", cfg.modality, cfg.touch_mode)
         self.vq_ckpt = vqvae_for_latents(cfg.vqvae, ds.latent_attrs)
         if cfg.modality == "touch" and cfg.max_grasps > ds.info["actions"]:
-            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} actions")
+            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.info['actions']} "
+                              f"{'pokes' if cfg.touch_mode == 'poke' else 'actions'} (`{self.source}`)")
 
     def build(self, t: Trainer, ck) -> None:
         cfg = self.cfg
@@ -323,7 +335,7 @@ class ContrastiveRecipe(Recipe):
         ds, cfg = self.ds, self.cfg
         return {"vqvae_checkpoint": str(self.vq_ckpt), "latent_sha256": ds.latent_attrs.get("checkpoint_sha256"),
                 "latent_shape": list(ds.latent_shape), "fingers": ds.info["fingers"], "actions": ds.info["actions"],
-                "max_grasps": cfg.max_grasps, "modality": cfg.modality}
+                "max_grasps": cfg.max_grasps, "modality": cfg.modality, "touch_mode": cfg.touch_mode}
 
     def batches(self, t: Trainer, start_step: int):
         yield from t.loader(self.ds, t.batches_of(len(self.ds), start_step))
