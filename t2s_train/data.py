@@ -183,7 +183,8 @@ class ChartLatentDataset(torch.utils.data.Dataset):
 
 
 TOUCH_MODE = "grasp"
-"""The touch mode whose touches the fusion decoder voxelises (`charts` / `touch/grasp/...`)."""
+"""The default touch mode of the fusion decoder's touches (`charts` / `touch/grasp/...`; its
+``touch_mode`` option "poke" reads `charts_poke` / `touch/poke/...`)."""
 
 TOUCH_POINTS = _choices.TOUCH_POINTS
 """Where the touch points of the fusion decoder and of the refinement come from (docs/models.md,
@@ -276,18 +277,22 @@ class FusionDataset(StoreDataset):
     ``touch_points`` (``TOUCH_POINTS``): "charts" — "touch" is the object's predicted charts
     (A, F, 25, 4) from `charts` (objects with an ok `status/charts`), "status" their status channel;
     "oracle" — "touch" is its ground-truth contact points (A, F, K, 3), "status" `touch/grasp/status`.
+    ``touch_mode`` "poke": the pokes' (`charts_poke`, (P, 1, 25, 4); `touch/poke/…`) instead.
     ``points_of(item["touch"], actions, source, item["status"])`` gives the points either way.
     """
 
-    def __init__(self, store: Path, split: str, touch_points: str = "charts"):
-        self.store, self.source = Path(store), check_touch_points(touch_points)
+    def __init__(self, store: Path, split: str, touch_points: str = "charts", touch_mode: str = TOUCH_MODE):
+        from t2s_data.charts import array_name, stage_name
+
+        self.store, self.source, self.touch_mode = Path(store), check_touch_points(touch_points), touch_mode
+        self.charts_array = array_name(touch_mode, "checkpoint")
         g = open_store(self.store, "r")
         if "latent" not in g or "status/encode" not in g:
             raise StoreError(f"store {store} has no latents (array `latent`); run `t2s-data encode --store {store} "
                              "--checkpoint RUN` first")
-        require_touch_points(g, self.store, self.source)
+        require_touch_points(g, self.store, self.source, touch_mode)
         ok = (g["status/encode"][:] == OK) & (g["status/sdf"][:] == OK)
-        stage = "charts" if self.source == "charts" else f"touch-{TOUCH_MODE}"
+        stage = stage_name(touch_mode, "checkpoint") if self.source == "charts" else f"touch-{touch_mode}"
         if f"status/{stage}" in g:
             ok &= g[f"status/{stage}"][:] == OK
         names = np.asarray([str(x) for x in g["split"][:]])
@@ -295,7 +300,8 @@ class FusionDataset(StoreDataset):
         self.indices = np.flatnonzero(ok).astype(np.int64)
         self.latent_shape, self.latent_attrs = tuple(g["latent"].shape[1:]), dict(g["latent"].attrs)
         self.origin, self.voxel, self.resolution = grid_of(g)
-        self.actions = int((g["charts"] if self.source == "charts" else g[f"touch/{TOUCH_MODE}/status"]).shape[1])
+        self.actions = int((g[self.charts_array] if self.source == "charts"
+                            else g[f"touch/{touch_mode}/status"]).shape[1])
         self._g = None
 
     def spread(self, n: int) -> "FusionDataset":
@@ -309,11 +315,11 @@ class FusionDataset(StoreDataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         j, g = int(self.indices[i]), self.group()
         if self.source == "charts":
-            touch = np.asarray(g["charts"][j], np.float32)
+            touch = np.asarray(g[self.charts_array][j], np.float32)
             status = np.rint(touch[..., 0, 3]).astype(np.uint8)
         else:
-            touch = np.asarray(g[f"touch/{TOUCH_MODE}/points"][j], np.float32)
-            status = np.asarray(g[f"touch/{TOUCH_MODE}/status"][j], np.uint8)
+            touch = np.asarray(g[f"touch/{self.touch_mode}/points"][j], np.float32)
+            status = np.asarray(g[f"touch/{self.touch_mode}/status"][j], np.uint8)
         return {"latent": torch.from_numpy(np.asarray(g["latent"][j], np.float32)),
                 "sdf": torch.from_numpy(np.asarray(g["sdf"][j], np.float32)),
                 "touch": torch.from_numpy(touch), "status": torch.from_numpy(status), "index": j}

@@ -351,6 +351,14 @@ class Touch2ShapePipeline:
         return tuple(self.diffusion_payload.get("latent_shape") or (u.out_channels,) + (u.latent_size,) * 3)
 
     @property
+    def fusion_touch_mode(self) -> str | None:
+        """The touches the fusion decoder was trained on (grasp / poke; runs from before the choice: grasp);
+        None without one."""
+        if self.fusion is None:
+            return None
+        return str(self.fusion_payload.get("touch_mode", "grasp"))
+
+    @property
     def fusion_touch_points(self) -> str | None:
         """The touch points the fusion decoder was trained on (``t2s_train.data.TOUCH_POINTS``; runs from
         before the choice existed were trained on the ground-truth patches: "oracle"); None without one."""

@@ -146,9 +146,6 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     from .runs import load_run
 
     d_run = load_run(cfg.diffusion, device, kind="diffusion")
-    if cfg.fusion is not None and d_run.model.touch_mode != "grasp":
-        raise ConfigError(f"--fusion: the fusion decoder is trained on grasp touches; the diffusion {cfg.diffusion} "
-                          f"reads {d_run.model.touch_mode} touches, decoded with the VQ-VAE (leave --fusion out)")
     pipe = Touch2ShapePipeline.from_runs(d_run, cfg.fusion, cfg.vqvae, device)
     mode, sources, max_grasps, fusion, vq_path = pipe.mode, pipe.sources, pipe.max_grasps, pipe.fusion, pipe.vqvae_path
     origin, voxel, R = grid_of(g)
@@ -159,9 +156,10 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
     if cfg.touch_mode is not None and "touch" not in sources:
         touch_mode = cfg.touch_mode  # mode V: the touches only feed the refinement
     charts_arr = array_name(touch_mode, "checkpoint")
-    if fusion is not None and touch_mode != "grasp":  # mode V with --touch-mode poke
-        raise ConfigError(f"--fusion: the fusion decoder is trained on grasp touches; a {touch_mode} "
-                          "reconstruction decodes with the VQ-VAE (leave --fusion out)")
+    if fusion is not None and pipe.fusion_touch_mode != touch_mode:
+        raise ConfigError(f"--fusion: the fusion decoder {cfg.fusion} is trained on {pipe.fusion_touch_mode} "
+                          f"touches; this reconstruction reads {touch_mode} touches (train one with `t2s-train "
+                          f"fusion --touch-mode {touch_mode}`, or leave --fusion out)")
     pipe.check_store(g, cfg.store)
     uses_points = fusion is not None or cfg.refine_steps > 0
     if uses_points:

@@ -129,15 +129,14 @@ def _touch(cfg: Any, mode: str = "grasp") -> list[Resource]:
 def _fusion_touch(cfg: Any) -> list[Resource]:
     """The fusion decoder's (or refinement's) touch input: the predicted `charts` (`charts_poke` for a
     poke reconstruction), or the touches themselves for the oracle."""
-    mode = getattr(cfg, "touch_mode", None) or "grasp"
     if getattr(cfg, "touch_points", "charts") == "charts":
-        return _store(cfg, "charts" if mode == "grasp" else f"charts-{mode}")
-    return _touch(cfg, mode)
+        return _store(cfg, _charts_stage(cfg))
+    return _touch(cfg, getattr(cfg, "touch_mode", None) or "grasp")
 
 
 def _charts_stage(cfg: Any) -> str:
     """The charts stage of a config's ``touch_mode`` (grasp: charts, poke: charts-poke)."""
-    mode = getattr(cfg, "touch_mode", "grasp")
+    mode = getattr(cfg, "touch_mode", None) or "grasp"
     return "charts" if mode == "grasp" else f"charts-{mode}"
 
 

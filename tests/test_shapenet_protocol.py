@@ -165,8 +165,6 @@ def test_poke_conditioning_reaches_the_model(protocol):
     store, diff = work / "shapenet.zarr", work / "diffusion-T"
     with pytest.raises(ConfigError, match="trained on poke touches"):
         run(ReconstructConfig(store, diff, work / "refused.zarr", touch_mode="grasp", touches=1))
-    with pytest.raises(ConfigError, match="fusion decoder is trained on grasp"):
-        run(ReconstructConfig(store, diff, work / "refused.zarr", fusion=work / "vqvae", touches=1))
     assert not (work / "refused.zarr").exists()
 
 
@@ -209,3 +207,47 @@ def test_poke_contrastive_encoder_initialises_a_poke_diffusion(protocol, tmp_pat
     assert diff.touch_mode == "poke"
     for k, v in cl.touch.state_dict().items():  # loaded, and fixed while the diffusion trained
         assert torch.equal(diff.encoders["touch"].state_dict()[k], v), k
+
+
+def test_poke_fusion_decoder_trains_and_reconstructs_poke_diffusions(protocol, tmp_path):
+    """`t2s-train fusion --touch-mode poke` voxelises points on the predicted poke charts; `t2s-reconstruct
+    --fusion` takes it for a poke diffusion and refuses a decoder of another touch mode (before writing)."""
+    _, work = protocol
+    import zarr
+
+    from t2s_train.checkpoint import load_checkpoint, save_checkpoint
+    from t2s_train.data import FusionDataset
+    from t2s_train.errors import ConfigError, StoreError
+    from t2s_train.recipes.fusion import FusionTrainConfig, run as run_fusion
+    from t2s_train.reconstruct import ReconstructConfig, run
+
+    store, vq = work / "shapenet.zarr", work / "vqvae"
+    ds = FusionDataset(store, "all", touch_mode="poke")
+    assert ds.actions == 4 and ds[0]["touch"].shape == (4, 1, 25, 4) and len(ds) == 6
+    with pytest.raises(StoreError, match="charts"):
+        FusionDataset(store, "all")  # grasp charts: the store has pokes only
+
+    def cfg(out, **kw):
+        return FusionTrainConfig.for_preset("tiny", store, out, vq, steps=2, batch_size=2, max_grasps=4,
+                                            ckpt_every=2, val_every=2, device="cpu", **kw)
+
+    res = run_fusion(cfg(tmp_path / "fu", touch_mode="poke"))
+    assert res.step == 2 and load_checkpoint(res.checkpoint)["touch_mode"] == "poke"
+    assert np.isfinite(res.metrics.get("val_l1", np.nan)) or not len(FusionDataset(store, "val", touch_mode="poke"))
+    rec = run(ReconstructConfig(store, work / "diffusion-T", tmp_path / "r.zarr", fusion=tmp_path / "fu", touches=2,
+                                steps=2, limit=2, previews=0, device="cpu", split="all"))
+    g = zarr.open_group(str(rec.out), mode="r")
+    assert rec.objects == 2 and g.attrs["method"] == "touch2shape-T-poke+fusion" and g.attrs["touch_mode"] == "poke"
+    assert np.isfinite(np.asarray(g["sdf"][:])).all()  # (models of 2-3 steps may decode no surface: "empty mesh")
+    assert all(e == "" or e.startswith("empty mesh") for e in g["errors/reconstruct"][:])
+    # a decoder trained on grasps (its checkpoint says so) is refused for a poke reconstruction
+    ck = load_checkpoint(res.checkpoint)
+    (tmp_path / "fu-grasp").mkdir()
+    save_checkpoint(tmp_path / "fu-grasp" / res.checkpoint.name, {**ck, "touch_mode": "grasp"})
+    for f in ("config.json", "run.json"):
+        if (tmp_path / "fu" / f).exists():
+            (tmp_path / "fu-grasp" / f).write_text((tmp_path / "fu" / f).read_text())
+    with pytest.raises(ConfigError, match="trained on grasp touches.*--touch-mode poke"):
+        run(ReconstructConfig(store, work / "diffusion-T", tmp_path / "no.zarr", fusion=tmp_path / "fu-grasp",
+                              touches=1, device="cpu", split="all"))
+    assert not (tmp_path / "no.zarr").exists()

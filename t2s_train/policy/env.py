@@ -209,6 +209,9 @@ class Reconstructor:
             pipe = Touch2ShapePipeline.from_runs(d_run, fusion=fusion, vqvae=vqvae, device=self.device)
             if (pipe.fusion is not None or self.settings.refine_steps > 0) and simulate is None:
                 require_touch_points(g, self.store, self.settings.touch_points)
+            if pipe.fusion is not None and pipe.fusion_touch_mode != "grasp":
+                raise ConfigError(f"--fusion {fusion} is trained on {pipe.fusion_touch_mode} touches; a grasp "
+                                  "policy needs a grasp fusion decoder")
             if pipe.fusion is not None and pipe.fusion_touch_points != self.settings.touch_points:
                 log.warning("the fusion decoder %s was trained on %s; the reconstructions give it %s", fusion,
                             touch_points_label(pipe.fusion_touch_points), touch_points_label(self.settings.touch_points))

@@ -37,7 +37,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..data import TOUCH_MODE, TOUCH_POINTS, FusionDataset, check_touch_points, points_of
+from ..data import TOUCH_POINTS, FusionDataset, check_touch_points, points_of
+from ..models.latent_diffusion import TOUCH_MODES, condition_source
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..runs import check_latent_compat, load_run, vqvae_for_latents
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
@@ -83,6 +84,9 @@ class FusionTrainConfig(TrainingOptions):
                                     "α ~ U(0, this); 0 = clean latents")
     touch_weight: float = option(0.0, "L1 weight 1 + this for voxels within touch-band voxels of a touch point")
     touch_band: int = option(2, "that band, in voxels")
+    touch_mode: str = option("grasp", "touches voxelised: grasp (`charts` / `touch/grasp`) or poke (`charts_poke` / "
+                                      "`touch/poke`, --max-grasps then counts pokes), for a diffusion of the same "
+                                      "--touch-mode", TOUCH_MODES)
     touch_points: str = option("charts", "fusion input: charts (points on the TouchCNN's predicted charts, what a "
                                          "robot has at test time) or oracle (ground-truth contact patches)", TOUCH_POINTS)
 
@@ -111,6 +115,8 @@ class FusionTrainConfig(TrainingOptions):
         if self.touch_weight < 0 or self.touch_band < 0:
             raise ConfigError(f"touch_weight and touch_band must be ≥ 0, got {self.touch_weight}, {self.touch_band}")
         check_touch_points(self.touch_points)
+        if self.touch_mode not in TOUCH_MODES:
+            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
         from ..models.fusion import FusionConfig
 
         FusionConfig.from_dict(self.fusion).validate()
@@ -277,20 +283,25 @@ class FusionRecipe(Recipe):
 
     def __init__(self, cfg: FusionTrainConfig):
         super().__init__(cfg)
-        self.reads = ("encode", "sdf") + (("charts",) if cfg.touch_points == "charts"
-                                          else ("touch-grasp", "import-activevt"))
+        self.reads = ("encode", "sdf") + ((condition_source("touch", cfg.touch_mode).status,)
+                                          if cfg.touch_points == "charts" else
+                                          ("touch-grasp", "import-activevt") if cfg.touch_mode == "grasp"
+                                          else (f"touch-{cfg.touch_mode}",))
 
     def prepare(self, t: Trainer) -> None:
         cfg = self.cfg
-        ds = self.ds = FusionDataset(cfg.store, "train", cfg.touch_points)
-        self.val = FusionDataset(cfg.store, "val", cfg.touch_points)
+        ds = self.ds = FusionDataset(cfg.store, "train", cfg.touch_points, cfg.touch_mode)
+        self.val = FusionDataset(cfg.store, "val", cfg.touch_points, cfg.touch_mode)
         if cfg.val_objects and len(self.val) > cfg.val_objects:
             self.val = self.val.spread(cfg.val_objects)
         if len(ds) == 0:
-            raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and "
-                             f"{'charts' if cfg.touch_points == 'charts' else 'grasps'}; see `t2s-data info`")
+            what = (ds.charts_array if cfg.touch_points == "charts"
+                    else "grasps" if cfg.touch_mode == "grasp" else "pokes")
+            raise StoreError(f"store {cfg.store} has no train object with an ok latent, T-SDF and {what}; "
+                             "see `t2s-data info`")
         if cfg.max_grasps > ds.actions:
-            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.actions} actions")
+            raise ConfigError(f"max_grasps {cfg.max_grasps} exceeds the store's {ds.actions} "
+                              f"{'pokes' if cfg.touch_mode == 'poke' else 'actions'}")
         vq_run = load_run(vqvae_for_latents(cfg.vqvae, ds.latent_attrs), t.device, kind="vqvae")
         self.vqvae, self.vq_ckpt = vq_run.model, vq_run.path
         check_latent_compat(self.vqvae.config, ds.latent_shape, cfg.store)
@@ -319,7 +330,7 @@ class FusionRecipe(Recipe):
 
     def payload(self, t: Trainer) -> dict[str, Any]:
         return {"vqvae_checkpoint": str(self.vq_ckpt), "latent_sha256": self.ds.latent_attrs.get("checkpoint_sha256"),
-                "latent_shape": list(self.ds.latent_shape), "touch_mode": TOUCH_MODE,
+                "latent_shape": list(self.ds.latent_shape), "touch_mode": self.cfg.touch_mode,
                 "touch_points": self.cfg.touch_points}
 
     def batches(self, t: Trainer, start_step: int):
