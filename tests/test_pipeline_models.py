@@ -43,7 +43,7 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     assert sorted(diff) == ["T", "TV"]
     # the settings measured on this protocol (docs/models.md, "On the CPU protocol"): the touch grid, lr 1e-3
     assert {(c.conditioning, c.lr, c.warmup_steps) for c in diff.values()} == {("hybrid", 1e-3, 100)}
-    assert (diff["T"].steps, diff["TV"].steps) == (3000, 2000)
+    assert (diff["T"].steps, diff["TV"].steps) == (3800, 2000)
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     assert sum(c.fusion is None for c in recon) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
     assert {c.actions for c in recon} == {"random"} and {c.touches for c in recon} == {0, 1, 5}
