@@ -9,7 +9,6 @@ fusion decoder's latent, T-SDF and touches), and the store readers of the grasps
 from __future__ import annotations
 
 import copy
-
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
@@ -21,7 +20,7 @@ from t2s_data.store import OK, open_store
 
 from . import choices as _choices
 from .errors import ConfigError, StoreError
-from .models.latent_diffusion import CONDITIONS, condition_source  # noqa: F401
+from .models.latent_diffusion import CONDITIONS, TOUCH_MODES, condition_source  # noqa: F401
 
 
 class LazyStore:
@@ -204,6 +203,18 @@ def check_touch_points(source: str, option: str = "--touch-points") -> str:
     return source
 
 
+def check_touch_mode(mode: str, option: str = "--touch-mode") -> str:
+    """``mode`` if it is one of the touch modes (grasp, poke), else ConfigError naming the choices."""
+    if mode not in TOUCH_MODES:
+        raise ConfigError(f"{option} must be one of {', '.join(TOUCH_MODES)}, got {mode!r}")
+    return mode
+
+
+def even_picks(n: int, k: int) -> np.ndarray:
+    """``k`` indices into range(n) spread evenly from the first to the last (int64, in order)."""
+    return np.linspace(0, n - 1, k).round().astype(np.int64)
+
+
 def touch_points_label(source: str) -> str:
     """How reports name a touch-point source: the oracle is always called one."""
     return {"charts": "points on the predicted charts",
@@ -308,7 +319,7 @@ class FusionDataset(StoreDataset):
         """A copy holding ``n`` of the objects, spread evenly over this one's (in order; all if n ≥ len)."""
         out = copy.copy(self)
         if 0 < n < len(self.indices):
-            out.indices = self.indices[np.linspace(0, len(self.indices) - 1, n).round().astype(np.int64)]
+            out.indices = self.indices[even_picks(len(self.indices), n)]
         out._g = None
         return out
 

@@ -70,11 +70,11 @@ class ReconstructConfig:
     touch_mode: str | None = None  # TOUCH_MODES: grasps (`charts`) or pokes (`charts_poke`); None = the diffusion's
 
     def validate(self) -> None:
-        from .data import check_touch_points
+        from .data import check_touch_mode, check_touch_points
 
         check_touch_points(self.touch_points)
-        if self.touch_mode is not None and self.touch_mode not in TOUCH_MODES:
-            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
+        if self.touch_mode is not None:
+            check_touch_mode(self.touch_mode)
         if self.refine_steps < 0 or self.refine_lr <= 0 or self.refine_prior < 0:
             raise ConfigError(f"--refine-steps ≥ 0, --refine-lr > 0 and --refine-prior ≥ 0 expected, got "
                               f"{self.refine_steps}, {self.refine_lr}, {self.refine_prior}")

@@ -136,8 +136,9 @@ def _fusion_touch(cfg: Any) -> list[Resource]:
 
 def _charts_stage(cfg: Any) -> str:
     """The charts stage of a config's ``touch_mode`` (grasp: charts, poke: charts-poke)."""
-    mode = getattr(cfg, "touch_mode", None) or "grasp"
-    return "charts" if mode == "grasp" else f"charts-{mode}"
+    from t2s_data.charts import stage_name
+
+    return stage_name(getattr(cfg, "touch_mode", None) or "grasp", "checkpoint")
 
 
 def _diffusion_needs(cfg: Any) -> list[Resource]:

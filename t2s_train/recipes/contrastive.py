@@ -35,9 +35,9 @@ from typing import Any, Callable
 
 import torch
 
-from ..data import QUERY_MODALITIES, ChartLatentDataset
-from ..models.latent_diffusion import TOUCH_MODES, condition_source
+from ..data import QUERY_MODALITIES, ChartLatentDataset, check_touch_mode
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..models.latent_diffusion import TOUCH_MODES, condition_source
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
@@ -135,8 +135,7 @@ class ContrastiveTrainConfig(TrainingOptions):
             raise ConfigError(f"--lr must be in (0, 1), got {self.lr}")
         if not 1 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 1 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
-        if self.touch_mode not in TOUCH_MODES:
-            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
+        check_touch_mode(self.touch_mode)
         if self.modality == "view" and self.touch_mode != "grasp":
             raise ConfigError("--touch-mode poke is for touch queries; a --modality view run reads no touches")
 

@@ -36,7 +36,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ..data import LatentDataset
+from ..data import LatentDataset, check_touch_mode
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.latent_diffusion import (CONDITIONING, MODES, TOKEN_PRESETS, TOUCH_MODES, LatentDiffusion,
                                        build_model, condition_source)
@@ -128,8 +128,7 @@ class DiffusionTrainConfig(TrainingOptions):
                               f"{self.p_modality}")
         if not 0 <= self.min_grasps <= self.max_grasps:
             raise ConfigError(f"need 0 ≤ min_grasps ≤ max_grasps, got {self.min_grasps}, {self.max_grasps}")
-        if self.touch_mode not in TOUCH_MODES:
-            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
+        check_touch_mode(self.touch_mode)
         if self.conditioning not in CONDITIONING:
             raise ConfigError(f"--conditioning must be one of {', '.join(CONDITIONING)}, got {self.conditioning!r}")
         if self.conditioning == "hybrid" and "touch" not in MODES.get(self.mode, ()):

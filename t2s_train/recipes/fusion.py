@@ -37,9 +37,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..data import TOUCH_POINTS, FusionDataset, check_touch_points, points_of
-from ..models.latent_diffusion import TOUCH_MODES, condition_source
+from ..data import TOUCH_POINTS, FusionDataset, check_touch_mode, check_touch_points, points_of
 from ..errors import CheckpointError, ConfigError, StoreError
+from ..models.latent_diffusion import TOUCH_MODES, condition_source
 from ..runs import check_latent_compat, load_run, vqvae_for_latents
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
@@ -115,8 +115,7 @@ class FusionTrainConfig(TrainingOptions):
         if self.touch_weight < 0 or self.touch_band < 0:
             raise ConfigError(f"touch_weight and touch_band must be ≥ 0, got {self.touch_weight}, {self.touch_band}")
         check_touch_points(self.touch_points)
-        if self.touch_mode not in TOUCH_MODES:
-            raise ConfigError(f"--touch-mode must be one of {', '.join(TOUCH_MODES)}, got {self.touch_mode!r}")
+        check_touch_mode(self.touch_mode)
         from ..models.fusion import FusionConfig
 
         FusionConfig.from_dict(self.fusion).validate()

@@ -32,6 +32,7 @@ import numpy as np
 from t2s_data.stages.touch import MODES as TOUCH_MODES
 from t2s_data.tactile import object_scale, require_touches, tactile_images
 
+from ..data import even_picks
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.touchcnn import MODEL_NAME, chart_info
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
@@ -289,7 +290,7 @@ def subset_objects(touches: TouchSet, n: int) -> TouchSet:
     objs = np.unique(touches.where[:, 0])
     per = len(touches) / len(objs)
     k = max(1, min(len(objs), int(np.ceil(n / per))))
-    chosen = objs[np.linspace(0, len(objs) - 1, k).round().astype(int)]
+    chosen = objs[even_picks(len(objs), k)]
     return TouchSet(touches.g, touches.mode, touches.where[np.isin(touches.where[:, 0], chosen)],
                     touches.cache_objects)
 
@@ -351,7 +352,7 @@ def save_preview(model, touches: TouchSet, device, path: Path, n: int, title: st
     n = min(n, len(touches))
     if n == 0:
         return None
-    pick = np.linspace(0, len(touches) - 1, n).round().astype(int)
+    pick = even_picks(len(touches), n)
     was = model.training
     model.eval()
     with torch.no_grad():
