@@ -1,6 +1,7 @@
 """pipelines/shapenet-touchsdf.toml end to end (issue 16, item 5): pokes → TouchCNN (poke) → poke charts →
-T and TV diffusion on poke charts → reconstructions from the first 1 / 2 / 4 pokes → EMD per category →
-the report's table in the paper's layout; on a ShapeNetCore.v2-layout fixture of simple meshes."""
+contrastive poke encoder → T and TV diffusion on poke charts (initialised from it) → fusion decoder on the
+predicted poke charts → reconstructions from the first 1 / 2 / 4 pokes → EMD per category → the report's
+table in the paper's layout; on a ShapeNetCore.v2-layout fixture of simple meshes."""
 
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ def _shapenet_fixture(root: Path) -> Path:
 TINY = {  # every step small: tiny presets, 4 pokes, a few optimiser steps, small views, few DDIM steps
     "model_config": "tiny", "vqvae_config": "tiny", "categories": "bottle,mug", "pokes": 4,
     "touches_low": 1, "touches_mid": 2, "touches_high": 4, "touchcnn_steps": 3, "vqvae_steps": 3,
-    "diffusion_steps": 2, "preview_objects": 0, "view_size": 32, "sample_steps": 3, "split": "all", "emd_points": 256, "device": "cpu",
+    "contrastive_steps": 2, "diffusion_steps": 2, "fusion_steps": 2, "preview_objects": 0, "view_size": 32, "sample_steps": 3, "split": "all", "emd_points": 256, "device": "cpu",
 }
 
 
@@ -57,8 +58,9 @@ def protocol(tmp_path_factory, one_thread_module):
 
 
 def test_the_pipeline_declares_the_poke_protocol():
-    """The file's defaults: 20 pokes, TouchCNN and charts in poke mode, T and TV diffusion on poke charts
-    (up to 20 pokes), reconstructions from 1 / 10 / 20 pokes without fusion, EMD at 2,048 points, report."""
+    """The file's defaults: 20 pokes, TouchCNN and charts in poke mode, a contrastive poke encoder that
+    initialises the T and TV diffusion on poke charts (up to 20 pokes), a fusion decoder on the predicted
+    poke charts, reconstructions from 1 / 10 / 20 pokes through it, EMD at 2,048 points, report."""
     from t2s_data.pipeline import load
 
     p = load(PIPELINE, {"root": str(Path(__file__).parent), "workdir": "/nonexistent/w"})
@@ -67,13 +69,23 @@ def test_the_pipeline_declares_the_poke_protocol():
                          "encode", "eval-vqvae"]
     touch, tcnn, charts = (p.steps[i].config for i in (1, 3, 4))
     assert (touch.mode, touch.pokes, tcnn.config.mode, charts.mode) == ("poke", 20, "poke", "poke")
+    (cl,) = [s.config.config for s in p.steps if s.kind.name == "train-contrastive"]
+    assert (cl.touch_mode, cl.modality, cl.max_grasps, cl.preset, cl.steps) == ("poke", "touch", 20, "paper", 50_000)
     diff = [s.config.config for s in p.steps if s.kind.name == "train-diffusion"]
     assert sorted(d.mode for d in diff) == ["T", "TV"]
     assert {(d.touch_mode, d.max_grasps, d.preset, d.steps) for d in diff} == {("poke", 20, "paper", 1_000_000)}
+    assert {Path(d.touch_encoder) for d in diff} == {Path(cl.out)} and not any(d.finetune_encoder for d in diff)
+    (fu,) = [s.config.config for s in p.steps if s.kind.name == "train-fusion"]
+    assert (fu.touch_mode, fu.touch_points, fu.max_grasps, fu.preset, fu.steps) == ("poke", "charts", 20, "paper",
+                                                                                    250_000)
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     assert sorted((Path(c.diffusion).name, c.touches) for c in recon) == sorted(
         (f"diffusion-{m}", n) for m in ("T", "TV") for n in (1, 10, 20))
-    assert all(c.touch_mode == "poke" and c.fusion is None and c.split == "test" for c in recon)
+    assert all(c.touch_mode == "poke" and c.touch_points == "charts" and c.split == "test" for c in recon)
+    assert {Path(c.fusion) for c in recon} == {Path(fu.out)}
+    order = [s.kind.name for s in p.steps]  # every model is trained before what reads it
+    assert order.index("train-contrastive") < order.index("train-diffusion")
+    assert order.index("train-fusion") < order.index("reconstruct")
     emd = [s.config.metric for s in p.steps if s.kind.name == "eval-metric"]
     assert len(emd) == 6 and {(m.metric, m.points, m.frame) for m in emd} == {("emd", 2048, "canonical")}
     report = p.steps[-1].config
@@ -91,7 +103,8 @@ def test_poke_protocol_runs_end_to_end_and_reports_emd_per_category(protocol):
     for mode in ("T", "TV"):
         for n in (1, 2, 4):
             rec = zarr.open_group(str(work / "recon" / f"{mode}-{n}.zarr"), mode="r")
-            assert rec.attrs["touch_mode"] == "poke" and rec.attrs["method"] == f"touch2shape-{mode}-poke"
+            assert rec.attrs["touch_mode"] == "poke" and rec.attrs["method"] == f"touch2shape-{mode}-poke+fusion"
+            assert rec.attrs["touch_points"] == "charts"  # the fusion decoder read points on the predicted charts
             assert rec.attrs["settings"]["actions_used"] == list(range(n))  # the first n pokes
             s = json.loads((work / "eval" / f"emd-{mode}-{n}" / "emd_summary.json").read_text())["summary"]
             assert s["objects"] == 6 and s["points"] == 256
@@ -127,6 +140,31 @@ def test_poke_protocol_runs_end_to_end_and_reports_emd_per_category(protocol):
     s = json.loads((work / "eval" / "emd-T-1" / "emd_summary.json").read_text())["summary"]
     want = np.mean([s["per_category"][c]["mean"] for c in (BOTTLE, MUG)])
     assert float(rows["**Average**"].split("|")[3]) == pytest.approx(want, rel=5e-3)
+
+
+@pytest.mark.slow
+def test_the_pipeline_trains_the_poke_encoder_and_fusion_that_the_models_use(protocol):
+    """The file's contrastive step trains on poke charts and its touch encoder is the T and TV diffusion's
+    (loaded, then fixed: bit-identical after their steps); the fusion step trained on points of the predicted
+    poke charts, and every reconstruction was decoded by it."""
+    _, work = protocol
+    import torch
+    import zarr
+
+    from t2s_train.runs import load_run
+
+    cl = load_run(work / "contrastive-poke")
+    assert cl.payload["touch_mode"] == "poke" and cl.payload["fingers"] == 1
+    for mode in ("T", "TV"):
+        diff = load_run(work / f"diffusion-{mode}")
+        assert Path(diff.payload["touch_encoder"]).resolve() == (work / "contrastive-poke").resolve()
+        for k, v in cl.model.touch.state_dict().items():
+            assert torch.equal(diff.model.encoders["touch"].state_dict()[k], v), (mode, k)
+    fu = load_run(work / "fusion-poke")
+    assert (fu.payload["touch_mode"], fu.payload["touch_points"]) == ("poke", "charts")
+    for mode in ("T", "TV"):
+        rec = zarr.open_group(str(work / "recon" / f"{mode}-4.zarr"), mode="r")
+        assert Path(rec.attrs["settings"]["fusion"]).resolve() == (work / "fusion-poke").resolve()
 
 
 @pytest.mark.slow
