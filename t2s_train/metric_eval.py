@@ -480,9 +480,16 @@ def _evaluate_all(cfg: MetricConfig, ids: list[str], pred_src, gt_src):
             yield evaluate_object(cfg, oid, pred_src, gt_src)
         return
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    with mp.get_context(method).Pool(jobs, initializer=_init_worker,
-                                     initargs=(cfg, bool(getattr(gt_src, "stored_points", False)))) as pool:
+    pool = mp.get_context(method).Pool(jobs, initializer=_init_worker,
+                                       initargs=(cfg, bool(getattr(gt_src, "stored_points", False))))
+    try:
         yield from pool.imap(_evaluate_pooled, ids, chunksize=1)
+        pool.close()  # workers exit on their own: no semaphore left for the resource tracker to report
+    except BaseException:  # an error, Ctrl-C or a consumer that stopped early (GeneratorExit)
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
 
 
 def _stats(values: list[float]) -> dict[str, Any]:
