@@ -186,6 +186,60 @@ def put_object(g, index: int, values: dict[str, Any]) -> None:
         put(g, path, index, value)
 
 
+def put_batch(g, path: str, values: dict[int, Any]) -> None:
+    """``g[path][i] = v`` for several objects: for a sharded array, under each shard's lock, one
+    read-modify-write per run of consecutive objects instead of one per object. Only the given
+    objects' chunks are written, so unlike ``put_many`` it is fit for data arrays: an object left
+    out stays missing."""
+    if not values:
+        return
+    node = g[path]
+    idx = sorted(int(i) for i in values)
+    if node.shards is None:
+        for i in idx:
+            node[i] = values[i]
+        return
+    text = node.dtype.kind in "TUO"
+    s = int(node.shards[0])
+    runs: dict[int, list[int]] = {}
+    for i in idx:
+        runs.setdefault(i // s, []).append(i)
+    for k, group in runs.items():
+        with shard_lock(node, k * s):
+            key = shard_key(node, k * s)
+            if _read_index(node, key) is _BROKEN:
+                from zarr.core.sync import sync
+
+                log.warning("%s: shard %s has a damaged index; rewriting it", path, key)
+                sync(node.store.delete(key))
+            # one slice per run of consecutive objects (zarr 3's orthogonal setitem with an index
+            # array fails on sharded arrays with more than one dimension)
+            start = 0
+            for end in range(1, len(group) + 1):
+                if end < len(group) and group[end] == group[end - 1] + 1:
+                    continue
+                run = group[start:end]
+                if len(run) == 1:
+                    node[run[0]] = values[run[0]]
+                elif text:
+                    node[run[0]:run[-1] + 1] = np.asarray([str(values[i]) for i in run], dtype=object)
+                else:
+                    node[run[0]:run[-1] + 1] = np.stack([np.asarray(values[i], dtype=node.dtype) for i in run])
+                start = end
+
+
+def put_objects(g, rows: dict[int, dict[str, Any]]) -> None:
+    """Write several objects' chunks of several arrays, array by array with ``put_batch``: in the
+    order the rows name them, except that ``status/…`` arrays come last (an object is done only once
+    its data is written). Rows may name different arrays (a failed object writes its error and status)."""
+    paths: list[str] = []
+    for values in rows.values():
+        paths += [p for p in values if p not in paths]
+    paths.sort(key=lambda p: p.startswith("status/"))  # stable: the rest keep their order
+    for path in paths:
+        put_batch(g, path, {i: v[path] for i, v in rows.items() if path in v})
+
+
 # --- which objects' chunks are present -------------------------------------------------------------
 
 _BROKEN = object()

@@ -47,8 +47,22 @@ def kernel_threads_for(execution: ExecConfig) -> int:
     return max(1, cores // execution.n_workers())
 
 
-LAZY_CLUSTER_S = 15.0
-"""with ``inline``: start the local cluster only once the tasks left would take longer than this in-process"""
+LAZY_CLUSTER_S = 10.0
+"""with ``inline``: start the local cluster only once it is expected to save more than this many seconds"""
+
+
+def cluster_saving(task_wall_s: float, task_cpu_s: float, tasks_left: int, cores: int) -> float:
+    """Seconds a local cluster is expected to save over running ``tasks_left`` more tasks in the driver.
+
+    A task in the driver that kept ``task_cpu_s / task_wall_s`` of the ``cores`` busy (its kernels'
+    threads included) leaves the rest idle; single-threaded workers on every core fill them. So the
+    cluster would take the fraction ``busy / cores`` of the driver's time, and saves the remainder.
+    Where the driver's kernels already use every core, it saves nothing (and costs its start-up).
+    """
+    if task_wall_s <= 0 or tasks_left <= 0:
+        return 0.0
+    busy = min(float(cores), max(1.0, task_cpu_s / task_wall_s))
+    return task_wall_s * tasks_left * (1.0 - busy / cores)
 
 
 def _start_local_cluster(execution: ExecConfig, n_tasks: int):
@@ -66,8 +80,8 @@ def _start_local_cluster(execution: ExecConfig, n_tasks: int):
 
 
 def _run_inline_then_cluster(fn, inline, tasks, execution, on_result) -> tuple | None:
-    """Run tasks in the driver; once the rest would take over LAZY_CLUSTER_S, start the local
-    cluster in a background thread and go on in the driver until it is up.
+    """Run tasks in the driver; once a cluster is expected to save LAZY_CLUSTER_S or more
+    (``cluster_saving``), start it in a background thread and go on in the driver until it is up.
 
     Returns (cluster, client, remaining tasks), or None when the driver did every task.
     """
@@ -88,17 +102,21 @@ def _run_inline_then_cluster(fn, inline, tasks, execution, on_result) -> tuple |
 
     starter = None
     seconds: list[float] = []
+    cpu: list[float] = []
+    cores = os.cpu_count() or 1
     i = 0
     while i < len(tasks):
         if starter is not None and up.is_set():
             break
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         on_result(inline(tasks[i]))
         seconds.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)  # every thread of the driver: the kernels' too
         i += 1
         # the first tasks pay for imports and the JIT cache: judge by the later ones
-        recent = seconds[1:][-8:] or seconds
-        if starter is None and statistics.median(recent) * (len(tasks) - i) > LAZY_CLUSTER_S:
+        recent = slice(1, None) if len(seconds) > 1 else slice(None)
+        wall, busy = statistics.median(seconds[recent][-8:]), statistics.median(cpu[recent][-8:])
+        if starter is None and cluster_saving(wall, busy, len(tasks) - i, cores) >= LAZY_CLUSTER_S:
             log.debug("starting the local cluster after %d in-process tasks", i)
             starter = threading.Thread(target=start, name="t2s-cluster-start", daemon=True)
             starter.start()
@@ -126,9 +144,10 @@ def run_tasks(
 
     ``inline(task)``, if given, runs a task in the driver (e.g. with every core for its
     kernels). With a local cluster (workers > 1, no scheduler) the tasks then start in the
-    driver, and the cluster is started, in the background, only when the tasks left would take
-    longer than LAZY_CLUSTER_S in the driver; it takes over the rest once it is up. A small run
-    never pays for the cluster's start-up. Tasks must be idempotent (they are: each writes its
+    driver, and the cluster is started, in the background, only when it is expected to save
+    LAZY_CLUSTER_S or more over the driver (``cluster_saving``: the driver's tasks leave cores
+    idle, and enough of them are left); it takes over the rest once it is up. A small run, or one
+    whose kernels already use every core, never pays for the cluster's start-up. Tasks must be idempotent (they are: each writes its
     own chunks), so where a task ran does not change the result.
     """
     tasks = list(tasks)

@@ -212,6 +212,51 @@ def test_shard_lock_keeps_every_concurrent_write(tmp_path):
                                   + [f".t2s-shard-locks/{f}" for f in os.listdir(path / ".t2s-shard-locks")])
 
 
+def test_batched_writes_equal_one_by_one_and_leave_the_others_missing(tmp_path):
+    """put_objects (one read-modify-write per shard) writes the same values as put, object by object,
+    for runs and scattered indices, numbers and strings, across two shards; objects it was not given
+    stay missing (``present``), and a shard with a damaged index is rewritten."""
+    from t2s_data.layout import create_object_array, new_layout, present, put, put_objects, shard_key
+    from t2s_data.store import open_group
+
+    def make(path):
+        g = open_group(path, "w")
+        g.attrs["layout"] = new_layout(path)
+        create_object_array(g, "a", (N, 64, 64, 64), "float32", fill_value=0, dimension_names=["object", "x", "y", "z"])
+        create_object_array(g, "s", (N,), str, fill_value="", dimension_names=["object"])
+        create_object_array(g, "status/x", (N,), "uint8", fill_value=0, dimension_names=["object"])
+        return g
+
+    N = 140
+    rng = np.random.default_rng(0)
+    idx = [0, 1, 2, 5, 9, 126, 127, 129, 139]  # a run, scattered ones, and two shards (128 objects each)
+    rows = {i: {"a": rng.random((64, 64, 64)).astype(np.float32), "s": f"object {i}", "status/x": 1} for i in idx}
+    rows[7] = {"s": "failed: no faces", "status/x": 2}  # a row naming fewer arrays, status still last
+    one, many = make(tmp_path / "one.zarr"), make(tmp_path / "many.zarr")
+    assert one["a"].shards[0] == 128
+    for i, r in rows.items():
+        for k, v in r.items():
+            put(one, k, i, v)
+    put_objects(many, rows)
+    for k in ("a", "s", "status/x"):
+        assert np.array_equal(np.asarray(one[k][:]), np.asarray(many[k][:])), k
+    assert many["s"][129] == "object 129" and many["status/x"][7] == 2
+    got = present(many["a"], range(N))
+    assert [i for i, why in got.items() if why is None] == idx
+    assert got[7] == "chunk missing"
+    # a damaged shard index: the batch replaces the shard instead of reading it
+    key = shard_key(many["a"], 129)
+    f = tmp_path / "many.zarr" / key
+    raw = bytearray(f.read_bytes())
+    raw[-3] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    assert present(many["a"], [129])[129].startswith("unreadable")
+    put_objects(many, {134: {"a": np.ones((64, 64, 64), np.float32)}, 136: {"a": np.zeros((64, 64, 64), np.float32)}})
+    got = present(many["a"], range(128, N))
+    assert [i for i, why in got.items() if why is None] == [134, 136]
+    assert float(many["a"][134].mean()) == 1.0 and present(many["a"], [5])[5] is None
+
+
 def test_store_of_older_t2s_opens_resumes_and_gets_coordinates(tmp_path, monkeypatch):
     """A store written before sharding (one file per chunk, nothing consolidated) resumes as it is."""
     path = tmp_path / "old.zarr"

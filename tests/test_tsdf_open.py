@@ -137,3 +137,14 @@ def test_lazy_cluster_gives_the_same_store(tmp_path, monkeypatch):
     res = run(SdfConfig(dataset="demo", store=lazy, data=DatasetConfig(limit=6)), ExecConfig(workers=2, progress=False))
     assert res.ok == 6 and res.failed == 0
     assert_same_store(lazy, ref)
+
+
+def test_cluster_saving_weighs_idle_cores():
+    """The lazy cluster's rule: it saves the share of the cores the driver's tasks leave idle."""
+    from t2s_data.runner import cluster_saving
+
+    assert cluster_saving(0.1, 0.1, 1000, 2) == pytest.approx(50.0)  # one busy core of two: half the time
+    assert cluster_saving(0.1, 0.2, 1000, 2) == 0.0  # the kernels already keep both cores busy
+    assert cluster_saving(0.1, 0.15, 1000, 4) == pytest.approx(62.5)  # 1.5 of 4 cores busy
+    assert cluster_saving(0.1, 0.01, 1000, 2) == pytest.approx(50.0)  # waiting on I/O counts as one core
+    assert cluster_saving(0.1, 0.1, 0, 2) == 0.0 and cluster_saving(0.0, 0.0, 10, 2) == 0.0

@@ -15,7 +15,7 @@ import numpy as np
 from ..choices import SDF_DTYPES
 from ..datasets import DatasetConfig, get_reader
 from ..errors import ConfigError, MeshError
-from ..layout import create_object_array, grid_coordinates, put, put_object
+from ..layout import create_object_array, grid_coordinates
 from ..locking import holds_store_lock
 from ..runner import ExecConfig, kernel_threads_for, run_tasks
 from ..store import (FAILED, OK, ObjectTable, StoreLocation, as_location, begin_stage, check_workers,
@@ -130,14 +130,20 @@ def _ensure_arrays(g, n: int, cfg: SdfConfig) -> None:
     reset_damaged(g, STAGE)  # finished objects whose chunks were lost are redone
 
 
-def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
-    """Compute and write one object (runs on a worker). Returns {index, status, error, seconds}."""
+BATCH_MAX = 16
+"""at most this many objects per task: their chunks are written with one read-modify-write per shard"""
+FLUSH_S = 2.0
+"""a task writes what it has computed at least this often, so a long task keeps little unwritten"""
+
+
+def _compute_object(index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
+    """Load, normalise and compute one object. Returns {index, status, error, seconds, values}: the
+    arrays to write (status last), or only the error and status of a failed object."""
     from ..meshio import load_record
     from ..normalize import normalise
     from ..tsdf import compute_tsdf
 
     t0 = time.perf_counter()
-    g = open_group(store_path, "r+")
     try:
         V, F, sha = load_record(record, max_faces=cfg.max_faces)
         norm = normalise(V, F, cfg.normalisation, cfg.seed)
@@ -148,20 +154,64 @@ def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads:
             result = compute_tsdf(norm.to_canonical(V), F, cfg.resolution, cfg.truncation)
         if not np.isfinite(result.sdf).all():
             raise MeshError("T-SDF has non-finite values")
-        put_object(g, index, {  # each under its shard's lock (t2s_data.layout)
+        values = {
             "sdf": result.sdf.astype(cfg.dtype), "norm_center": norm.center, "norm_scale": norm.scale,
             "sim_center": norm.sim_center, "sim_scale": norm.sim_scale, "mesh_faces": len(F),
-            "mesh_boundary_edges": result.boundary_edges, "source_sha256": sha, f"errors/{STAGE}": ""})
-        put(g, f"status/{STAGE}", index, OK)  # last: the object is done only once its data is written
-        return {"index": index, "status": OK, "error": "", "seconds": time.perf_counter() - t0}
+            "mesh_boundary_edges": result.boundary_edges, "source_sha256": sha, f"errors/{STAGE}": "",
+            f"status/{STAGE}": OK}  # last: the object is done only once its data is written
+        return {"index": index, "status": OK, "error": "", "seconds": time.perf_counter() - t0, "values": values}
     except Exception as exc:  # one object's failure must not stop the others: record it
         reason = str(exc) if isinstance(exc, MeshError) else f"internal error: {type(exc).__name__}: {exc}"
         reason = " ".join(reason.split())[:500]
         if not isinstance(exc, MeshError):
             log.exception("object %s failed", record.id)
-        put(g, f"errors/{STAGE}", index, reason)
-        put(g, f"status/{STAGE}", index, FAILED)
-        return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0}
+        return {"index": index, "status": FAILED, "error": reason, "seconds": time.perf_counter() - t0,
+                "values": {f"errors/{STAGE}": reason, f"status/{STAGE}": FAILED}}
+
+
+def _write(g, pending: list[dict[str, Any]]) -> None:
+    from ..layout import put_objects
+
+    put_objects(g, {r["index"]: r.pop("values") for r in pending})  # per array one write per shard
+
+
+def process_objects(store_path: str, items: list[tuple[int, Any]], cfg: SdfConfig, threads: int) -> dict[str, Any]:
+    """Compute and write a batch of objects (a task: runs on a worker, or in the driver).
+
+    The objects' chunks are written together (one read-modify-write per shard and array, under its
+    lock), at the latest FLUSH_S after the last write; an interrupted task loses only what it had
+    not written, and a rerun computes the same bytes. Returns {"results": [{index, status, error,
+    seconds}, ...]}."""
+    g = open_group(store_path, "r+")
+    done: list[dict[str, Any]] = []
+    pending: list[dict[str, Any]] = []
+    last = time.perf_counter()
+    for index, record in items:
+        pending.append(_compute_object(index, record, cfg, threads))
+        if time.perf_counter() - last >= FLUSH_S:
+            _write(g, pending)
+            done += pending
+            pending, last = [], time.perf_counter()
+    _write(g, pending)
+    return {"results": done + pending}
+
+
+def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
+    """Compute and write one object. Returns {index, status, error, seconds}."""
+    return process_objects(store_path, [(index, record)], cfg, threads)["results"][0]
+
+
+def batches(todo: list[int], per_shard: int, n_workers: int) -> list[list[int]]:
+    """Consecutive runs of ``todo`` within one shard of ``per_shard`` objects, of at most
+    min(BATCH_MAX, len(todo) / (4 workers)) objects: at least four tasks per worker to balance."""
+    size = max(1, min(BATCH_MAX, -(-len(todo) // (4 * max(1, n_workers)))))
+    out: list[list[int]] = []
+    for i in todo:
+        if out and len(out[-1]) < size and out[-1][-1] // per_shard == i // per_shard:
+            out[-1].append(i)
+        else:
+            out.append([i])
+    return out
 
 
 @holds_store_lock(lambda cfg: STAGE)
@@ -193,23 +243,26 @@ def run(cfg: SdfConfig, execution: ExecConfig = ExecConfig(), progress=None) -> 
     skipped = n - len(todo)
     log.info("sdf: %d objects, %d already done, %d to compute", n, skipped, len(todo))
     threads = kernel_threads_for(execution)
-    tasks = [(str(cfg.store), i, records[i], cfg, threads) for i in todo]
+    per_shard = int(g["sdf"].shards[0]) if g["sdf"].shards is not None else 1
+    tasks = [(str(cfg.store), [(i, records[i]) for i in b], cfg, threads)
+             for b in batches(todo, per_shard, execution.n_workers())]
     done = {"ok": 0, "failed": 0}
 
     from contextlib import nullcontext
 
-    with (progress(len(tasks)) if progress is not None else nullcontext(lambda n=1: None)) as advance:
+    with (progress(len(todo)) if progress is not None else nullcontext(lambda n=1: None)) as advance:
 
         def on_result(res: dict[str, Any]) -> None:
-            done["ok" if res["status"] == OK else "failed"] += 1
-            advance(1)
+            for r in res["results"]:
+                done["ok" if r["status"] == OK else "failed"] += 1
+            advance(len(res["results"]))
 
         cores = os.cpu_count() or 1
 
         def inline(task):  # in the driver: every core for the kernels
-            return process_object(*task[:-1], cores)
+            return process_objects(*task[:-1], cores)
 
-        run_tasks(process_object, tasks, execution, on_result, inline=inline)
+        run_tasks(process_objects, tasks, execution, on_result, inline=inline)
     summary = stage_summary(g, STAGE)
     _record_input_digest(g, n)
     return StageResult(STAGE, n, done["ok"], summary["failed"], skipped, time.perf_counter() - t0,
