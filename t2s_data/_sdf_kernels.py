@@ -438,6 +438,50 @@ def _solid_angle(px, py, pz, V, a, b, c):
     return 2.0 * math.atan2(det, den)
 
 
+@njit(cache=True)
+def _solid_angle_sum(px, py, pz, V, Fc, s, e):
+    """Sum of the signed solid angles of the triangles Fc[s:e] seen from p, as one complex product.
+
+    Each solid angle is 2 atan2(det, den) (``_solid_angle``), so their sum is twice the argument of
+    the product of the numbers den + i det, counting the turns: each factor turns the running
+    product by less than half a turn, so it passes the negative real axis (a turn, +-1) exactly when
+    it moves counter-clockwise from the closed upper half-plane into the lower one, or clockwise the
+    other way. Factors on the negative real axis (p in a triangle's plane and inside it) add +-pi
+    apart; den = det = 0 adds nothing, as atan2 does. One atan2 for the whole sum."""
+    zr = 1.0
+    zi = 0.0
+    turns = 0
+    half = 0.0
+    for t in range(s, e):
+        a, b, c = Fc[t, 0], Fc[t, 1], Fc[t, 2]
+        ax, ay, az = V[a, 0] - px, V[a, 1] - py, V[a, 2] - pz
+        bx, by, bz = V[b, 0] - px, V[b, 1] - py, V[b, 2] - pz
+        cx, cy, cz = V[c, 0] - px, V[c, 1] - py, V[c, 2] - pz
+        la = math.sqrt(ax * ax + ay * ay + az * az)
+        lb = math.sqrt(bx * bx + by * by + bz * bz)
+        lc = math.sqrt(cx * cx + cy * cy + cz * cz)
+        det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+        den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la
+        if det == 0.0:
+            if den < 0.0:
+                half += math.copysign(math.pi, det)
+            continue
+        upper = zi >= 0.0
+        zr, zi = zr * den - zi * det, zr * det + zi * den
+        if det > 0.0 and upper and zi < 0.0:
+            turns += 1
+        elif det < 0.0 and not upper and zi >= 0.0:
+            turns -= 1
+        m = abs(zr) + abs(zi)
+        if m < 1e-200:
+            zr *= 1e200
+            zi *= 1e200
+        elif m > 1e200:
+            zr *= 1e-200
+            zi *= 1e-200
+    return 2.0 * (math.atan2(zi, zr) + 2.0 * math.pi * turns + half)
+
+
 WALL_GROUP = 8
 """boundary edges per group of the wall bounds (consecutive edges of one boundary component)"""
 FAR_BOUND = 0.02
@@ -468,8 +512,7 @@ def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order
         bk = _slab_bound(px, py, pz, pz, apex, radius, area, m, inv4pi)
         if bk <= ZIP_BOUND and u + bk <= ZIP_BUDGET:
             u += bk
-            for t in range(comp_start[m], comp_start[m + 1]):
-                w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+            w -= _solid_angle_sum(px, py, pz, V, Fc, comp_start[m], comp_start[m + 1]) * inv4pi
     return w
 
 
@@ -487,16 +530,58 @@ def _wall(px, py, pz, V, u, v):
 
 @njit(cache=True)
 def _walls_of_group(px, py, pz, V, Fc, s, e):
-    """Sums of the positive and of the negative (as a magnitude) wall solid angles of cap rows s:e."""
-    sp = 0.0
-    sm = 0.0
+    """Sums of the positive and of the negative (as a magnitude) wall solid angles of cap rows s:e.
+
+    A wall's solid angle is 2 atan2(det, den) (``_wall``). Instead of one atan2 per wall, the
+    angles of each sign are summed as the argument of the product of the complex numbers
+    den + i |det| (each argument in (0, pi]), counting the turns: a factor moves the running
+    product counter-clockwise by less than a half turn, so it completes a turn exactly when it
+    moves from the lower half-plane to the upper one. One atan2 per sign and group."""
+    pr = 1.0
+    pi_ = 0.0
+    mr = 1.0
+    mi = 0.0
+    pt = 0
+    mt = 0
     for t in range(s, e):
-        o = _wall(px, py, pz, V, Fc[t, 2], Fc[t, 1])
-        if o > 0:
-            sp += o
-        else:
-            sm -= o
-    return sp, sm
+        u = Fc[t, 2]
+        v = Fc[t, 1]
+        ax, ay, az = V[v, 0] - px, V[v, 1] - py, V[v, 2] - pz
+        bx, by, bz = V[u, 0] - px, V[u, 1] - py, V[u, 2] - pz
+        la = math.sqrt(ax * ax + ay * ay + az * az)
+        lb = math.sqrt(bx * bx + by * by + bz * bz)
+        det = -(ax * by - ay * bx)
+        den = la * lb + (ax * bx + ay * by + az * bz) - az * lb - bz * la
+        if det > 0.0 or (det == 0.0 and den < 0.0):
+            lower = pi_ < 0.0 or (pi_ == 0.0 and pr < 0.0)
+            pr, pi_ = pr * den - pi_ * det, pr * det + pi_ * den
+            if lower and (pi_ > 0.0 or (pi_ == 0.0 and pr > 0.0)):
+                pt += 1
+            if abs(pr) + abs(pi_) < 1e-200:
+                pr *= 1e200
+                pi_ *= 1e200
+            elif abs(pr) + abs(pi_) > 1e200:
+                pr *= 1e-200
+                pi_ *= 1e-200
+        elif det < 0.0:
+            lower = mi < 0.0 or (mi == 0.0 and mr < 0.0)
+            mr, mi = mr * den + mi * det, -mr * det + mi * den  # times den + i |det|
+            if lower and (mi > 0.0 or (mi == 0.0 and mr > 0.0)):
+                mt += 1
+            if abs(mr) + abs(mi) < 1e-200:
+                mr *= 1e200
+                mi *= 1e200
+            elif abs(mr) + abs(mi) > 1e200:
+                mr *= 1e-200
+                mi *= 1e-200
+    two_pi = 2.0 * math.pi
+    ap = math.atan2(pi_, pr)
+    if ap < 0.0:
+        ap += two_pi
+    am = math.atan2(mi, mr)
+    if am < 0.0:
+        am += two_pi
+    return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
 
 
 @njit(cache=True)
@@ -566,8 +651,7 @@ def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
     inv4pi = 1.0 / (4.0 * math.pi)
     for q in range(ncomps):
         m = comps[q]
-        for t in range(comp_start[m], comp_start[m + 1]):
-            w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+        w -= _solid_angle_sum(px, py, pz, V, Fc, comp_start[m], comp_start[m + 1]) * inv4pi
     return w
 
 
@@ -597,8 +681,7 @@ def _far_exact_until(px, py, pz, zlo, zhi, V, Fc, comp_start, apex, radius, area
         if abs(w - 0.5) > U + Ukk + slack:
             return w, U
         m = far[q]
-        for t in range(comp_start[m], comp_start[m + 1]):
-            w -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+        w -= _solid_angle_sum(px, py, pz, V, Fc, comp_start[m], comp_start[m + 1]) * inv4pi
         U -= _slab_bound(px, py, zlo, zhi, apex, radius, area, m, inv4pi)
     return w, 0.0
 
@@ -703,8 +786,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                         if bk <= ZIP_BOUND and Uk[k] + bk <= ZIP_BUDGET:
                             Uk[k] += bk  # left to the bound (replayed by _zip_deferred_exact)
                             continue
-                        for t in range(comp_start[m], comp_start[m + 1]):
-                            base[k] -= _solid_angle(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2]) * inv4pi
+                        base[k] -= _solid_angle_sum(px, py, pz, V, Fc, comp_start[m], comp_start[m + 1]) * inv4pi
             nG = 0
             bad = False
             for g in range(G):
