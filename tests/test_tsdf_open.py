@@ -148,3 +148,27 @@ def test_cluster_saving_weighs_idle_cores():
     assert cluster_saving(0.1, 0.15, 1000, 4) == pytest.approx(62.5)  # 1.5 of 4 cores busy
     assert cluster_saving(0.1, 0.01, 1000, 2) == pytest.approx(50.0)  # waiting on I/O counts as one core
     assert cluster_saving(0.1, 0.1, 0, 2) == 0.0 and cluster_saving(0.0, 0.0, 10, 2) == 0.0
+
+
+def test_product_sums_equal_the_per_triangle_sums():
+    """The one-atan2 sums (complex products with counted turns) equal the per-triangle sums: on a
+    closed sphere around the point (4 pi: two turns), outside it (0), on random soups, for walls."""
+    from t2s_data import _sdf_kernels as K
+
+    s = trimesh.creation.icosphere(3, radius=0.7)
+    V, F = np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+    for p, want in (((0.1, -0.2, 0.05), 4 * np.pi), ((0.0, 0.0, 0.69), 4 * np.pi), ((0.9, 0.3, 0.0), 0.0)):
+        assert K._solid_angle_sum(*p, V, F, 0, len(F)) == pytest.approx(want, abs=1e-12)
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        n = int(rng.integers(1, 40))
+        V = rng.normal(size=(3 * n, 3))
+        F = np.arange(3 * n, dtype=np.int64).reshape(n, 3)
+        p = rng.normal(size=3) * 0.5
+        ref = sum(K._solid_angle(*p, V, F[t, 0], F[t, 1], F[t, 2]) for t in range(n))
+        assert K._solid_angle_sum(*p, V, F, 0, n) == pytest.approx(ref, abs=1e-11)
+        Fc = np.stack([np.zeros(n, np.int64), F[:, 1], F[:, 2]], 1)  # rows (apex, b, a): the wall of a -> b
+        walls = [K._wall(*p, V, Fc[t, 2], Fc[t, 1]) for t in range(n)]
+        sp, sm = K._walls_of_group(*p, V, Fc, 0, n)
+        assert sp == pytest.approx(sum(o for o in walls if o > 0), abs=1e-11)
+        assert sm == pytest.approx(-sum(o for o in walls if o < 0), abs=1e-11)
