@@ -425,8 +425,9 @@ def column_winding(V, F, origin, h, R):
 
 
 @njit(cache=True, inline="always")
-def _solid_angle(px, py, pz, V, a, b, c):
-    """Signed solid angle of triangle (a, b, c) seen from p (Van Oosterom & Strackee 1983)."""
+def _vos_terms(px, py, pz, V, a, b, c):
+    """(det, den) of triangle (a, b, c) seen from p: its signed solid angle is 2 atan2(det, den)
+    (Van Oosterom & Strackee 1983)."""
     ax, ay, az = V[a, 0] - px, V[a, 1] - py, V[a, 2] - pz
     bx, by, bz = V[b, 0] - px, V[b, 1] - py, V[b, 2] - pz
     cx, cy, cz = V[c, 0] - px, V[c, 1] - py, V[c, 2] - pz
@@ -435,7 +436,37 @@ def _solid_angle(px, py, pz, V, a, b, c):
     lc = math.sqrt(cx * cx + cy * cy + cz * cz)
     det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
     den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la
+    return det, den
+
+
+@njit(cache=True, inline="always")
+def _solid_angle(px, py, pz, V, a, b, c):
+    """Signed solid angle of triangle (a, b, c) seen from p (Van Oosterom & Strackee 1983)."""
+    det, den = _vos_terms(px, py, pz, V, a, b, c)
     return 2.0 * math.atan2(det, den)
+
+
+@njit(cache=True, inline="always")
+def _rescaled(zr, zi):
+    """(zr, zi) times 1e+-200 where its size leaves [1e-200, 1e200]: the argument, all a product sum
+    needs, is unchanged, and long products neither under- nor overflow."""
+    m = abs(zr) + abs(zi)
+    if m < 1e-200:
+        return zr * 1e200, zi * 1e200
+    if m > 1e200:
+        return zr * 1e-200, zi * 1e-200
+    return zr, zi
+
+
+@njit(cache=True, inline="always")
+def _times_upper(zr, zi, re, im):
+    """(zr + i zi)(re + i im) for im >= 0, rescaled, and 1 where the product passed the positive real
+    axis from below (its argument in [0, 2 pi) wrapped: a whole turn), else 0."""
+    lower = zi < 0.0 or (zi == 0.0 and zr < 0.0)
+    nr, ni = zr * re - zi * im, zr * im + zi * re
+    turned = 1 if lower and (ni > 0.0 or (ni == 0.0 and nr > 0.0)) else 0
+    nr, ni = _rescaled(nr, ni)
+    return nr, ni, turned
 
 
 @njit(cache=True)
@@ -453,15 +484,7 @@ def _solid_angle_sum(px, py, pz, V, Fc, s, e):
     turns = 0
     half = 0.0
     for t in range(s, e):
-        a, b, c = Fc[t, 0], Fc[t, 1], Fc[t, 2]
-        ax, ay, az = V[a, 0] - px, V[a, 1] - py, V[a, 2] - pz
-        bx, by, bz = V[b, 0] - px, V[b, 1] - py, V[b, 2] - pz
-        cx, cy, cz = V[c, 0] - px, V[c, 1] - py, V[c, 2] - pz
-        la = math.sqrt(ax * ax + ay * ay + az * az)
-        lb = math.sqrt(bx * bx + by * by + bz * bz)
-        lc = math.sqrt(cx * cx + cy * cy + cz * cz)
-        det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
-        den = la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la
+        det, den = _vos_terms(px, py, pz, V, Fc[t, 0], Fc[t, 1], Fc[t, 2])
         if det == 0.0:
             if den < 0.0:
                 half += math.copysign(math.pi, det)
@@ -472,13 +495,7 @@ def _solid_angle_sum(px, py, pz, V, Fc, s, e):
             turns += 1
         elif det < 0.0 and not upper and zi >= 0.0:
             turns -= 1
-        m = abs(zr) + abs(zi)
-        if m < 1e-200:
-            zr *= 1e200
-            zi *= 1e200
-        elif m > 1e200:
-            zr *= 1e-200
-            zi *= 1e-200
+        zr, zi = _rescaled(zr, zi)
     return 2.0 * (math.atan2(zi, zr) + 2.0 * math.pi * turns + half)
 
 
@@ -517,14 +534,22 @@ def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order
 
 
 @njit(cache=True, inline="always")
-def _wall(px, py, pz, V, u, v):
-    """Solid angle of the wall hanging from edge u->v down to z = -inf, oriented as (v, u, -z)."""
+def _wall_terms(px, py, pz, V, u, v):
+    """(det, den) of the wall hanging from edge u->v down to z = -inf, oriented as (v, u, -z): its
+    solid angle is 2 atan2(det, den)."""
     ax, ay, az = V[v, 0] - px, V[v, 1] - py, V[v, 2] - pz
     bx, by, bz = V[u, 0] - px, V[u, 1] - py, V[u, 2] - pz
     la = math.sqrt(ax * ax + ay * ay + az * az)
     lb = math.sqrt(bx * bx + by * by + bz * bz)
     det = -(ax * by - ay * bx)
     den = la * lb + (ax * bx + ay * by + az * bz) - az * lb - bz * la
+    return det, den
+
+
+@njit(cache=True, inline="always")
+def _wall(px, py, pz, V, u, v):
+    """Solid angle of the wall hanging from edge u->v down to z = -inf, oriented as (v, u, -z)."""
+    det, den = _wall_terms(px, py, pz, V, u, v)
     return 2.0 * math.atan2(det, den)
 
 
@@ -544,36 +569,13 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
     pt = 0
     mt = 0
     for t in range(s, e):
-        u = Fc[t, 2]
-        v = Fc[t, 1]
-        ax, ay, az = V[v, 0] - px, V[v, 1] - py, V[v, 2] - pz
-        bx, by, bz = V[u, 0] - px, V[u, 1] - py, V[u, 2] - pz
-        la = math.sqrt(ax * ax + ay * ay + az * az)
-        lb = math.sqrt(bx * bx + by * by + bz * bz)
-        det = -(ax * by - ay * bx)
-        den = la * lb + (ax * bx + ay * by + az * bz) - az * lb - bz * la
+        det, den = _wall_terms(px, py, pz, V, Fc[t, 2], Fc[t, 1])
         if det > 0.0 or (det == 0.0 and den < 0.0):
-            lower = pi_ < 0.0 or (pi_ == 0.0 and pr < 0.0)
-            pr, pi_ = pr * den - pi_ * det, pr * det + pi_ * den
-            if lower and (pi_ > 0.0 or (pi_ == 0.0 and pr > 0.0)):
-                pt += 1
-            if abs(pr) + abs(pi_) < 1e-200:
-                pr *= 1e200
-                pi_ *= 1e200
-            elif abs(pr) + abs(pi_) > 1e200:
-                pr *= 1e-200
-                pi_ *= 1e-200
+            pr, pi_, turned = _times_upper(pr, pi_, den, det)
+            pt += turned
         elif det < 0.0:
-            lower = mi < 0.0 or (mi == 0.0 and mr < 0.0)
-            mr, mi = mr * den + mi * det, -mr * det + mi * den  # times den + i |det|
-            if lower and (mi > 0.0 or (mi == 0.0 and mr > 0.0)):
-                mt += 1
-            if abs(mr) + abs(mi) < 1e-200:
-                mr *= 1e200
-                mi *= 1e200
-            elif abs(mr) + abs(mi) > 1e200:
-                mr *= 1e-200
-                mi *= 1e-200
+            mr, mi, turned = _times_upper(mr, mi, den, -det)  # times den + i |det|
+            mt += turned
     two_pi = 2.0 * math.pi
     ap = math.atan2(pi_, pr)
     if ap < 0.0:
