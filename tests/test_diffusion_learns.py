@@ -36,6 +36,7 @@ SHAPES = [  # (kind, centre, radius or half extents): pairwise occupancy IoU ≤
     ("box", np.array([0.25, -0.2, 0.2]), np.array([0.45, 0.45, 0.45])),
 ]
 N_OBJ = len(SHAPES)
+VQ_STEPS = 200  # 150 left the thin box at IoU 0.49 on another CPU (0.5 needed below); 200: 0.82-0.92
 UNET = {"model_channels": 16, "ch_mult": [1, 2], "num_res_blocks": 1, "attention_ds": [1, 2], "num_heads": 1,
         "context_dim": 32, "norm_groups": 8}  # the tiny preset's context_norm, pooled_context and query_pos stay
 PAPER_WAY = {"schedule": {"prediction": "eps", "zero_terminal_snr": False, "timestep_spacing": "leading"},
@@ -55,8 +56,8 @@ def make_world(tmp: Path):
     rng = np.random.default_rng(0)
     shapes = SHAPES
     sdf = np.stack([tsdf(*s, grid()) for s in shapes])
-    vq = train_vqvae(sdf, steps=150, n_embed=512)
-    ck = tmp / "vq" / "step-000000150.ckpt"
+    vq = train_vqvae(sdf, steps=VQ_STEPS, n_embed=512)
+    ck = tmp / "vq" / f"step-{VQ_STEPS:09d}.ckpt"
     store = tmp / "s.zarr"
     g, lat = latent_store(store, sdf, vq, ck, ["train"] * N_OBJ)
     charts = np.stack([surface_charts(s, ACTIONS, FINGERS, rng) for s in shapes])

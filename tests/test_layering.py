@@ -104,7 +104,10 @@ def _close(a, b, where: str, problems: list[str]) -> None:
         except (TypeError, ValueError):
             problems.append(f"{where}: {a!r} recorded, {b!r} now")
             return
-        if not (np.isnan(x) and np.isnan(y)) and not np.isclose(x, y, rtol=1e-4, atol=1e-6):
+        # trained weights' checksums drift across CPUs (other SIMD kernels, other rounding, compounded
+        # over the steps): the contrastive run's sum measured 1.7e-4 apart on two machines
+        rtol = 1e-3 if "/weights/" in where else 1e-4
+        if not (np.isnan(x) and np.isnan(y)) and not np.isclose(x, y, rtol=rtol, atol=1e-6):
             problems.append(f"{where}: {x!r} recorded, {y!r} now")
     elif isinstance(a, str) and isinstance(b, str):
         try:  # metrics.csv cells are strings of numbers

@@ -7,7 +7,7 @@ meshes. The reconstruction starts from a latent that knows nothing about the obj
 the train latents, standing in for a 0-grasp diffusion sample) and is refined with the touch
 points of the first n grasps (``t2s_train.inference.refine_latent``). CD (canonical frame, L2
 Chamfer, pred↔GT surface samples) must fall from 0 to 1 to 5 grasps by clear margins. The decoder of
-a 120-step VQ-VAE limits how well any latent can fit a shape, so the gains are modest (−16 % / −24 %).
+a 200-step VQ-VAE limits how well any latent can fit a shape, so the gains are modest.
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def test_touch_refinement_lowers_cd_with_more_grasps_on_held_out_shapes():
     rng = np.random.default_rng(0)
     X = _grid()
     train, held = _shapes(rng, 12), _shapes(rng, 3)
-    vq = _train_vqvae(np.stack([_tsdf(*s, X) for s in train]))
+    vq = _train_vqvae(np.stack([_tsdf(*s, X) for s in train]), steps=200)  # 120: 1 grasp did not help on another CPU
     t1 = time.perf_counter()
     with torch.no_grad():
         lat = vq.encode(torch.from_numpy(np.stack([_tsdf(*s, X) for s in train]))[:, None])
