@@ -142,13 +142,19 @@ def put(g, path: str, index: int, value) -> None:
         node[int(index)] = value
         return
     with shard_lock(node, index):
-        key = shard_key(node, index)
-        if _read_index(node, key) is _BROKEN:
-            from zarr.core.sync import sync
-
-            log.warning("%s: shard %s has a damaged index; rewriting it", path, key)
-            sync(node.store.delete(key))
+        _replace_if_damaged(node, path, shard_key(node, index))
         node[int(index)] = value
+
+
+def _replace_if_damaged(node, path: str, key: str, warn: bool = True) -> None:
+    """Delete shard ``key`` when its index no longer decodes (damage, reported by ``present``), so the
+    write that follows (under the shard's lock) starts a new shard instead of reading the broken one."""
+    if _read_index(node, key) is _BROKEN:
+        from zarr.core.sync import sync
+
+        if warn:
+            log.warning("%s: shard %s has a damaged index; rewriting it", path, key)
+        sync(node.store.delete(key))
 
 
 def put_many(g, path: str, values: dict[int, Any]) -> None:
@@ -166,11 +172,7 @@ def put_many(g, path: str, values: dict[int, Any]) -> None:
         by_shard.setdefault(int(i) // s, []).append(int(i))
     for k, idx in sorted(by_shard.items()):
         with shard_lock(node, k * s):
-            key = shard_key(node, k * s)
-            if _read_index(node, key) is _BROKEN:
-                from zarr.core.sync import sync
-
-                sync(node.store.delete(key))
+            _replace_if_damaged(node, path, shard_key(node, k * s), warn=False)
             lo, hi = k * s, min((k + 1) * s, n)
             cur = node[lo:hi]
             if cur.dtype.kind in "TU" or cur.dtype == object:
@@ -206,12 +208,7 @@ def put_batch(g, path: str, values: dict[int, Any]) -> None:
         runs.setdefault(i // s, []).append(i)
     for k, group in runs.items():
         with shard_lock(node, k * s):
-            key = shard_key(node, k * s)
-            if _read_index(node, key) is _BROKEN:
-                from zarr.core.sync import sync
-
-                log.warning("%s: shard %s has a damaged index; rewriting it", path, key)
-                sync(node.store.delete(key))
+            _replace_if_damaged(node, path, shard_key(node, k * s))
             # one slice per run of consecutive objects (zarr 3's orthogonal setitem with an index
             # array fails on sharded arrays with more than one dimension)
             start = 0

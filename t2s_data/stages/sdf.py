@@ -196,11 +196,6 @@ def process_objects(store_path: str, items: list[tuple[int, Any]], cfg: SdfConfi
     return {"results": done + pending}
 
 
-def process_object(store_path: str, index: int, record, cfg: SdfConfig, threads: int) -> dict[str, Any]:
-    """Compute and write one object. Returns {index, status, error, seconds}."""
-    return process_objects(store_path, [(index, record)], cfg, threads)["results"][0]
-
-
 def batches(todo: list[int], per_shard: int, n_workers: int) -> list[list[int]]:
     """Consecutive runs of ``todo`` within one shard of ``per_shard`` objects, of at most
     min(BATCH_MAX, len(todo) / (4 workers)) objects: at least four tasks per worker to balance."""
