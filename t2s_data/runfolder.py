@@ -39,6 +39,15 @@ def latest_checkpoint(path: Path) -> Path | None:
     return cks[-1][1] if cks else None
 
 
+def checkpoint_files(runs: dict[str, Path | None]) -> dict[str, str | None]:
+    """Name → the absolute checkpoint file each run (a folder: its latest ``step-*.ckpt``, or a file) stands for."""
+    out: dict[str, str | None] = {}
+    for name, p in runs.items():
+        c = latest_checkpoint(Path(p)) if p is not None else None
+        out[name] = str(Path(c).absolute()) if c is not None else None
+    return out
+
+
 def sha256_file(path: Path) -> str:
     """Hex SHA-256 of a file (the identity of a checkpoint recorded by the stages that use it)."""
     h = hashlib.sha256()

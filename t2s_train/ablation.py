@@ -151,13 +151,128 @@ def run(cfg: AblationConfig, log: Callable[[str], Any] = print) -> list[dict[str
                      "diffusion": str(diffusions[key]), "reconstruction": str(rec),
                      "seconds": round(time.perf_counter() - t0, 1)})
         log(f"{row['row']}: CD {rows[-1]['cd_mean']:.4g} over {res.objects} objects")
-    cols = ["row", "mode", "cl", "fusion", "touch_points", "touches", "actions", "status", "objects", "empty", "cd_mean", "cd_median",
-            "paper_cd", "seconds", "diffusion", "reconstruction"]
+    _write_table(out, rows, {"config": json.loads((out / "ablation-config.json").read_text())})
+    return rows
+
+
+COLUMNS = ["row", "mode", "cl", "fusion", "touch_points", "touches", "actions", "guidance", "status", "objects", "empty",
+           "cd_mean", "cd_median", "paper_cd", "seconds", "diffusion", "diffusion_step", "reconstruction"]
+
+
+def _write_table(out: Path, rows: list[dict[str, Any]], doc: dict[str, Any]) -> None:
+    """``out/ablation.csv`` (one line per row, ``COLUMNS``) and ``out/ablation.json`` (``doc`` + the rows)."""
     with open(out / "ablation.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
         w.writeheader()
         for r in rows:
-            w.writerow({k: r.get(k, "") for k in cols})
-    (out / "ablation.json").write_text(json.dumps({"config": json.loads((out / "ablation-config.json").read_text()),
-                                                   "rows": rows}, indent=2) + "\n")
+            w.writerow({k: r.get(k, "") for k in COLUMNS})
+    (out / "ablation.json").write_text(json.dumps({**doc, "rows": rows}, indent=2, default=str) + "\n")
+
+
+# ---------------------------------------------------------------------------------------------------
+# The table from rows a pipeline trained, reconstructed and scored in its own steps (`eval-ablation`)
+
+
+@dataclass(frozen=True)
+class AblationTableConfig:
+    """The ablation table of rows already built by earlier steps: ``rows[i]`` is the label of the row whose
+    reconstruction was scored by ``t2s-eval --metric cd --out cd[i]``. A row labelled as a paper row
+    (``PAPER_CD``) gets the paper's number beside it. Every row must score the same objects with the same
+    grasp draws (split, limit, actions, seed of its reconstruction), so that the rows compare models only."""
+
+    rows: tuple[str, ...]
+    cd: tuple[Path, ...]
+    out: Path
+
+    def validate(self) -> None:
+        from .errors import ConfigError
+
+        if not self.rows or len(self.rows) != len(self.cd):
+            raise ConfigError(f"an ablation table needs one cd folder per row: {len(self.rows)} rows, "
+                              f"{len(self.cd)} cd folders")
+        dup = sorted({r for r in self.rows if self.rows.count(r) > 1})
+        if dup:
+            raise ConfigError(f"ablation rows named twice: {', '.join(dup)}")
+
+
+def summary_path(cd_dir: Path) -> Path:
+    return Path(cd_dir) / "cd_summary.json"
+
+
+def table_inputs(cfg: AblationTableConfig) -> list[list[str]]:
+    """What the table is made of: (label, content hash of the row's cd summary); the step reruns when it changes."""
+    import hashlib
+
+    out = []
+    for label, d in zip(cfg.rows, cfg.cd):
+        try:
+            digest = hashlib.sha256(summary_path(d).read_bytes()).hexdigest()[:16]
+        except OSError:
+            digest = ""
+        out.append([label, digest])
+    return out
+
+
+def _run_config(diffusion: Path) -> dict[str, Any]:
+    """The diffusion run's config.json (``diffusion`` = its folder or one of its checkpoints), or {}."""
+    p = Path(diffusion)
+    for c in (p / "config.json", p.parent / "config.json"):
+        if c.is_file():
+            try:
+                return json.loads(c.read_text())
+            except ValueError:
+                return {}
+    return {}
+
+
+def _checkpoint_step(diffusion: Any) -> int | None:
+    """The optimiser step of the checkpoint a reconstruction sampled with (a .ckpt, or a run's latest)."""
+    from t2s_data.runfolder import CKPT_RE, latest_checkpoint
+
+    ck = latest_checkpoint(Path(diffusion)) if diffusion else None
+    m = CKPT_RE.match(ck.name) if ck is not None else None
+    return int(m.group(1)) if m else None
+
+
+def table(cfg: AblationTableConfig) -> list[dict[str, Any]]:
+    """Read each row's CD summary and its reconstruction's settings; write ``ablation.csv`` / ``.json``."""
+    from t2s_data.pipeline import store_attrs
+
+    from .errors import ConfigError, StoreError
+
+    cfg.validate()
+    rows, draws = [], {}
+    for label, d in zip(cfg.rows, cfg.cd):
+        try:
+            doc = json.loads(summary_path(d).read_text())
+            s = doc["summary"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise StoreError(f"ablation row {label!r}: cannot read {summary_path(d)} ({exc}); run its eval-metric "
+                             "step first") from None
+        if s.get("metric") != "cd":
+            raise ConfigError(f"ablation row {label!r}: {d} holds {s.get('metric')!r}, not cd")
+        attrs = store_attrs(s["pred"]) or {}
+        st = attrs.get("settings", {})
+        key = {k: st.get(k) for k in ("split", "limit", "actions", "seed")}
+        key["objects"] = s.get("objects")
+        draws.setdefault("first", (label, key))
+        if key != draws["first"][1]:
+            first, want = draws["first"]
+            raise ConfigError(f"ablation row {label!r} scores other objects or grasp draws than row {first!r}: "
+                              f"{key} against {want}; reconstruct every row with the same split, limit, actions and "
+                              "seed")
+        run_cfg = _run_config(Path(st.get("diffusion", "")))
+        rows.append({"row": label, "mode": st.get("mode", ""),
+                     "cl": bool(run_cfg.get("touch_encoder") or run_cfg.get("view_encoder")),
+                     "fusion": bool(st.get("fusion")), "touch_points": (attrs.get("touch_points") or st.get("touch_points") or "") if st.get("fusion") else "",
+                     "touches": st.get("touches"), "actions": st.get("actions"), "guidance": st.get("guidance"),
+                     "status": "ok", "objects": s.get("objects"), "empty": len(s.get("degenerate", [])),
+                     "cd_mean": s["all"]["mean"], "cd_median": s["all"]["median"],
+                     "paper_cd": PAPER_CD.get(label), "seconds": "",
+                     "diffusion": st.get("diffusion", ""), "diffusion_step": _checkpoint_step(st.get("diffusion")),
+                     "reconstruction": s["pred"], "unit": s.get("unit", "")})
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_table(out, rows, {"config": {"rows": list(cfg.rows), "cd": [str(p) for p in cfg.cd], "out": str(out)},
+                             "inputs": table_inputs(cfg)})
     return rows

@@ -118,6 +118,14 @@ def chosen_actions(n: int, total: int, how: str = "first", object_id: str | None
     return sorted({int(round(i * total / n)) % total for i in range(n)}) if n else []
 
 
+def input_checkpoints(cfg: "ReconstructConfig") -> dict[str, str | None]:
+    """The checkpoint files a reconstruction samples and decodes with (a run folder: its latest one). Recorded in
+    the output's attrs, so that a pipeline redoes a reconstruction once a run it read has moved on."""
+    from t2s_data.runfolder import checkpoint_files
+
+    return checkpoint_files({"diffusion": cfg.diffusion, "fusion": cfg.fusion, "vqvae": cfg.vqvae})
+
+
 def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) -> ReconstructResult:
     from contextlib import nullcontext
 
@@ -206,7 +214,8 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
                        "settings": {**cfg.to_dict(), "mode": mode,
                                     "actions_used": "per object (the actions array)" if cfg.actions == "random"
                                     else acts,
-                                    "vqvae": str(vq_path)}})
+                                    "vqvae_used": str(vq_path)},  # "vqvae" stays as asked (None: the diffusion's)
+                       "checkpoints": input_checkpoints(cfg)})
     ids_arr = root.create_array("ids", shape=(M,), dtype=str, chunks=(M,), dimension_names=["object"], fill_value="")
     ids_arr[:] = np.asarray([ids_all[i] for i in idx], dtype=object)
     sdf_arr = root.create_array("sdf", shape=(M, R, R, R), dtype="float32", chunks=(1, R, R, R),

@@ -55,6 +55,7 @@ class ReportConfig:
     emd: tuple[Path, ...] = ()  # `t2s-eval --metric emd --out DIR` folders, one per (mode, number of touches)
     emd_paper: str = ""  # the paper table printed beside them: a key of PAPER_EMD ("" = none)
     condition: tuple[Path, ...] = ()  # `t2s-eval condition --out DIR` folders (one per diffusion run)
+    ablation: Path | None = None  # an ablation folder (its ablation.json: `t2s-eval ablation` or an eval-ablation step)
 
     def validate(self) -> None:
         if self.previews < 0 or self.gallery < 0:
@@ -84,6 +85,8 @@ def inputs_fingerprint(cfg: ReportConfig) -> dict[str, Any]:
         fp["emd_paper"] = cfg.emd_paper
     if cfg.condition:
         fp["condition"] = [_fingerprint_file(Path(c) / "condition_summary.json") for c in cfg.condition]
+    if cfg.ablation is not None:
+        fp["ablation"] = _fingerprint_file(ablation_json(cfg.ablation))
     if cfg.policy is not None:
         p = Path(cfg.policy)
         fp["policy"] = _fingerprint_file(p / "index.md" if p.is_dir() else p)
@@ -363,6 +366,8 @@ def write_report(cfg: ReportConfig) -> Path:
 
     if cfg.emd:
         lines += emd_section(read_emd(cfg.emd), cfg.emd_paper)
+    if cfg.ablation is not None:
+        lines += ablation_section(ablation_json(cfg.ablation))
     if cfg.policy is not None:
         p = Path(cfg.policy)
         target = p / "index.md" if p.is_dir() else p
@@ -376,6 +381,32 @@ def write_report(cfg: ReportConfig) -> Path:
                                                  "seconds": time.perf_counter() - t0}, indent=2) + "\n")
     log.info("report written to %s", index)
     return index
+
+
+def ablation_json(path: Path) -> Path:
+    p = Path(path)
+    return p if p.suffix == ".json" else p / "ablation.json"
+
+
+def ablation_section(path: Path) -> list[str]:
+    """Markdown: the ablation rows (each a trained model), CD beside the paper's (PROTOCOLS.md, ABC)."""
+    try:
+        rows = json.loads(Path(path).read_text())["rows"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise StoreError(f"report: cannot read the ablation table {path} ({exc}); run its eval-ablation step "
+                         "first") from None
+    lines = ["## Ablation", "",
+             "Each row a trained model, reconstructed from the same grasps of the same objects and scored by CD "
+             f"({rows[0].get('unit') or 'ActiveVT units' if rows else ''}); the paper's rows are on ABC.", "",
+             "| row | mode | CL | fusion | grasps | guidance | diffusion step | objects | CD mean | CD median | paper CD |",
+             "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        yes = {True: "yes", False: "—"}
+        lines.append(f"| {r['row']} | {r.get('mode', '')} | {yes.get(r.get('cl'), '')} | {yes.get(r.get('fusion'), '')} | "
+                     f"{r.get('touches', '')} | {r.get('guidance', '') or ''} | {r.get('diffusion_step') or ''} | "
+                     f"{r.get('objects', '')} | {_fmt(r.get('cd_mean'))} | {_fmt(r.get('cd_median'))} | "
+                     f"{_fmt(r.get('paper_cd')) if r.get('paper_cd') is not None else '—'} |")
+    return lines + [""]
 
 
 def condition_section(dirs: tuple[Path, ...], out: Path) -> list[str]:

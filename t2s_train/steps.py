@@ -176,6 +176,10 @@ def _reconstruct_state(cfg: Any) -> StepState:
     diff = {k: (stored.get(k), v) for k, v in asked.items() if k not in _RECON_VOLATILE and stored.get(k) != v}
     if diff:  # a reconstruction is a cache of its settings: redo it rather than refuse
         return StepState("pending", detail=f"{out} holds other settings {json.dumps(diff, default=str)}")
+    from .reconstruct import input_checkpoints
+
+    if attrs.get("checkpoints") != input_checkpoints(cfg):  # a run it read has moved on (e.g. resumed to more steps)
+        return StepState("pending", detail=f"{out} was sampled with other checkpoints than the runs' latest")
     import zarr
 
     st = np.asarray(zarr.open_group(str(out), mode="r")["status/reconstruct"][:])
@@ -308,6 +312,10 @@ def _report_needs(cfg: Any) -> list[Resource]:
     out += [Resource("file", Path(p) / "cd_summary.json") for p in (*cfg.curve, *cfg.curve_paper)]
     out += [Resource("file", Path(p) / "emd_summary.json") for p in cfg.emd]
     out += [Resource("file", Path(p) / "condition_summary.json") for p in cfg.condition]
+    if cfg.ablation is not None:
+        from .report import ablation_json
+
+        out.append(Resource("file", ablation_json(cfg.ablation)))
     if cfg.policy is not None:  # a `t2s-eval policy` folder (its index.md) or the Markdown file itself
         p = Path(cfg.policy)
         out.append(Resource("file", p if p.suffix == ".md" else p / "index.md"))
@@ -390,6 +398,10 @@ def _policy_eval_state(cfg: Any) -> StepState:
     diff = {k: (have.get(k), v) for k, v in asked.items() if k != "device" and have.get(k) != v}
     if diff:
         return StepState("pending", detail=f"{cfg.out} holds a report of other options {json.dumps(diff, default=str)}")
+    from .policy.evaluate import input_checkpoints
+
+    if stored.get("summary", {}).get("checkpoints") != input_checkpoints(cfg):  # a run it read has moved on
+        return StepState("pending", detail=f"{cfg.out} was scored with other checkpoints than the runs' latest")
     return StepState("done", detail=str(Path(cfg.out) / "index.md"))
 
 
@@ -512,6 +524,36 @@ def _condition_options() -> dict[str, Opt]:
 
 
 # ---------------------------------------------------------------------------------------------------
+# The ablation table of rows built by earlier steps (t2s_train.ablation.table)
+
+
+def _ablation_build(opts: dict[str, Any]) -> Any:
+    from .ablation import AblationTableConfig
+
+    cfg = AblationTableConfig(tuple(str(r) for r in opts["rows"]), tuple(Path(p) for p in opts["cd"]), Path(opts["out"]))
+    cfg.validate()
+    return cfg
+
+
+def _ablation_state(cfg: Any) -> StepState:
+    from .ablation import table_inputs
+
+    try:
+        stored = json.loads((Path(cfg.out) / "ablation.json").read_text())
+    except (OSError, ValueError):
+        return StepState("pending")
+    if stored.get("inputs") != table_inputs(cfg):
+        return StepState("pending", detail="its rows' CD summaries changed since the table was written")
+    return StepState("done", detail=f"{len(stored.get('rows', []))} rows, {Path(cfg.out) / 'ablation.csv'}")
+
+
+def _ablation_run(cfg: Any, execution: Any, progress: Any) -> Any:
+    from .ablation import table
+
+    return table(cfg)
+
+
+# ---------------------------------------------------------------------------------------------------
 # The kinds (entry points of the ``t2s.steps`` group in pyproject.toml)
 
 CHARTS = data_stage_kind(
@@ -581,3 +623,10 @@ REPORT = StepKind(
              "curve_paper": Opt("paths", ()), "emd": Opt("paths", ()), "condition": Opt("paths", ())},
     _report_build, _report_run, _report_needs,
     lambda cfg: [Resource("file", Path(cfg.out) / "index.md")], _report_state, data=False)
+EVAL_ABLATION = StepKind(
+    "eval-ablation", "the ablation table (CSV / JSON, paper CD beside each row) of rows reconstructed and scored by "
+    "earlier steps (t2s-eval ablation trains its own)",
+    lambda: {"rows": Opt("list", required=True), "cd": Opt("paths", required=True), "out": Opt("path", required=True)},
+    _ablation_build, _ablation_run,
+    lambda cfg: [Resource("file", Path(p) / "cd_summary.json") for p in cfg.cd],
+    lambda cfg: [Resource("file", Path(cfg.out) / "ablation.json")], _ablation_state, data=False)

@@ -485,8 +485,8 @@ class Trainer:
             r.check_resume(self, ck, latest)
             self.model.load_state_dict(ck["model"])
             self.optimizer.load_state_dict(ck["optimizer"])
-            if self.ema is not None and "ema" in ck:
-                self.ema.load_state_dict(ck["ema"])
+            if self.ema is not None:  # a run that turns the EMA on when resumed starts it at the loaded weights
+                self.ema.load_state_dict(ck["ema"] if "ema" in ck else self.model.state_dict())
             if self.scaler is not None and "grad_scaler" in ck:
                 self.scaler.load_state_dict(ck["grad_scaler"])
             if ck.get("best"):

@@ -183,6 +183,103 @@ def test_eval_and_report_steps(tmp_path):
     assert [o.action for o in run(load(f)).outcomes] == ["skipped", "ran", "ran"]
 
 
+ABLATION = """\
+[vars]
+workdir = "w"
+
+[[step]]
+name = "cd-T"
+stage = "eval-metric"
+metric = "cd"
+pred = "{rt}"
+gt = "{store}"
+points = 2000
+draws = 1
+out = "eval/cd-T"
+
+[[step]]
+name = "cd-T-CL-F"
+stage = "eval-metric"
+metric = "cd"
+pred = "{rf}"
+gt = "{store}"
+points = 2000
+draws = 1
+out = "eval/cd-T-CL-F"
+
+[[step]]
+stage = "eval-ablation"
+rows = ["T", "T + CL + F"]
+cd = ["eval/cd-T", "eval/cd-T-CL-F"]
+out = "ablation"
+
+[[step]]
+stage = "report"
+store = "{store}"
+out = "report"
+ablation = "ablation"
+previews = 0
+"""
+
+
+def test_ablation_table_step_reads_the_rows_of_earlier_steps(tmp_path):
+    """eval-ablation (issue 15): the table of rows reconstructed and scored by the pipeline's own steps, with the
+    paper's CD beside each paper row, the checkpoint step and CL read from the run; rows that score other grasp
+    draws are refused; a changed score redoes the table and the report."""
+    from t2s_data.datasets import DatasetConfig
+    from t2s_data.stages.sdf import SdfConfig, run as run_sdf
+    from t2s_train.ablation import AblationTableConfig, table
+    from t2s_train.errors import ConfigError
+
+    store = tmp_path / "demo.zarr"
+    run_sdf(SdfConfig(data=DatasetConfig(limit=3), dataset="demo", store=store, resolution=32))
+    runs = {}
+    for name, enc in (("diff-t", None), ("diff-t-cl", "runs/cl")):
+        d = runs[name] = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"mode": "T", "steps": 300, "touch_encoder": enc}))
+        for step in (100, 200, 300):
+            (d / f"step-{step:09d}.ckpt").write_bytes(b"")
+    common = {"split": "test", "limit": 3, "actions": "random", "seed": 0, "mode": "T", "touches": 5, "guidance": 2.0}
+    rt = _recon(tmp_path / "t.zarr", store, 5, 0.04,
+                settings={**common, "diffusion": str(runs["diff-t"] / "step-000000200.ckpt"), "fusion": None})
+    rf = _recon(tmp_path / "f.zarr", store, 5, 0.0, touch_points="charts",
+                settings={**common, "diffusion": str(runs["diff-t-cl"]), "fusion": str(tmp_path / "fusion")})
+    f = tmp_path / "a.toml"
+    f.write_text(ABLATION.format(store=store, rt=rt, rf=rf))
+    assert [o.action for o in run(load(f)).outcomes] == ["ran"] * 4
+    w = tmp_path / "w"
+    doc = json.loads((w / "ablation" / "ablation.json").read_text())
+    by = {r["row"]: r for r in doc["rows"]}
+    for row, cd in (("T", "cd-T"), ("T + CL + F", "cd-T-CL-F")):
+        s = json.loads((w / "eval" / cd / "cd_summary.json").read_text())["summary"]
+        assert by[row]["cd_mean"] == s["all"]["mean"] and by[row]["objects"] == 3
+    assert by["T"]["cd_mean"] > 2 * by["T + CL + F"]["cd_mean"]  # the shifted T-SDF against the exact one
+    assert (by["T"]["cl"], by["T"]["fusion"], by["T"]["diffusion_step"], by["T"]["paper_cd"]) == (False, False, 200, 4.430)
+    assert (by["T + CL + F"]["cl"], by["T + CL + F"]["fusion"], by["T + CL + F"]["diffusion_step"],
+            by["T + CL + F"]["touch_points"], by["T + CL + F"]["paper_cd"]) == (True, True, 300, "charts", 3.134)
+    assert (w / "ablation" / "ablation.csv").read_text().count("\n") == 3
+    text = (w / "report" / "index.md").read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("| T + CL + F |"))
+    assert f"| {by['T + CL + F']['cd_mean']:.4g} |" in line and line.rstrip(" |").endswith("3.134")
+    assert [o.action for o in run(load(f)).outcomes] == ["skipped"] * 4
+    _recon(rt, store, 5, 0.08, settings={**common, "diffusion": str(runs["diff-t"]), "fusion": None})
+    (w / "eval/cd-T/cd_summary.json").unlink()
+    assert [o.action for o in run(load(f)).outcomes] == ["ran", "skipped", "ran", "ran"]
+    assert json.loads((w / "ablation" / "ablation.json").read_text())["rows"][0]["diffusion_step"] == 300
+    # another object set or other grasp draws: not one table
+    bad = _recon(tmp_path / "bad.zarr", store, 5, 0.0, settings={**common, "seed": 1, "diffusion": str(runs["diff-t-cl"])})
+    d = tmp_path / "cd-bad"
+    d.mkdir()
+    doc = json.loads((w / "eval/cd-T-CL-F/cd_summary.json").read_text())
+    doc["summary"]["pred"] = str(bad)
+    (d / "cd_summary.json").write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match="other objects or grasp draws"):
+        table(AblationTableConfig(("T", "T + CL + F"), (w / "eval/cd-T", d), tmp_path / "x"))
+    with pytest.raises(ConfigError, match="one cd folder per row"):
+        AblationTableConfig(("T",), (), tmp_path / "x").validate()
+
+
 URL = """\
 [[step]]
 stage = "sdf"

@@ -335,3 +335,7 @@ out = "report"
     table = json.loads((tmp_path / "report" / "report.json").read_text())["table"]
     assert {r["policy"] for r in table} == {"random", "even", "rl"}
     assert [o.action for o in run_pipeline(load(f)).outcomes] == ["skipped", "skipped"]
+    import shutil  # the policy run moved on (e.g. resumed in an earlier, interrupted call): its scores are redone
+
+    shutil.copy(tmp_path / "policy" / f"step-{rounds:09d}.ckpt", tmp_path / "policy" / f"step-{rounds + 1:09d}.ckpt")
+    assert [o.action for o in run_pipeline(load(f)).outcomes] == ["skipped", "ran"]

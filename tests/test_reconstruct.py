@@ -617,6 +617,27 @@ def test_pipeline_reproduces_t2s_reconstruct(env, diff_run, fu_run, tmp_path):
     assert other.sdf is None and not torch.equal(other.latents, res.latents)
 
 
+def test_reconstruct_step_is_redone_once_its_diffusion_run_moves_on(env, diff_run, tmp_path):
+    """A pipeline's reconstruction records the checkpoints it sampled with: after the diffusion run resumes to
+    more steps (here: in an earlier, interrupted pipeline call), the step is pending again, not done."""
+    import shutil
+
+    from t2s_train.steps import RECONSTRUCT
+
+    run_dir = tmp_path / "diff"
+    shutil.copytree(diff_run, run_dir)
+    cfg = RECONSTRUCT.build({"store": env["store"], "diffusion": run_dir, "out": tmp_path / "r.zarr", "touches": 1,
+                             "split": "all", "steps": 2, "previews": 0, "device": "cpu", "limit": 1})
+    assert RECONSTRUCT.state(cfg).state == "pending"
+    RECONSTRUCT.run(cfg, None, None)
+    assert RECONSTRUCT.state(cfg).state == "done", RECONSTRUCT.state(cfg)
+    shutil.copy(run_dir / "step-000000002.ckpt", run_dir / "step-000000004.ckpt")  # the run, resumed
+    st = RECONSTRUCT.state(cfg)
+    assert st.state == "pending" and "other checkpoints" in st.detail
+    RECONSTRUCT.run(cfg, None, None)
+    assert RECONSTRUCT.state(cfg).state == "done"
+
+
 def test_random_actions_are_drawn_per_object_and_reproduce_the_pipeline(env, diff_run, fu_run, tmp_path):
     """actions="random" (the paper's ablation protocol): distinct actions per object, seeded by (seed, id),
     stored per row; each row equals the pipeline given that object's own actions."""

@@ -129,6 +129,20 @@ def test_trainer_ema_checkpoint_and_resume(tmp_path):
     assert torch.equal(ck2["model"]["weight"], w) and torch.equal(ck2["ema"]["weight"], ck["ema"]["weight"])
 
 
+def test_ema_turned_on_at_resume_starts_at_the_loaded_weights(tmp_path):
+    """A run resumed with the EMA on (its config.json edited) averages from the resumed weights, not from the
+    random initialisation: s5 = ½ w4 + ½ w5, s6 = ½ s5 + ½ w6."""
+    out = tmp_path / "c"
+    fit(ToyConfig(out=out, steps=4))
+    doc = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**doc, "ema": 0.5}))
+    res = fit(ToyConfig(out=out, steps=6, ema=0.5, ckpt_every=1))
+    assert res.resumed_from == 4
+    w = {k: weights(out, f"step-{k:09d}.ckpt")["model"]["weight"] for k in (4, 5, 6)}
+    s5 = 0.5 * w[4] + 0.5 * w[5]
+    torch.testing.assert_close(weights(out)["ema"]["weight"], 0.5 * s5 + 0.5 * w[6], rtol=1e-6, atol=1e-7)
+
+
 def test_keep_last_and_best(tmp_path):
     res = fit(ToyConfig(out=tmp_path / "r", steps=8, keep_last=2))
     names = sorted(p.name for p in res.out.glob("*.ckpt"))

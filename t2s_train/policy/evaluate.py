@@ -100,6 +100,15 @@ class PolicyEvalResult:
     summary: dict[str, Any]
 
 
+def input_checkpoints(cfg: "PolicyEvalConfig") -> dict[str, str | None]:
+    """The checkpoint files the evaluation read (a run folder: its latest); a pipeline redoes it when one moved on."""
+    from t2s_data.runfolder import checkpoint_files
+
+    runs = {f"diffusion{i}": d for i, d in enumerate(cfg.diffusion)}
+    return checkpoint_files({**runs, "policy_run": cfg.policy_run, "contrastive": cfg.contrastive,
+                             "vqvae": cfg.vqvae, "fusion": cfg.fusion})
+
+
 def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> PolicyEvalResult:
     """Roll out every policy on every object of every diffusion's mode; write the report into ``cfg.out``."""
     from ..checkpoint import resolve_device
@@ -166,7 +175,7 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
         tc = qpay.get("train_config", {})
         trained_on = {"diffusion": qpay.get("diffusion"), "mode": qpay.get("mode"),
                       "reward": tc.get("reward", "ldiff"), "fusion": tc.get("fusion")}
-    summary = {"config": cfg.to_dict(), "objects": len(objs), "modes": modes, "unit": recons[0].unit(),
+    summary = {"config": cfg.to_dict(), "checkpoints": input_checkpoints(cfg), "objects": len(objs), "modes": modes, "unit": recons[0].unit(),
                "state_encoder": recons[0].encoder_desc if q_net is not None else None,
                "policy_run": None if qpay is None else qpay["path"],
                "policy_trained_on": trained_on,
