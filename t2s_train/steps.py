@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 from t2s_data.pipeline import (Opt, Resource, StepKind, StepState, data_stage_kind, data_stage_state,
                                options_from_dataclass, resolve, store_attrs, store_loc)
-from t2s_data.runfolder import latest_checkpoint, list_checkpoints, sha256_file
+from t2s_data.runfolder import CKPT_RE, latest_checkpoint, list_checkpoints, sha256_file
 
 # ---------------------------------------------------------------------------------------------------
 # Training runs
@@ -118,7 +118,12 @@ def _store(cfg: Any, *stages: str) -> list[Resource]:
 
 
 def _run(path: Any) -> list[Resource]:
-    return [Resource("run", Path(path))] if path is not None else []
+    """A run folder, or one checkpoint of it (``runs/x/step-000001000.ckpt``: the run ``runs/x`` an earlier
+    training step produces, so that a file of a run not trained yet orders the steps as its folder does)."""
+    if path is None:
+        return []
+    p = Path(path)
+    return [Resource("run", p.parent if CKPT_RE.match(p.name) else p)]
 
 
 def _touch(cfg: Any, mode: str = "grasp") -> list[Resource]:

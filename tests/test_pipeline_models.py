@@ -39,19 +39,34 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
         assert k in kinds, k
     sdf = p.steps[0].config
     assert "parametric" in sdf.data.categories and sdf.data.limit >= 1000
-    diff = {s.config.mode: s.config for s in p.steps if s.kind.name == "train-diffusion"}
+    diff = {s.config.mode: s.config for s in p.steps if s.kind.name == "train-diffusion"
+            and "ablation" not in str(s.config.out)}
     assert sorted(diff) == ["T", "TV"]
     # the settings measured on this protocol (docs/models.md, "On the CPU protocol"): the touch grid, lr 1e-3
     assert {(c.conditioning, c.lr, c.warmup_steps) for c in diff.values()} == {("hybrid", 1e-3, 100)}
     assert (diff["T"].steps, diff["TV"].steps) == (3800, 2000)
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
-    assert sum(c.fusion is None for c in recon) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
+    main = [c for c in recon if "abl-" not in c.out.name]
+    assert sum(c.fusion is None for c in main) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
     assert {c.actions for c in recon} == {"random"} and {c.touches for c in recon} == {0, 1, 5}
     assert {c.guidance for c in recon} == {2.0}  # measured: CD(5) 19.9 -> 16.7 (T) with s = 2
     cond = [s.config.eval for s in p.steps if s.kind.name == "eval-condition"]  # held-out loss vs null, T and TV
     assert [c.diffusion.name for c in cond] == ["diffusion-T", "diffusion-TV"]
     assert all(c.split == "val,test" and 5 in c.grasps for c in cond)
     assert len(p.steps[-1].config.condition) == 2
+    # the paper's ablation rows, each a trained model at one budget; the T row is diffusion-T's checkpoint at it
+    abl = [s.config for s in p.steps if s.kind.name == "train-diffusion" and "ablation" in str(s.config.out)]
+    assert sorted((c.mode, c.touch_encoder is not None, c.view_encoder is not None) for c in abl) == \
+        [("T", True, False), ("TV", True, False), ("V", False, False), ("V", False, True)]
+    assert {c.steps for c in abl} == {p.vars["ablation_steps"]}
+    assert p.vars["ablation_ckpt"] == f"step-{p.vars['ablation_steps']:09d}.ckpt"
+    table = next(s.config for s in p.steps if s.kind.name == "eval-ablation")
+    assert table.rows == ("T", "T + CL", "T + CL + F", "V", "V + CL", "TV")
+    by_out = {str(s.config.out): s.config for s in p.steps if s.kind.name == "reconstruct"}
+    t_row = next(c for o, c in by_out.items() if o.endswith("abl-T.zarr"))
+    assert t_row.diffusion.name == p.vars["ablation_ckpt"] and t_row.diffusion.parent.name == "diffusion-T"
+    assert {c.touches for o, c in by_out.items() if "abl-V" in o} == {0}
+    assert p.steps[-1].config.ablation == table.out
     assert {st.state for _, st in status(p)} == {"pending"}
 
 
