@@ -84,6 +84,8 @@ class TrainingOptions:
     precision: str = option("fp32", "autocast of the forward pass (fp16 adds a gradient scaler)", PRECISIONS)
     ema: float = option(0.0, "decay of an exponential moving average of the weights (e.g. 0.999), used for sampling "
                               "and evaluation; 0 = none")
+    ema_warmup: bool = option(False, "EMA decay min(ema, (1 + n) / (10 + n)) after n updates (as diffusers' EMAModel): "
+                                     "a short run's average forgets the random initialisation")
     grad_clip: float = option(0.0, "clip the global gradient norm to this; 0 = no clipping")
     grad_accum: int = option(1, "micro-batches per optimiser step (each batch is split into this many)")
     warmup_steps: int = option(0, "linear learning-rate warm-up over the first N steps")
@@ -144,16 +146,21 @@ class EMA:
     ``shadow ← decay · shadow + (1 − decay) · weight`` after every optimiser step (the shadow starts
     at the initial weights). Integer buffers (counters) are copied."""
 
-    def __init__(self, model: nn.Module, decay: float):
-        self.decay = float(decay)
+    def __init__(self, model: nn.Module, decay: float, warmup: bool = False):
+        self.decay, self.warmup = float(decay), bool(warmup)
         self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
 
+    def decay_at(self, updates: int) -> float:
+        """The decay of update number ``updates`` (0-based): ``decay``, or with warm-up min(decay, (1 + n) / (10 + n))."""
+        return min(self.decay, (1.0 + updates) / (10.0 + updates)) if self.warmup else self.decay
+
     @torch.no_grad()
-    def update(self, model: nn.Module) -> None:
+    def update(self, model: nn.Module, updates: int = 0) -> None:
+        d = self.decay_at(updates)
         for k, v in model.state_dict().items():
             s = self.shadow[k]
             if v.is_floating_point():
-                s.mul_(self.decay).add_(v.detach().to(s.dtype), alpha=1.0 - self.decay)
+                s.mul_(d).add_(v.detach().to(s.dtype), alpha=1.0 - d)
             else:
                 s.copy_(v)
 
@@ -392,7 +399,7 @@ class Trainer:
         else:
             opt.step()
         if self.ema is not None:
-            self.ema.update(self.model)
+            self.ema.update(self.model, step)
         metrics.setdefault("loss", float(total / parts))
         if lr is not None:
             metrics.setdefault("lr", lr)
@@ -477,7 +484,7 @@ class Trainer:
         if self.opt("precision", "fp32") == "fp16":
             self.scaler = torch.amp.GradScaler(device.type)
         if float(self.opt("ema", 0.0) or 0.0) > 0:
-            self.ema = EMA(self.model, float(cfg.ema))
+            self.ema = EMA(self.model, float(cfg.ema), bool(self.opt("ema_warmup", False)))
         step = 0
         for group in self.optimizer.param_groups:  # the schedule's reference (saved with the optimiser)
             group.setdefault("initial_lr", group["lr"])

@@ -44,7 +44,8 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     assert sorted(diff) == ["T", "TV"]
     # the settings measured on this protocol (docs/models.md, "On the CPU protocol"): the touch grid, lr 1e-3
     assert {(c.conditioning, c.lr, c.warmup_steps) for c in diff.values()} == {("hybrid", 1e-3, 100)}
-    assert (diff["T"].steps, diff["TV"].steps) == (3800, 2000)
+    assert (diff["T"].steps, diff["TV"].steps) == (5000, 2000)
+    assert (diff["T"].ema, diff["T"].ema_warmup, diff["T"].precision) == (0.999, True, "bf16")
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     main = [c for c in recon if "abl-" not in c.out.name]
     assert sum(c.fusion is None for c in main) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
@@ -59,6 +60,9 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     assert sorted((c.mode, c.touch_encoder is not None, c.view_encoder is not None) for c in abl) == \
         [("T", True, False), ("TV", True, False), ("V", False, False), ("V", False, True)]
     assert {c.steps for c in abl} == {p.vars["ablation_steps"]}
+    # every row trains as the T row's run did (its checkpoint at ablation_steps stands for that row)
+    assert {(c.lr, c.warmup_steps, c.ema, c.ema_warmup, c.precision) for c in abl} == \
+        {(diff["T"].lr, diff["T"].warmup_steps, diff["T"].ema, diff["T"].ema_warmup, diff["T"].precision)}
     assert p.vars["ablation_ckpt"] == f"step-{p.vars['ablation_steps']:09d}.ckpt"
     table = next(s.config for s in p.steps if s.kind.name == "eval-ablation")
     assert table.rows == ("T", "T + CL", "T + CL + F", "V", "V + CL", "TV")

@@ -113,6 +113,24 @@ def test_ema_is_the_closed_form_average():
     torch.testing.assert_close(m.weight.detach(), hist[-1])  # own weights back
 
 
+def test_ema_warmup_forgets_the_initial_weights():
+    """With warm-up the n-th update (0-based) uses d_n = min(d, (1 + n) / (10 + n)): d_0 = 0.1, so after
+    k updates the initial weights keep Π d_n of the average (≈ 10 / (10 + k) for a large d), not d^k."""
+    m = torch.nn.Linear(3, 2)
+    ema = EMA(m, 0.999, warmup=True)
+    assert [ema.decay_at(n) for n in (0, 1, 90)] == [0.1, 2 / 11, 91 / 100] and ema.decay_at(10 ** 6) == 0.999
+    want = m.weight.detach().clone()
+    for n in range(30):
+        with torch.no_grad():
+            m.weight.add_(0.05 * (n + 1))
+        ema.update(m, n)
+        d = min(0.999, (1 + n) / (10 + n))
+        want = d * want + (1 - d) * m.weight.detach()
+    torch.testing.assert_close(ema.shadow["weight"], want, rtol=1e-6, atol=1e-6)
+    cfg = ToyConfig(out=Path("unused"), ema=0.999, ema_warmup=True)
+    assert cfg.ema_warmup and "ema_warmup" in cfg.identity()  # a resumed run keeps its EMA rule
+
+
 def test_trainer_ema_checkpoint_and_resume(tmp_path):
     cfg = ToyConfig(out=tmp_path / "a", ema=0.5)
     res = fit(cfg)
