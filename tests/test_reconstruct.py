@@ -242,6 +242,13 @@ def test_touch_encoder_initialises_diffusion_and_mismatches_are_refused(env, cl_
     assert tuned.step == 3
     moved = load_run(tmp_path / "f").model.encoders["touch"].state_dict()
     assert any(not torch.equal(moved[k], v) for k, v in cl.touch.state_dict().items())  # --finetune-encoder
+    # the CPU protocol's ablation row T + CL: the touch grid beside the contrastive tokens, EMA with warm-up, bf16
+    hyb = run(dcfg(tmp_path / "h", mode="T", touch_encoder=cl_run, steps=3, conditioning="hybrid", ema=0.999,
+                   ema_warmup=True, precision="bf16"))
+    ck = load_checkpoint(hyb.checkpoint)
+    assert hyb.step == 3 and ck["touch_encoder"] == str(cl_run) and "ema" in ck
+    for k, v in cl.touch.state_dict().items():  # the EMA of a fixed encoder is the encoder
+        torch.testing.assert_close(ck["ema"][f"encoders.touch.{k}"].float(), v.float())
 
 
 def test_contrastive_names_missing_latents(tmp_path, env):
