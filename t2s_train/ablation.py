@@ -201,16 +201,9 @@ def summary_path(cd_dir: Path) -> Path:
 
 def table_inputs(cfg: AblationTableConfig) -> list[list[str]]:
     """What the table is made of: (label, content hash of the row's cd summary); the step reruns when it changes."""
-    import hashlib
+    from .report import _fingerprint_file
 
-    out = []
-    for label, d in zip(cfg.rows, cfg.cd):
-        try:
-            digest = hashlib.sha256(summary_path(d).read_bytes()).hexdigest()[:16]
-        except OSError:
-            digest = ""
-        out.append([label, digest])
-    return out
+    return [[label, _fingerprint_file(summary_path(d))] for label, d in zip(cfg.rows, cfg.cd)]
 
 
 def _run_config(diffusion: Path) -> dict[str, Any]:
