@@ -45,7 +45,10 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     # the settings measured on this protocol (docs/models.md, "On the CPU protocol"): the touch grid, lr 1e-3
     assert {(c.conditioning, c.lr, c.warmup_steps) for c in diff.values()} == {("hybrid", 1e-3, 100)}
     assert (diff["T"].steps, diff["TV"].steps) == (5000, 2000)
-    assert (diff["T"].ema, diff["T"].ema_warmup, diff["T"].precision) == (0.999, True, "bf16")
+    assert {(c.ema, c.ema_warmup, c.precision) for c in diff.values()} == {(0.999, True, "bf16")}
+    # TV is the paper's full model: both condition encoders start from the contrastive runs (Eq. 3)
+    assert (diff["TV"].touch_encoder.name, diff["TV"].view_encoder.name) == ("contrastive", "contrastive-view")
+    assert diff["T"].touch_encoder is None and diff["T"].view_encoder is None
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     main = [c for c in recon if "abl-" not in c.out.name]
     assert sum(c.fusion is None for c in main) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
@@ -58,7 +61,7 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     # the paper's ablation rows, each a trained model at one budget; the T row is diffusion-T's checkpoint at it
     abl = [s.config for s in p.steps if s.kind.name == "train-diffusion" and "ablation" in str(s.config.out)]
     assert sorted((c.mode, c.touch_encoder is not None, c.view_encoder is not None) for c in abl) == \
-        [("T", True, False), ("TV", True, False), ("V", False, False), ("V", False, True)]
+        [("T", True, False), ("V", False, False), ("V", False, True)]
     assert {c.steps for c in abl} == {p.vars["ablation_steps"]}
     # every row trains as the T row's run did (its checkpoint at ablation_steps stands for that row)
     assert {(c.lr, c.warmup_steps, c.ema, c.ema_warmup, c.precision) for c in abl} == \
@@ -69,6 +72,11 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     by_out = {str(s.config.out): s.config for s in p.steps if s.kind.name == "reconstruct"}
     t_row = next(c for o, c in by_out.items() if o.endswith("abl-T.zarr"))
     assert t_row.diffusion.name == p.vars["ablation_ckpt"] and t_row.diffusion.parent.name == "diffusion-T"
+    tv_row = next(c for o, c in by_out.items() if o.endswith("abl-TV.zarr"))  # T + V + CL + F: diffusion-TV's
+    assert tv_row.diffusion.name == p.vars["ablation_ckpt"] and tv_row.diffusion.parent.name == "diffusion-TV"
+    assert tv_row.fusion is not None and tv_row.touches == 5
+    # a checkpoint of their cadence stands for the T and TV rows (kept: keep_last 0)
+    assert all(p.vars["ablation_steps"] % c.ckpt_every == 0 and c.keep_last == 0 for c in diff.values())
     assert {c.touches for o, c in by_out.items() if "abl-V" in o} == {0}
     assert p.steps[-1].config.ablation == table.out
     assert {st.state for _, st in status(p)} == {"pending"}

@@ -30,7 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from t2s_data.stages.touch import MODES as TOUCH_MODES
-from t2s_data.tactile import object_scale, require_touches, tactile_images
+from t2s_data.tactile import object_scale, render_touches, require_touches, stored_touches
 
 from ..data import even_picks
 from ..errors import CheckpointError, ConfigError, StoreError
@@ -164,7 +164,9 @@ class TouchSet:
     ``images[k]`` (…, 3, S, S) uint8 and ``points[k]`` (…, K, 3) float32 (GT patch, sensor frame, sim
     metres) take an int, a slice or an index array; ``where`` (n, 3) int64 is (object, action,
     finger) of each touch, in object then (action, finger) order. Only the index is held in memory;
-    the touches of the ``cache_objects`` objects used last are kept (memory does not grow with the store).
+    the stored touches (uint16 depth) of the ``cache_objects`` objects used last are kept (memory does not
+    grow with the store), and only the rows asked for are rendered into tactile images: a batch of 16
+    touches from 16 objects renders 16 images, not every touch of those objects.
     """
 
     def __init__(self, g, mode: str, where: np.ndarray, cache_objects: int = 64):
@@ -178,8 +180,8 @@ class TouchSet:
     def __len__(self) -> int:
         return len(self.where)
 
-    def _object(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(images, points) of object i's valid touches (computed once while it stays in the cache)."""
+    def _object(self, i: int) -> tuple[tuple[str, np.ndarray], np.ndarray]:
+        """((kind, stored touches), points) of object i's valid touches (read once while it stays in the cache)."""
         from ..charts import world_to_sensor
 
         if i in self._cache:
@@ -187,20 +189,24 @@ class TouchSet:
             return self._cache[i]
         g, grp = self.g, self.g[f"touch/{self.mode}"]
         m = np.asarray(grp["status"][i]) == 2
-        images = tactile_images(g, self.mode, i, m)
+        raw = stored_touches(g, self.mode, i, m)
         pts = np.asarray(grp["points"][i])[m]
         loc = world_to_sensor(pts, np.asarray(grp["sensor_pos"][i])[m], np.asarray(grp["sensor_rot"][i])[m],
                               object_scale(g, i)).astype(np.float32)
         while len(self._cache) >= self.cache_objects:
             self._cache.pop(next(iter(self._cache)))
-        self._cache[i] = (images, loc)
-        return images, loc
+        self._cache[i] = (raw, loc)
+        return raw, loc
 
     def rows(self, which: int, idx) -> np.ndarray:
         ks = np.arange(len(self))[idx]
         single = np.ndim(ks) == 0
         ks = np.atleast_1d(ks)
-        parts = [self._object(int(self.where[k, 0]))[which][k - self._first[int(self.where[k, 0])]] for k in ks]
+        parts = []
+        for k in ks:
+            o = int(self.where[k, 0])
+            data, r = self._object(o)[which], k - self._first[o]
+            parts.append(render_touches(data[0], data[1][r:r + 1])[0] if which == 0 else data[r])
         if not parts:
             shape = (0, 3, 121, 121) if which == 0 else (0, 1, 3)
             return np.zeros(shape, np.uint8 if which == 0 else np.float32)
