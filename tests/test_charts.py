@@ -193,6 +193,28 @@ def touch_run(touch_store, tmp_path_factory):
     return out, cfg
 
 
+def test_touch_rows_render_on_demand_the_images_of_the_whole_object(touch_store):
+    """TouchSet keeps the stored depth and renders only the rows asked for: the images equal those of
+    tactile_images over each whole object, picked in the set's (object, action, finger) order, however
+    the rows are asked for (one, a slice, shuffled indices across objects) and with a one-object cache."""
+    from t2s_data.store import open_store
+    from t2s_data.tactile import tactile_images
+    from t2s_train.recipes.touchcnn import load_touches
+
+    g = open_store(touch_store, "r")
+    ts = load_touches(touch_store, "all", cache_objects=1)
+    status = g["touch/grasp/status"]
+    objs = sorted(set(ts.where[:, 0].tolist()))
+    assert len(objs) >= 2
+    ref = np.concatenate([tactile_images(g, "grasp", o, np.asarray(status[o]) == 2) for o in objs])
+    assert ref.shape == (len(ts), 3, 121, 121) and ref.std() > 0
+    np.testing.assert_array_equal(ts.images[3], ref[3])
+    np.testing.assert_array_equal(ts.images[2:9], ref[2:9])
+    perm = np.random.default_rng(0).permutation(len(ts))[:24]
+    np.testing.assert_array_equal(ts.images[perm], ref[perm])
+    assert ts.points[perm].shape == (24, *ts.points[0].shape)
+
+
 def test_recipe_resumes(touch_run):
     from dataclasses import replace
 
