@@ -65,6 +65,11 @@ def cli_boundary(kept: str) -> Callable:
             try:
                 return fn(*args, **kwargs)
             except KeyboardInterrupt:
+                import logging
+
+                # zarr's reads still queued on its event loop fail as the interpreter shuts down; asyncio would
+                # log each as "Task exception was never retrieved" under the message below
+                logging.getLogger("asyncio").setLevel(logging.CRITICAL)
                 console.print(f"[yellow]interrupted[/]: {kept}; rerun the same command to resume")
                 raise typer.Exit(130)
             except T2SError as exc:
