@@ -51,13 +51,14 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     assert diff["T"].touch_encoder is None and diff["T"].view_encoder is None
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     main = [c for c in recon if "abl-" not in c.out.name]
-    assert sum(c.fusion is None for c in main) == 6  # T and TV after 0 / 1 / 5 grasps, no fusion
+    assert sum(c.fusion is None for c in main) == 5  # T after 0 / 1 / 5 grasps and TV after 0 / 5, no fusion
+    assert [c.touches for c in main if c.fusion is not None] == [5]  # the fusion decoder's bar: a lower CD(5)
     assert {c.actions for c in recon} == {"random"} and {c.touches for c in recon} == {0, 1, 5}
     assert {c.guidance for c in recon} == {2.0}  # measured: CD(5) 19.9 -> 16.7 (T) with s = 2
     cond = [s.config.eval for s in p.steps if s.kind.name == "eval-condition"]  # held-out loss vs null, T and TV
-    assert [c.diffusion.name for c in cond] == ["diffusion-T", "diffusion-TV"]
+    assert [c.diffusion.name for c in cond] == ["diffusion-T"]
     assert all(c.split == "val,test" and 5 in c.grasps for c in cond)
-    assert len(p.steps[-1].config.condition) == 2
+    assert len(p.steps[-1].config.condition) == 1
     # the paper's ablation rows, each a trained model at one budget; the T row is diffusion-T's checkpoint at it
     abl = [s.config for s in p.steps if s.kind.name == "train-diffusion" and "ablation" in str(s.config.out)]
     assert sorted((c.mode, c.touch_encoder is not None, c.view_encoder is not None) for c in abl) == \
