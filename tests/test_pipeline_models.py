@@ -51,7 +51,7 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     assert diff["T"].touch_encoder is None and diff["T"].view_encoder is None
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     main = [c for c in recon if "abl-" not in c.out.name]
-    assert sum(c.fusion is None for c in main) == 5  # T after 0 / 1 / 5 grasps and TV after 0 / 5, no fusion
+    assert sum(c.fusion is None for c in main) == 4  # T after 0 / 1 / 5 grasps and TV after 0 (its bar), no fusion
     assert [c.touches for c in main if c.fusion is not None] == [5]  # the fusion decoder's bar: a lower CD(5)
     assert {c.actions for c in recon} == {"random"} and {c.touches for c in recon} == {0, 1, 5}
     assert {c.guidance for c in recon} == {2.0}  # measured: CD(5) 19.9 -> 16.7 (T) with s = 2
