@@ -202,14 +202,18 @@ class TouchSet:
         ks = np.arange(len(self))[idx]
         single = np.ndim(ks) == 0
         ks = np.atleast_1d(ks)
-        parts = []
-        for k in ks:
-            o = int(self.where[k, 0])
-            data, r = self._object(o)[which], k - self._first[o]
-            parts.append(render_touches(data[0], data[1][r:r + 1])[0] if which == 0 else data[r])
-        if not parts:
+        if not len(ks):
             shape = (0, 3, 121, 121) if which == 0 else (0, 1, 3)
             return np.zeros(shape, np.uint8 if which == 0 else np.float32)
+        objs = self.where[ks, 0]
+        rs = ks - np.asarray([self._first[int(o)] for o in objs])
+        parts = [None] * len(ks)
+        for o in dict.fromkeys(objs.tolist()):  # each object's rows in one read and one render call
+            sel = np.flatnonzero(objs == o)
+            data = self._object(o)[which]
+            got = render_touches(data[0], data[1][rs[sel]]) if which == 0 else data[rs[sel]]
+            for q, row in zip(sel, got):
+                parts[q] = row
         out = np.stack(parts)
         return out[0] if single else out
 
