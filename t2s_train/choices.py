@@ -8,6 +8,7 @@ from t2s_data.choices import FRAMES as PRED_FRAMES  # the frame of mesh / point-
 from t2s_data.choices import choice  # noqa: F401  (re-exported: the annotation of an enumerated option)
 
 TOUCH_POINTS = ("charts", "oracle")  # fusion / refinement input: predicted charts, or GT patches (an oracle)
+INFERENCE_PRECISIONS = ("fp32", "bf16")  # sampling / decoding: fp32, or bf16 autocast (t2s_train.inference)
 STARTS = ("noise", "target")  # where a policy reconstruction's denoising starts (t2s_train.policy.env)
 REWARDS = ("ldiff", "cd")  # the policy's reward: Eq. 5 on L_diff, or the relative Chamfer drop
 ACTION_CHOICES = ("first", "spread", "random")  # t2s-reconstruct --actions (random: seeded per object)

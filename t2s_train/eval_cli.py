@@ -17,7 +17,8 @@ from ._cli_util import (
 )
 from t2s_data.cli_common import version_option
 
-from .choices import ACTION_CHOICES, CD_UNITS, GT_POINTS, METRIC_FRAMES, METRICS, PRED_FRAMES, STARTS, TOUCH_POINTS, choice
+from .choices import (ACTION_CHOICES, CD_UNITS, GT_POINTS, INFERENCE_PRECISIONS, METRIC_FRAMES, METRICS, PRED_FRAMES,
+                      STARTS, TOUCH_POINTS, choice)
 
 app = typer.Typer(no_args_is_help=True, help="Evaluate reconstructions and policies.")
 
@@ -275,6 +276,9 @@ def policy(
     split: str = typer.Option("val,test", "--split", help="objects evaluated (comma list of train, val, test, all)"),
     limit: Optional[int] = typer.Option(None, "--limit", help="first N objects of the split only"),
     sample_steps: int = typer.Option(10, "--sample-steps", help="DDIM steps per reconstruction"),
+    precision: choice(INFERENCE_PRECISIONS) = typer.Option("fp32", "--precision",
+                                                   help="sampling and decoding: fp32, or bf16 autocast (faster on "
+                                                        "CPUs with bf16 support; the rewards' L_diff stays fp32)"),
     start: choice(STARTS) = typer.Option("noise", "--start",
                               help="where each reconstruction's denoising starts: noise (the target is unknown at test "
                                    "time) or target (its stored latent noised to --start-t, as the policy trains)"),
@@ -309,7 +313,8 @@ def policy(
                            contrastive.expanduser().absolute() if contrastive else None,
                            vqvae.expanduser().absolute() if vqvae else None, split, limit,
                            {"sample_steps": sample_steps, "points": points, "draws": draws, "seed": seed,
-                            "touch_points": touch_points, "start": start, "start_t": start_t}, seed,
+                            "touch_points": touch_points, "start": start, "start_t": start_t,
+                            "precision": precision}, seed,
                            gallery, device, simulate_config(simulate_missing, touch_cnn, ground_truth_charts),
                            fusion.expanduser().absolute() if fusion else None)
     res = run(cfg, progress=functools.partial(progress_bar, "policy rollouts"))

@@ -32,6 +32,8 @@ ablation and the report) use this pipeline; the functions below are its parts.
 
 from __future__ import annotations
 
+import functools
+
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +42,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from .choices import INFERENCE_PRECISIONS
 from .errors import CheckpointError, ConfigError, StoreError
 from .models.latent_diffusion import MODES
 
@@ -75,10 +78,22 @@ def touch_fingers(model_config: dict[str, Any]) -> int | None:
 # ---------------------------------------------------------------------------------------------------
 # Sampling
 # ---------------------------------------------------------------------------------------------------
+def inference_autocast(device: torch.device | str, precision: str = "fp32"):
+    """The context of a forward pass at ``precision`` (INFERENCE_PRECISIONS): none for fp32, else autocast.
+    On the 2-core CPU host bf16 runs the tiny UNet 1.6× and the VQ-VAE decoder 1.9× faster (docs/models.md)."""
+    import contextlib
+
+    if precision not in INFERENCE_PRECISIONS:
+        raise ConfigError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {precision!r}")
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+
+
 @torch.no_grad()
 def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, steps: int = 100,
            guidance: float = 1.0, eta: float = 0.0, seed: int | None = 0, generator: torch.Generator | None = None,
-           x_T: torch.Tensor | None = None, start_t: int | None = None) -> torch.Tensor:
+           x_T: torch.Tensor | None = None, start_t: int | None = None, precision: str = "fp32") -> torch.Tensor:
     """DDIM samples (B, C, r, r, r) float32 in the VQ-VAE's latent units (the store's `latent`), on the model's device.
 
     cond : {source: batch} of the model's mode (touch: (B, K, 25, 4) token-ready charts, e.g. from
@@ -88,11 +103,14 @@ def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, 
     100–200, η = 0). Draws come from ``generator``, else from a CPU generator seeded with ``seed``
     (None: no generator); ``x_T`` (B, C, r, r, r), when given, is the initial noise (not drawn), in the
     model's scaled units; with ``start_t`` it is x at ``diffusion.start_timestep(…, start_t)`` and the
-    chain starts there (partial denoising of a noised latent).
+    chain starts there (partial denoising of a noised latent). ``precision``: the network's
+    evaluations (``inference_autocast``); ε is returned in float32 to the DDIM update.
     """
     from .diffusion import classifier_free_guidance, ddim_sample
 
     p = next(model.parameters())
+    amp = functools.partial(inference_autocast, p.device, precision)
+    inference_autocast(p.device, precision)  # an unknown precision fails before any work
     gen = generator if generator is not None else (None if seed is None else torch.Generator().manual_seed(seed))
     ctx = None
     if cond is not None:
@@ -104,12 +122,13 @@ def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, 
     shape = tuple(x_T.shape) if x_T is not None else (n, model.latent_channels) + (model.unet.config.latent_size,) * 3
 
     def eps_fn(x, t):
-        if ctx is None:
-            return model(x, t, None)
-        e_c = model(x, t, ctx)
-        if guidance == 1.0:
-            return e_c
-        return classifier_free_guidance(model(x, t, None), e_c, guidance)
+        with amp():
+            if ctx is None:
+                return model(x, t, None).float()
+            e_c = model(x, t, ctx).float()
+            if guidance == 1.0:
+                return e_c
+            return classifier_free_guidance(model(x, t, None).float(), e_c, guidance)
 
     z = ddim_sample(eps_fn, shape, scheduler, steps, eta=eta, generator=gen, device=p.device, dtype=p.dtype,
                     x_T=None if x_T is None else x_T.to(p.device), start_t=start_t)
@@ -279,6 +298,7 @@ class Touch2ShapePipeline:
         self.diffusion_payload = dict(diffusion_payload or {})
         self.fusion_payload = dict(fusion_payload or {})
         self.vqvae_path = vqvae_path
+        self.precision = "fp32"  # of sample() and decode() (INFERENCE_PRECISIONS); set it after building
 
     @classmethod
     def from_runs(cls, diffusion, fusion: Path | None = None, vqvae: Path | None = None,
@@ -428,7 +448,7 @@ class Touch2ShapePipeline:
                x_T: torch.Tensor | None = None, start_t: int | None = None) -> torch.Tensor:
         """DDIM latents (B, C, r, r, r) of a raw condition (``sample``)."""
         return sample(self.diffusion, self.scheduler, cond, steps=steps, guidance=guidance, eta=eta, seed=seed,
-                      generator=generator, x_T=x_T, start_t=start_t)
+                      generator=generator, x_T=x_T, start_t=start_t, precision=self.precision)
 
     @staticmethod
     def chart_points(charts, actions, seed: int = 0) -> list[np.ndarray]:
@@ -469,7 +489,7 @@ class Touch2ShapePipeline:
             origin, voxel = grid if grid is not None else ((-1.0, -1.0, -1.0), None)
             z = refine_latent(dec, z, touch_points, origin, voxel, steps=refine.steps, lr=refine.lr,
                               prior=refine.prior, occupancy=occ, seed=refine_seed)
-        with torch.no_grad():
+        with torch.no_grad(), inference_autocast(self.device, self.precision):
             return decode_with(dec, z.to(self.device), occ).float().cpu().numpy()
 
     def __call__(self, charts=None, view=None, actions=None, steps: int = 50, guidance: float = 1.0,

@@ -38,7 +38,7 @@ from t2s_data.cli_common import version_option
 
 from t2s_data.choices import TOUCH_MODES
 
-from .choices import ACTION_CHOICES, TOUCH_POINTS, choice
+from .choices import ACTION_CHOICES, INFERENCE_PRECISIONS, TOUCH_POINTS, choice
 from .errors import ConfigError, StoreError
 
 log = logging.getLogger(__name__)
@@ -68,11 +68,14 @@ class ReconstructConfig:
     refine_prior: float = 1.0
     touch_points: str = "charts"  # data.TOUCH_POINTS: fusion / refinement input; "oracle" = GT contact patches
     touch_mode: str | None = None  # TOUCH_MODES: grasps (`charts`) or pokes (`charts_poke`); None = the diffusion's
+    precision: str = "fp32"  # INFERENCE_PRECISIONS: the UNet's and the decoder's forward passes (bf16: autocast)
 
     def validate(self) -> None:
         from .data import check_touch_mode, check_touch_points
 
         check_touch_points(self.touch_points)
+        if self.precision not in INFERENCE_PRECISIONS:
+            raise ConfigError(f"--precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {self.precision!r}")
         if self.touch_mode is not None:
             check_touch_mode(self.touch_mode)
         if self.refine_steps < 0 or self.refine_lr <= 0 or self.refine_prior < 0:
@@ -87,7 +90,10 @@ class ReconstructConfig:
                               f"{self.batch_size}, {self.previews}")
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+        d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+        if d["precision"] == "fp32":  # absent = fp32: the stores written before the option keep their identity
+            del d["precision"]
+        return d
 
 
 @dataclass(frozen=True)
@@ -155,6 +161,7 @@ def run(cfg: ReconstructConfig, progress: Callable[[int], Any] | None = None) ->
 
     d_run = load_run(cfg.diffusion, device, kind="diffusion")
     pipe = Touch2ShapePipeline.from_runs(d_run, cfg.fusion, cfg.vqvae, device)
+    pipe.precision = cfg.precision
     mode, sources, max_grasps, fusion, vq_path = pipe.mode, pipe.sources, pipe.max_grasps, pipe.fusion, pipe.vqvae_path
     origin, voxel, R = grid_of(g)
     touch_mode = pipe.touch_mode
@@ -315,6 +322,9 @@ def reconstruct(
     touch_mode: Optional[choice(TOUCH_MODES)] = typer.Option(
         None, "--touch-mode", help="grasp (`charts`) or poke (`charts_poke`, one chart per poke); default: the "
                                    "touches the diffusion was trained on (another one is refused)"),
+    precision: choice(INFERENCE_PRECISIONS) = typer.Option(
+        "fp32", "--precision", help="the networks' forward passes: fp32, or bf16 autocast (faster on CPUs with bf16 "
+                                    "support; the DDIM update stays fp32)"),
     export_meshes: Annotated[Path | None, typer.Option(
         "--export-meshes", help="also write the reconstructions as meshes (and the given grasps' contact points / "
                                 "charts) to this folder, as `t2s-data export` does")] = None,
@@ -337,7 +347,7 @@ def reconstruct(
                             out.expanduser().absolute(), fusion.expanduser().absolute() if fusion else None,
                             vqvae.expanduser().absolute() if vqvae else None, touches, actions, split, steps,
                             guidance, seed, batch_size, previews, limit, device, force, refine_steps, refine_lr,
-                            refine_prior, touch_points, touch_mode)
+                            refine_prior, touch_points, touch_mode, precision)
     import functools
 
     res = run(cfg, progress=functools.partial(progress_bar, "reconstruct"))

@@ -367,7 +367,7 @@ def _policy_rounds(cfg: Any) -> int | None:
         return None
 
 
-_RECON_OPTS = ("sample_steps", "guidance", "loss_draws", "points", "draws", "batch_size")
+_RECON_OPTS = ("sample_steps", "guidance", "loss_draws", "points", "draws", "batch_size", "precision")
 
 
 def _policy_eval_options() -> dict[str, Opt]:

@@ -624,6 +624,38 @@ def test_pipeline_reproduces_t2s_reconstruct(env, diff_run, fu_run, tmp_path):
     assert other.sdf is None and not torch.equal(other.latents, res.latents)
 
 
+def test_bf16_inference_stays_near_fp32_and_is_recorded(env, diff_run, tmp_path):
+    """--precision bf16: the store holds what the pipeline's bf16 path gives, within bf16's rounding of the
+    fp32 T-SDF (relative L2 < 15 % for this 2-step micro model; the CPU protocol's trained UNet: 0.5 % per ε), and the option is part of the store's config; an unknown one is refused."""
+    import zarr
+
+    from t2s_train.errors import ConfigError
+    from t2s_train.inference import Touch2ShapePipeline, inference_autocast
+    from t2s_train.reconstruct import ReconstructConfig, run
+
+    g = zarr.open_group(str(env["store"]), mode="r")
+    sdfs = {}
+    for prec in ("fp32", "bf16"):
+        out = tmp_path / f"{prec}.zarr"
+        run(ReconstructConfig(env["store"], diff_run, out, touches=3, split="all", steps=3, seed=3, previews=0,
+                              device="cpu", batch_size=1, limit=2, precision=prec))
+        sdfs[prec] = np.asarray(zarr.open_group(str(out), mode="r")["sdf"][:2])
+    a, b = sdfs["fp32"], sdfs["bf16"]
+    rel = float(np.linalg.norm(a - b) / np.linalg.norm(a))
+    assert 0 < rel < 0.15, rel  # bf16 really ran (not bit-identical) and stays close
+    pipe = Touch2ShapePipeline.from_runs(diff_run)
+    pipe.precision = "bf16"
+    res = pipe(charts=g["charts"][1:2], actions=[0, 1, 2], steps=3, seed=3 * 1_000_003 + 1)
+    np.testing.assert_array_equal(res.sdf[0], b[1])
+    cfg = ReconstructConfig(env["store"], diff_run, tmp_path / "x.zarr", precision="bf16")
+    assert cfg.to_dict()["precision"] == "bf16"
+    assert "precision" not in ReconstructConfig(env["store"], diff_run, tmp_path / "x.zarr").to_dict()
+    with pytest.raises(ConfigError, match="precision"):
+        ReconstructConfig(env["store"], diff_run, tmp_path / "x.zarr", precision="fp8").validate()
+    with pytest.raises(ConfigError, match="precision"):
+        inference_autocast("cpu", "fp16")
+
+
 def test_reconstruct_step_is_redone_once_its_diffusion_run_moves_on(env, diff_run, tmp_path):
     """A pipeline's reconstruction records the checkpoints it sampled with: after the diffusion run resumes to
     more steps (here: in an earlier, interrupted pipeline call), the step is pending again, not done."""

@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 import numpy as np
 import torch
 
-from ..choices import REWARDS, STARTS
+from ..choices import INFERENCE_PRECISIONS, REWARDS, STARTS
 from ..errors import CheckpointError, ConfigError, StoreError
 
 if TYPE_CHECKING:
@@ -80,6 +80,7 @@ class ReconSettings:
     touch_points: str = "charts"  # fusion / refinement input (t2s_train.data.TOUCH_POINTS); "oracle" = GT patches
     start: str = "noise"  # z^n from: "noise" (x_T, the target unknown) or "target" (its latent noised to start_t)
     start_t: int = 600  # "target": the timestep the target's latent is noised to before the denoising
+    precision: str = "fp32"  # sampling and decoding (inference.INFERENCE_PRECISIONS; L_diff stays fp32)
 
     def validate(self) -> None:
         from ..data import check_touch_points
@@ -89,6 +90,8 @@ class ReconSettings:
             raise ConfigError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
         if self.start_t < 0:
             raise ConfigError(f"start_t must be ≥ 0, got {self.start_t}")
+        if self.precision not in INFERENCE_PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {self.precision!r}")
         if self.refine_steps < 0:
             raise ConfigError(f"--refine-steps must be ≥ 0, got {self.refine_steps}")
         for k in ("sample_steps", "loss_draws", "points", "draws", "batch_size"):
@@ -96,7 +99,10 @@ class ReconSettings:
                 raise ConfigError(f"--{k.replace('_', '-')} must be ≥ 1, got {getattr(self, k)}")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if d["precision"] == "fp32":  # absent = fp32 (reports and policy runs written before the option)
+            del d["precision"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ReconSettings":
@@ -216,6 +222,7 @@ class Reconstructor:
                 log.warning("the fusion decoder %s was trained on %s; the reconstructions give it %s", fusion,
                             touch_points_label(pipe.fusion_touch_points), touch_points_label(self.settings.touch_points))
         self.pipeline = pipe
+        pipe.precision = self.settings.precision
         self.vqvae, self.fusion = pipe.vqvae, pipe.fusion
         self._gt: dict[int, tuple[list[np.ndarray], Any]] = {}
         self._lat: dict[Key, torch.Tensor] = {}
