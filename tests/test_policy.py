@@ -163,6 +163,31 @@ def test_oracle_is_the_per_step_lower_bound_and_beats_baselines_at_one_grasp(env
         assert all(oracle1 <= r.cds([(i, (a,))])[0] for a in first.values())
 
 
+def test_ldiff_oracle_picks_the_lowest_loss_and_paired_differences_are_per_object(env):
+    """oracle-ldiff: each pick has the lowest L_diff among the untried candidates (recomputed without the
+    cache); ``paired``: mean and s.e. of the per-object ratio differences, computed by hand."""
+    from t2s_train.policy.agents import LdiffOraclePolicy, rollout
+    from t2s_train.policy.evaluate import paired
+
+    r = _recon(env, contrastive=None, need_decoder=False)
+    check = _recon(env, contrastive=None, need_decoder=False, settings={"batch_size": 1})
+    for i in range(2):
+        acts = rollout(LdiffOraclePolicy(), r, i, BUDGET, 0)
+        assert len(set(acts)) == BUDGET
+        for n in range(BUDGET):
+            prev = tuple(acts[:n])
+            cands = [a for a in range(ACTIONS) if a not in prev]
+            loss = check.losses([(i, prev + (a,)) for a in cands])
+            assert loss[cands.index(acts[n])] <= min(loss) + 1e-6 * abs(min(loss)), (i, n)
+    rows = [{"mode": "T", "policy": p, "id": o, "ratio_pct": v}
+            for p, vals in (("random", (50.0, 60.0, 40.0)), ("rl", (45.0, 62.0, 31.0))) for o, v in zip("abc", vals)]
+    (d,) = paired(rows, ["T"], ["random", "rl"])
+    diffs = np.array([-5.0, 2.0, -9.0])
+    assert d["diff_pct"] == pytest.approx(diffs.mean()) and d["objects"] == 3
+    assert d["diff_sem"] == pytest.approx(diffs.std(ddof=1) / np.sqrt(3))
+    assert d["clear"] == (abs(diffs.mean()) > 2 * diffs.std(ddof=1) / np.sqrt(3))
+
+
 # ------------------------------------------------------------------------------------------ training
 def _train_cfg(env, out, epochs, **kw):
     from t2s_train.recipes.policy import PolicyTrainConfig
@@ -276,6 +301,7 @@ def test_cli_train_and_evaluate_policies_write_the_report(env, tmp_path):
     assert len(zero) == 1  # CD with no grasp is shared by every policy
     md = (rep / "index.md").read_text()
     assert "| oracle |" in md and "gallery.png" in md and "L2 Chamfer" in md
+    assert "Paired against random" in md and "rl " in md.split("Paired against random")[1]
     assert "- decoder: the VQ-VAE" in md
     trained = json.loads((rep / "report.json").read_text())["summary"]["policy_trained_on"]
     assert trained["reward"] == "ldiff" and trained["fusion"] is None and trained["mode"] == "T"

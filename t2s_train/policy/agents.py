@@ -15,6 +15,8 @@ name to its class; each ``select``s one untried action of an ``EpisodeState``:
           round(k · A / b) + offset mod A);
 - oracle: greedy on the true CD: scores every untried action from the current set and keeps the
           lowest (ties: the lowest index) — the per-step lower bound among the candidates;
+- oracle-ldiff: greedy on L_diff of the object's true latent (Eq. 5's signal, read with the ground
+          truth): what a policy trained on that reward can at best learn to pick;
 - rl:     the trained Q network, masked argmax.
 """
 
@@ -221,6 +223,20 @@ class OraclePolicy(Policy):
         return int(cands[int(np.argmin(cds))])
 
 
+class LdiffOraclePolicy(Policy):
+    """Greedy on Eq. 5's signal with the ground truth: every untried candidate's L_diff (the object's stored
+    latent under the candidate set's condition, env.Reconstructor.losses) is computed and the lowest kept.
+    Not a test-time policy (it reads the target latent): it bounds what a policy trained on the L_diff
+    reward can learn to choose, as Oracle bounds what the CD can."""
+
+    name = "oracle-ldiff"
+
+    def select(self, st):
+        cands = st.untried
+        losses = st.recon.losses([(st.index, tuple(st.actions) + (a,)) for a in cands])
+        return int(cands[int(np.argmin(losses))])
+
+
 class RLPolicy(Policy):
     """A trained Q network (``t2s-train policy``): masked argmax of Q(s, ·)."""
 
@@ -240,7 +256,7 @@ class RLPolicy(Policy):
 
 
 POLICIES: dict[str, type[Policy]] = {"random": RandomPolicy, "even": EvenPolicy, "oracle": OraclePolicy,
-                                     "rl": RLPolicy}
+                                     "oracle-ldiff": LdiffOraclePolicy, "rl": RLPolicy}
 """Registry of grasp policies by name (``t2s-eval policy --policies``)."""
 
 

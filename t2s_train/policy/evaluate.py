@@ -180,7 +180,8 @@ def run(cfg: PolicyEvalConfig, progress: Callable[[int], Any] | None = None) -> 
                "policy_run": None if qpay is None else qpay["path"],
                "policy_trained_on": trained_on,
                "settings": settings.to_dict(), "seconds_per_policy": timing,
-               "counts": {r.mode: dict(r.counts) for r in recons}, "checks": checks(table, modes)}
+               "counts": {r.mode: dict(r.counts) for r in recons}, "checks": checks(table, modes),
+               "paired": paired(rows, modes, [p.name for p in policies])}
     files = write(out, cfg, recons, objs, rows, table, summary)
     summary["seconds"] = time.perf_counter() - t0
     (out / "report.json").write_text(json.dumps({"summary": summary, "table": table}, indent=2, default=str) + "\n")
@@ -223,6 +224,25 @@ def checks(table, modes) -> dict[str, Any]:
                     out[f"{m}: oracle <= {other}"] = bool(by["oracle"][k] <= by[other][k])
         if "rl" in by and "random" in by:
             out[f"{m}: rl < random"] = bool(by["rl"][k] < by["random"][k])
+    return out
+
+
+def paired(rows, modes, policies, base: str = "random") -> list[dict[str, Any]]:
+    """Per mode and policy ≠ ``base``: the mean over objects of (its ratio − base's ratio) in points, the
+    standard error of that paired difference and the objects it covers — whether a lead is larger than
+    the object-to-object spread (|mean| > 2 sem) or not."""
+    out = []
+    for m in modes:
+        ref = {r["id"]: r["ratio_pct"] for r in rows if r["mode"] == m and r["policy"] == base}
+        for p in policies:
+            if p == base or not ref:
+                continue
+            d = np.asarray([r["ratio_pct"] - ref[r["id"]] for r in rows
+                            if r["mode"] == m and r["policy"] == p and r["id"] in ref], np.float64)
+            d = d[np.isfinite(d)]
+            mean, err = (float(d.mean()) if len(d) else float("nan")), sem(d)
+            out.append({"mode": m, "policy": p, "base": base, "diff_pct": mean, "diff_sem": err, "objects": int(len(d)),
+                        "clear": bool(np.isfinite(err) and abs(mean) > 2 * err)})
     return out
 
 
@@ -354,7 +374,13 @@ def markdown(cfg: PolicyEvalConfig, summary, table, files) -> str:
         paper = "—" if t["paper_T_abc"] is None else f"{t['paper_T_abc']:.2f}"
         lines.append(f"| {t['policy']} | " + " | ".join(cells) + f" | {paper} |")
     lines += ["", "Measured comparisons (quality bar): " + ", ".join(
-        f"{k}: {'yes' if v else 'no'}" for k, v in summary["checks"].items()), "",
+        f"{k}: {'yes' if v else 'no'}" for k, v in summary["checks"].items()), ""]
+    if summary.get("paired"):
+        lines += ["Paired against " + summary["paired"][0]["base"] + " (per object: ratio − its ratio, in points; "
+                  "a lead is clear when |mean| > 2 s.e.): " + ", ".join(
+                      f"{d['mode']}/{d['policy']} {d['diff_pct']:+.2f} ± {d['diff_sem']:.2f}"
+                      f" ({'clear' if d['clear'] else 'within the spread'})" for d in summary["paired"]), ""]
+    lines += [
         "Wall time per policy (s, rollouts + CD curve, cached reconstructions shared): " + ", ".join(
             f"{k} {v:.1f}" for k, v in summary["seconds_per_policy"].items()),
         "", "Work done: " + "; ".join(f"{m}: {c['samples']} DDIM samples, {c['decodes']} decodes"
