@@ -263,7 +263,9 @@ def policy(
     diffusion: list[Path] = typer.Option(..., "--diffusion",
                                          help="t2s-train diffusion run; repeat it for a T and a TV column"),
     out: Path = typer.Option(..., "--out", "-o", help="report folder: index.md, table.csv, per_object.csv, PNGs"),
-    policies: str = typer.Option("random,even,oracle,rl", "--policies", help="comma list of random, even, oracle, oracle-ldiff (greedy on the true latent's L_diff: Eq. 5's signal with the ground truth), rl"),
+    policies: str = typer.Option("random,even,oracle,rl", "--policies",
+                                 help="comma list of random, even, oracle, oracle-ldiff (greedy on the true latent's "
+                                      "L_diff: Eq. 5's signal with the ground truth), rl"),
     budget: int = typer.Option(5, "--budget", help="grasps per object (PROTOCOLS.md: 5)"),
     policy_run: Optional[Path] = typer.Option(None, "--policy-run", help="t2s-train policy run (for rl)"),
     contrastive: Optional[Path] = typer.Option(None, "--contrastive",

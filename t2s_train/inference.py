@@ -33,7 +33,6 @@ ablation and the report) use this pipeline; the functions below are its parts.
 from __future__ import annotations
 
 import functools
-
 import logging
 from dataclasses import dataclass
 from pathlib import Path
