@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -49,8 +48,10 @@ def main() -> None:
     x = torch.randn((a.batch, c.in_channels) + (c.latent_size,) * 3, generator=gen)
     t = torch.full((a.batch,), 500)
     z = torch.randn((a.batch, c.out_channels) + (c.latent_size,) * 3, generator=gen)
-    res: dict = {"machine": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                 "batch": a.batch, "diffusion": str(a.diffusion)}
+    from _machine import machine_info  # benchmarks/_machine.py: the facts every benchmark JSON records
+
+    res: dict = {"machine": machine_info(("torch",)), "threads": torch.get_num_threads(), "batch": a.batch,
+                 "diffusion": str(a.diffusion)}
     with torch.no_grad():
         ctx = unet.null(a.batch)
         outs = {}

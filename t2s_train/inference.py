@@ -77,13 +77,18 @@ def touch_fingers(model_config: dict[str, Any]) -> int | None:
 # ---------------------------------------------------------------------------------------------------
 # Sampling
 # ---------------------------------------------------------------------------------------------------
+def check_inference_precision(precision: str) -> None:
+    """ConfigError unless ``precision`` is one of INFERENCE_PRECISIONS."""
+    if precision not in INFERENCE_PRECISIONS:
+        raise ConfigError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {precision!r}")
+
+
 def inference_autocast(device: torch.device | str, precision: str = "fp32"):
     """The context of a forward pass at ``precision`` (INFERENCE_PRECISIONS): none for fp32, else autocast.
     On the 2-core CPU host bf16 runs the tiny UNet 1.6× and the VQ-VAE decoder 1.9× faster (docs/models.md)."""
     import contextlib
 
-    if precision not in INFERENCE_PRECISIONS:
-        raise ConfigError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {precision!r}")
+    check_inference_precision(precision)
     if precision == "fp32":
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
@@ -108,8 +113,8 @@ def sample(model, scheduler, cond: dict[str, Any] | None, n: int | None = None, 
     from .diffusion import classifier_free_guidance, ddim_sample
 
     p = next(model.parameters())
+    check_inference_precision(precision)  # before any work
     amp = functools.partial(inference_autocast, p.device, precision)
-    inference_autocast(p.device, precision)  # an unknown precision fails before any work
     gen = generator if generator is not None else (None if seed is None else torch.Generator().manual_seed(seed))
     ctx = None
     if cond is not None:

@@ -72,10 +72,10 @@ class ReconstructConfig:
 
     def validate(self) -> None:
         from .data import check_touch_mode, check_touch_points
+        from .inference import check_inference_precision
 
         check_touch_points(self.touch_points)
-        if self.precision not in INFERENCE_PRECISIONS:
-            raise ConfigError(f"--precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {self.precision!r}")
+        check_inference_precision(self.precision)
         if self.touch_mode is not None:
             check_touch_mode(self.touch_mode)
         if self.refine_steps < 0 or self.refine_lr <= 0 or self.refine_prior < 0:

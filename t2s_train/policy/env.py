@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 import numpy as np
 import torch
 
-from ..choices import INFERENCE_PRECISIONS, REWARDS, STARTS
+from ..choices import REWARDS, STARTS
 from ..errors import CheckpointError, ConfigError, StoreError
 
 if TYPE_CHECKING:
@@ -80,18 +80,18 @@ class ReconSettings:
     touch_points: str = "charts"  # fusion / refinement input (t2s_train.data.TOUCH_POINTS); "oracle" = GT patches
     start: str = "noise"  # z^n from: "noise" (x_T, the target unknown) or "target" (its latent noised to start_t)
     start_t: int = 600  # "target": the timestep the target's latent is noised to before the denoising
-    precision: str = "fp32"  # sampling and decoding (inference.INFERENCE_PRECISIONS; L_diff stays fp32)
+    precision: str = "fp32"  # sampling and decoding (choices.INFERENCE_PRECISIONS; L_diff stays fp32)
 
     def validate(self) -> None:
         from ..data import check_touch_points
+        from ..inference import check_inference_precision
 
         check_touch_points(self.touch_points)
         if self.start not in STARTS:
             raise ConfigError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
         if self.start_t < 0:
             raise ConfigError(f"start_t must be ≥ 0, got {self.start_t}")
-        if self.precision not in INFERENCE_PRECISIONS:
-            raise ConfigError(f"precision must be one of {', '.join(INFERENCE_PRECISIONS)}, got {self.precision!r}")
+        check_inference_precision(self.precision)
         if self.refine_steps < 0:
             raise ConfigError(f"--refine-steps must be ≥ 0, got {self.refine_steps}")
         for k in ("sample_steps", "loss_draws", "points", "draws", "batch_size"):
