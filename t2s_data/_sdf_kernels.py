@@ -499,8 +499,9 @@ def _solid_angle_sum(px, py, pz, V, Fc, s, e):
     return 2.0 * (math.atan2(zi, zr) + 2.0 * math.pi * turns + half)
 
 
-WALL_GROUP = 8
-"""boundary edges per group of the wall bounds (consecutive edges of one boundary component)"""
+WALL_GROUP = 64
+"""boundary edges per group of the wall bounds (consecutive edges of one boundary component; 64 measured
+1.2-1.6x faster than 8 on the open benchmark set: fewer anchors to keep and fewer atan2s per edge)"""
 FAR_BOUND = 0.02
 """a cap component whose far-field bound over a column is at most this is left unevaluated there..."""
 FAR_BUDGET = 0.25
@@ -516,20 +517,34 @@ ZIP_BUDGET = 0.1
 """... as long as the point's zipper bounds so summed (its own uncertainty) stay below this"""
 
 
+@njit(cache=True, inline="always")
+def _zip_bound(px, py, pz, apex, radius, area, m, inv4pi, dm):
+    """Bound of zipper component m's winding number at p: its far-field bound (``_slab_bound``), or
+    A / (4 pi dm^2) where dm > 0 is a lower bound of the distance from p to its triangles (each point of a
+    zipper triangle lies within the snap offset of the mesh: dm = the point's distance to the mesh minus it)."""
+    b = _slab_bound(px, py, pz, pz, apex, radius, area, m, inv4pi)
+    if dm > 0.0:
+        b = min(b, area[m] * inv4pi / (dm * dm) * (1.0 + 1e-9))
+    return b
+
+
 @njit(cache=True)
-def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K, is_cone, w):
+def _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K, is_cone, w, dm, zall):
     """w minus the exact winding numbers of the near zipper components left to a bound at p (the
-    same choices as in ``open_winding_sign``'s base loop, replayed in the same order)."""
+    same choices as in ``open_winding_sign``'s base loop, replayed in the same order; all of them
+    where zall, the point's zippers left to one bound on their summed area)."""
     inv4pi = 1.0 / (4.0 * math.pi)
     u = 0.0
     for q in range(nfar, K):
         m = order[q]
         if is_cone[m]:
             continue
-        bk = _slab_bound(px, py, pz, pz, apex, radius, area, m, inv4pi)
-        if bk <= ZIP_BOUND and u + bk <= ZIP_BUDGET:
+        if not zall:
+            bk = _zip_bound(px, py, pz, apex, radius, area, m, inv4pi, dm)
+            if not (bk <= ZIP_BOUND and u + bk <= ZIP_BUDGET):
+                continue
             u += bk
-            w -= _solid_angle_sum(px, py, pz, V, Fc, comp_start[m], comp_start[m + 1]) * inv4pi
+        w -= _solid_angle_sum(px, py, pz, V, Fc, comp_start[m], comp_start[m + 1]) * inv4pi
     return w
 
 
@@ -689,14 +704,19 @@ def _far_exact_until(px, py, pz, zlo, zhi, V, Fc, comp_start, apex, radius, area
 
 
 @njit(cache=True, parallel=True)
-def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend, gcomp, gbox, glen, wint, origin, h, R):
+def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend, gcomp, gbox, glen, wint, origin, h, R,
+                      dist, zeps):
     """Inside mask (R,R,R) bool of an open mesh: w_M = wint - w_C >= 1/2, decided column by column.
 
     V, Fc, comp_start: vertices (mesh + apexes) and cap triangles grouped into components; a cone
     component (is_cone) holds rows (apex, b, a) over the snapped boundary edges a->b, the others
     zipper triangles. apex, radius, area: each component's centre, bounding radius and area;
-    gst, gend, gcomp, gbox, glen: ``build_wall_groups``; wint: integer winding of mesh + caps.
+    gst, gend, gcomp, gbox, glen: ``build_wall_groups``; wint: integer winding of mesh + caps;
+    dist: each grid point's distance to the mesh (a lower bound where capped), zeps: the snap offset
+    (``tsdf.close_with_caps``), so that dist - zeps bounds the distance to every zipper triangle from below.
 
+    A point whose zipper triangles, all of their area at dist - zeps, bound its zipper winding number
+    by at most ZIP_BUDGET leaves them all to that bound (most points of a seam split: the strips are thin).
     Per column, a component is *far* if its bound A / (4 pi (r - radius)^2) over the whole column
     is at most FAR_BOUND, while the far bounds summed stay below FAR_BUDGET; it is not evaluated.
     The far bounds are then summed again per slab of FAR_SLAB points (the distance to the slab,
@@ -727,6 +747,10 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     z1 = origin[2] + (R - 1) * h
     all_comps = np.arange(K)
     slack = 1e-10
+    zarea = 0.0  # all zipper triangles' area
+    for m in range(K):
+        if not is_cone[m]:
+            zarea += area[m]
     for i in prange(R):
         # anchors are indexed 0 (z = -inf), k + 1 (grid point k), R + 1 (z = +inf)
         lo_p = np.empty((G, R + 2))
@@ -741,10 +765,13 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
         width = np.empty(G)
         base = np.empty(R)
         Uk = np.empty(R)  # per point: the summed bounds of the near zipper components left unevaluated
+        dm = np.empty(R)
+        zall = np.empty(R, np.bool_)
         nslab = (R + FAR_SLAB - 1) // FAR_SLAB
         Us = np.empty(nslab)  # per slab of the column: the far components' bounds summed
         stack = np.empty(4 * R + 8, np.int64)
         px = origin[0] + i * h
+        order = np.arange(K)
         for j in range(R):
             py = origin[1] + j * h
             for m in range(K):
@@ -757,7 +784,19 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 dy = apex[m, 1] - py
                 r = math.sqrt(dx * dx + dy * dy + dz * dz) - radius[m]
                 bnd[m] = area[m] * inv4pi / (r * r) if r > 0 else np.inf
-            order = np.argsort(bnd)
+            # bnd sorted ascending: by insertion from the previous column's order (bounds change little
+            # from one column to the next, so this is about linear), a full sort for the first
+            if j == 0:
+                order = np.argsort(bnd)
+            else:
+                for q in range(1, K):
+                    m = order[q]
+                    b = bnd[m]
+                    t = q - 1
+                    while t >= 0 and bnd[order[t]] > b:
+                        order[t + 1] = order[t]
+                        t -= 1
+                    order[t + 1] = m
             U = 0.0
             nfar = 0
             while nfar < K and bnd[order[nfar]] <= FAR_BOUND and U + bnd[order[nfar]] <= FAR_BUDGET:
@@ -770,21 +809,39 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
             # the far bounds again, per slab of FAR_SLAB points: tighter than over the whole column
             for s in range(nslab):
                 Us[s] = 0.0
-                zlo = origin[2] + s * FAR_SLAB * h
-                zhi = origin[2] + min(R - 1, s * FAR_SLAB + FAR_SLAB - 1) * h
-                for q in range(nfar):
-                    Us[s] += _slab_bound(px, py, zlo, zhi, apex, radius, area, far[q], inv4pi)
+            for q in range(nfar):
+                m = far[q]
+                dx = apex[m, 0] - px
+                dy = apex[m, 1] - py
+                dxy2 = dx * dx + dy * dy
+                am = area[m] * inv4pi
+                cz = apex[m, 2]
+                for s in range(nslab):
+                    zlo = origin[2] + s * FAR_SLAB * h
+                    zhi = origin[2] + min(R - 1, s * FAR_SLAB + FAR_SLAB - 1) * h
+                    dz = max(zlo - cz, 0.0, cz - zhi)
+                    r = math.sqrt(dxy2 + dz * dz) - radius[m]
+                    Us[s] += am / (r * r)  # r > 0: a far component's bound over the whole column is finite
             # base = wint minus the near cones' crossings above each point, minus the near
             # zipper components' exact winding numbers
             for k in range(R):
                 base[k] = wint[i, j, k]
                 Uk[k] = 0.0
+                dm[k] = dist[i, j, k] - zeps
+                zall[k] = False
+                if zarea > 0.0 and dm[k] > 0.0:
+                    bz = zarea * inv4pi / (dm[k] * dm[k]) * (1.0 + 1e-9)
+                    if bz <= ZIP_BUDGET:  # every zipper triangle left to one bound
+                        Uk[k] = bz
+                        zall[k] = True
             for q in range(nfar, K):
                 m = order[q]
                 if not is_cone[m]:
                     for k in range(R):
+                        if zall[k]:
+                            continue
                         pz = origin[2] + k * h
-                        bk = _slab_bound(px, py, pz, pz, apex, radius, area, m, inv4pi)
+                        bk = _zip_bound(px, py, pz, apex, radius, area, m, inv4pi, dm[k])
                         if bk <= ZIP_BOUND and Uk[k] + bk <= ZIP_BUDGET:
                             Uk[k] += bk  # left to the bound (replayed by _zip_deferred_exact)
                             continue
@@ -949,7 +1006,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                                                      slack, w)
                     if abs(w - 0.5) <= u_left + Uk[k] + slack:  # then every far component is summed (u_left = 0)
                         w = _zip_deferred_exact(px, py, pz, V, Fc, comp_start, apex, radius, area, order, nfar, K,
-                                                is_cone, w)
+                                                is_cone, w, dm[k], zall[k])
                     inside[i, j, k] = w >= 0.5
                 stack[ns] = a
                 stack[ns + 1] = m

@@ -110,11 +110,12 @@ def close_with_caps(vertices: np.ndarray, faces: np.ndarray):
     about seam length x gap), and a cone to a point near its centroid closes each connected
     component of what remains of the snapped boundary.
 
-    Returns (V_all, F_all, Fc, comp_start, apex, radius, area, is_cone, n_edges): V_all/F_all =
+    Returns (V_all, F_all, Fc, comp_start, apex, radius, area, is_cone, n_edges, offset): V_all/F_all =
     mesh + caps (closed); Fc the cap triangles (indices into V_all) grouped into components
     (comp_start), with each component's centre (the cone apex), bounding radius and area;
     is_cone marks cone components (rows (apex, b, a) over the snapped boundary edge a->b) against
-    groups of ZIP_GROUP zipper triangles; n_edges the boundary edge count of the mesh.
+    groups of ZIP_GROUP zipper triangles; n_edges the boundary edge count of the mesh; offset the
+    largest snap displacement |rep v - v|: every point of a zipper triangle lies within it of the mesh.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -123,8 +124,9 @@ def close_with_caps(vertices: np.ndarray, faces: np.ndarray):
     nv = len(vertices)
     if len(edges) == 0:
         return (vertices, faces, np.zeros((0, 3), np.int64), np.zeros(1, np.int64),
-                np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, bool), 0)
+                np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0, bool), 0, 0.0)
     rep = _snap_map(vertices, edges)
+    offset = float(np.linalg.norm(vertices[rep] - vertices, axis=1).max())
     a, b = edges[:, 0], edges[:, 1]
     zip_tri = np.concatenate([np.stack([b, a, rep[a]], 1), np.stack([b, rep[a], rep[b]], 1)])
     zip_tri = zip_tri[(zip_tri[:, 0] != zip_tri[:, 1]) & (zip_tri[:, 1] != zip_tri[:, 2]) & (zip_tri[:, 0] != zip_tri[:, 2])]
@@ -188,7 +190,7 @@ def close_with_caps(vertices: np.ndarray, faces: np.ndarray):
     is_cone = np.concatenate([np.ones(K, bool), np.zeros(Kz, bool)])
     V_all = np.concatenate([vertices, apex])
     F_all = np.concatenate([faces, Fc])
-    return V_all, F_all, Fc, comp_start, centre, radius, area, is_cone, len(edges)
+    return V_all, F_all, Fc, comp_start, centre, radius, area, is_cone, len(edges), offset
 
 
 def compute_tsdf(
@@ -214,12 +216,12 @@ def compute_tsdf(
     bvh = K.build_bvh(tri)
     cap = truncation * (1.0 + 1e-6)
     dist = K.grid_distance(tri, *bvh, origin, h, resolution, cap)
-    V_all, F_all, Fc, comp_start, apex, radius, area, is_cone, n_edges = close_with_caps(V, F)
+    V_all, F_all, Fc, comp_start, apex, radius, area, is_cone, n_edges, offset = close_with_caps(V, F)
     wint = K.column_winding(V_all, F_all, origin, h, resolution)
     if len(Fc):
         groups = K.build_wall_groups(V_all, Fc, comp_start, is_cone)
         inside = K.open_winding_sign(V_all, Fc, comp_start, apex, radius, area, is_cone, *groups, wint, origin, h,
-                                     resolution)
+                                     resolution, dist, offset)
     else:
         inside = wint >= 1  # integer winding: >= 1/2 means >= 1
     sdf = np.minimum(dist, truncation)

@@ -55,6 +55,10 @@ def test_cpu_protocol_pipeline_declares_the_protocol(tmp_path):
     assert [c.touches for c in main if c.fusion is not None] == [5]  # the fusion decoder's bar: a lower CD(5)
     assert {c.actions for c in recon} == {"random"} and {c.touches for c in recon} == {0, 1, 5}
     assert {c.guidance for c in recon} == {2.0}  # measured: CD(5) 19.9 -> 16.7 (T) with s = 2
+    # bf16 forward passes for every reconstruction and the policy evaluation (docs/models.md, "Inference")
+    assert {c.precision for c in recon} == {"bf16"}
+    pol = next(s.config for s in p.steps if s.kind.name == "eval-policy")
+    assert pol.recon["precision"] == "bf16"
     cond = [s.config.eval for s in p.steps if s.kind.name == "eval-condition"]  # held-out loss vs null, T and TV
     assert [c.diffusion.name for c in cond] == ["diffusion-T"]
     assert all(c.split == "val,test" and 5 in c.grasps for c in cond)

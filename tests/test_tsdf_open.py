@@ -91,12 +91,37 @@ def test_open_mesh_sign_and_distance_everywhere(name):
 def test_caps_close_the_mesh():
     """mesh + zipper strips + cones has no boundary, and a seam split closes mostly by zippers."""
     v, f = _cases()["seams"]
-    _, F_all, Fc, comp_start, centre, radius, area, is_cone, n_edges = close_with_caps(v, f)
+    _, F_all, Fc, comp_start, centre, radius, area, is_cone, n_edges, offset = close_with_caps(v, f)
     assert len(boundary_cycle(F_all)) == 0
     assert n_edges > 100 and (~is_cone).sum() > 0
     assert comp_start[-1] == len(Fc) and len(centre) == len(radius) == len(area) == len(is_cone) == len(comp_start) - 1
     # the seams cancel after snapping: far fewer cone rows than boundary edges
     assert comp_start[int(is_cone.sum())] < 0.2 * n_edges
+
+
+def test_zipper_strips_lie_within_the_offset_and_obey_the_area_bound():
+    """The sign kernel leaves a point's zipper strips to A / (4 pi (d - offset)^2) (d: its distance to the
+    mesh): every point of a zipper triangle lies within ``offset`` of the mesh, and the strips' exact
+    winding number stays within that bound."""
+    from t2s_data import _sdf_kernels as K
+
+    for name in ("seams", "seams-wide", "seams+holes"):
+        v, f = _cases()[name]
+        V_all, _, Fc, comp_start, _, _, area, is_cone, _, offset = close_with_caps(v, f)
+        zip_rows = np.arange(comp_start[int(is_cone.sum())], len(Fc))
+        assert len(zip_rows) > 0 and 0 < offset < 0.01, name
+        T = V_all[Fc[zip_rows]]
+        rng = np.random.default_rng(0)
+        ab = rng.dirichlet(np.ones(3), len(T))
+        on_strip = np.einsum("tk,tkd->td", ab, T)
+        assert point_triangle_distance(on_strip, v[f]).max() <= offset * (1 + 1e-9), name
+        P = rng.uniform(-0.9, 0.9, (400, 3))
+        d = point_triangle_distance(P, v[f])
+        w_zip = K.winding_numbers(V_all, np.ascontiguousarray(Fc[zip_rows]), P)
+        ok = d > offset
+        bound = area[~is_cone].sum() / (4 * np.pi * (d[ok] - offset) ** 2)
+        assert ok.sum() > 300 and np.all(np.abs(w_zip[ok]) <= bound), name
+        assert np.abs(w_zip[ok]).max() > 0  # the strips are not empty
 
 
 def test_column_through_a_boundary_edge():
