@@ -424,6 +424,48 @@ def column_winding(V, F, origin, h, R):
     return out
 
 
+@njit(cache=True)
+def cone_crossings(V, Fc, comp_start, is_cone, origin, h, R):
+    """The crossings of the grid's columns with the cone cap triangles, per column: (counts (R*R+1,),
+    z (n,), signed crossing (n,), component (n,)), column c's in [counts[c], counts[c + 1]). Each cap
+    triangle tests only the columns of its xy box (as ``column_winding``), not every column."""
+    ncol = R * R
+    counts = np.zeros(ncol + 1, np.int64)
+    for pas in range(2):
+        if pas == 1:
+            for c in range(ncol):
+                counts[c + 1] += counts[c]
+            fill = counts[:ncol].copy()
+            zs = np.empty(counts[ncol])
+            ws = np.empty(counts[ncol], np.int64)
+            ms = np.empty(counts[ncol], np.int64)
+        for m in range(comp_start.shape[0] - 1):
+            if not is_cone[m]:
+                continue
+            for t in range(comp_start[m], comp_start[m + 1]):
+                xs = (V[Fc[t, 0], 0], V[Fc[t, 1], 0], V[Fc[t, 2], 0])
+                ys = (V[Fc[t, 0], 1], V[Fc[t, 1], 1], V[Fc[t, 2], 1])
+                ilo = max(0, int(math.floor((min(xs) - origin[0]) / h)))
+                ihi = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
+                jlo = max(0, int(math.floor((min(ys) - origin[1]) / h)))
+                jhi = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
+                for i in range(ilo, ihi + 1):
+                    qx = origin[0] + i * h
+                    for j in range(jlo, jhi + 1):
+                        qy = origin[1] + j * h
+                        wn = _tri_wn(V, Fc, t, qx, qy)
+                        if wn != 0:
+                            c = i * R + j
+                            if pas == 0:
+                                counts[c + 1] += 1
+                            else:
+                                zs[fill[c]] = _plane_z(V, Fc, t, qx, qy)
+                                ws[fill[c]] = wn
+                                ms[fill[c]] = m
+                                fill[c] += 1
+    return counts, zs, ws, ms
+
+
 @njit(cache=True, inline="always")
 def _vos_terms(px, py, pz, V, a, b, c):
     """(det, den) of triangle (a, b, c) seen from p: its signed solid angle is 2 atan2(det, den)
@@ -747,6 +789,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     z1 = origin[2] + (R - 1) * h
     all_comps = np.arange(K)
     slack = 1e-10
+    xcount, xz, xw, xm = cone_crossings(V, Fc, comp_start, is_cone, origin, h, R)
     zarea = 0.0  # all zipper triangles' area
     for m in range(K):
         if not is_cone[m]:
@@ -883,14 +926,14 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 hi_p[nG, R + 1] = 0.0
                 lo_m[nG, R + 1] = 0.0
                 hi_m[nG, R + 1] = 0.0
-                for t in range(gst[g], gend[g]):
-                    wn = _tri_wn(V, Fc, t, px, py)
-                    if wn != 0:
-                        zc = _plane_z(V, Fc, t, px, py)
-                        for k in range(R):
-                            if zc > origin[2] + k * h:
-                                base[k] -= wn
                 nG += 1
+            c = i * R + j
+            for q in range(xcount[c], xcount[c + 1]):  # the near cones' crossings above each point
+                if near[xm[q]]:
+                    zc = xz[q]
+                    for k in range(R):
+                        if zc > origin[2] + k * h:
+                            base[k] -= xw[q]
             if bad:
                 for k in range(R):
                     pz = origin[2] + k * h

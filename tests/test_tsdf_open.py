@@ -186,7 +186,7 @@ def test_product_sums_equal_the_per_triangle_sums():
         assert K._solid_angle_sum(*p, V, F, 0, len(F)) == pytest.approx(want, abs=1e-12)
     rng = np.random.default_rng(3)
     for trial in range(200):
-        n = int(rng.integers(1, 40))
+        n = int(rng.integers(1, 80))  # up to more than a wall group (WALL_GROUP)
         V = rng.normal(size=(3 * n, 3))
         F = np.arange(3 * n, dtype=np.int64).reshape(n, 3)
         p = rng.normal(size=3) * 0.5
