@@ -643,12 +643,35 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
     return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
 
 
+@njit(cache=True, inline="always")
+def _wall_band(phi_lo, phi_hi, rmin, rmax, zlo, zhi, pz):
+    """Bounds (lo, hi) of a group's summed wall solid angles of one sign at height pz of a column.
+
+    A wall hanging from an edge down to -inf, seen from p, covers at each azimuth psi of the edge's
+    xy angle (|phi| in all) the directions from straight down up to the elevation eps(psi) of the
+    edge point there: its solid angle is the integral of 1 + sin eps over that angle, between
+    |phi| (1 + sin eps_min) and |phi| (1 + sin eps_max). The edges' heights lie in [zlo, zhi] and
+    their xy distances from the column in [rmin, rmax], which bound tan eps = (z - pz) / r.
+    phi_lo, phi_hi bound the group's summed |phi| of that sign (half its limit at -inf)."""
+    tmax = zhi - pz
+    if tmax >= 0.0:
+        smax = 1.0 if rmin <= 0.0 else tmax / math.sqrt(tmax * tmax + rmin * rmin)
+    else:
+        smax = tmax / math.sqrt(tmax * tmax + rmax * rmax)
+    tmin = zlo - pz
+    if tmin >= 0.0:
+        smin = tmin / math.sqrt(tmin * tmin + rmax * rmax)
+    else:
+        smin = -1.0 if rmin <= 0.0 else tmin / math.sqrt(tmin * tmin + rmin * rmin)
+    return phi_lo * (1.0 + smin) * (1.0 - 1e-12), phi_hi * (1.0 + smax) * (1.0 + 1e-12) + 1e-12
+
+
 @njit(cache=True)
 def build_wall_groups(V, Fc, comp_start, is_cone):
     """Groups of up to WALL_GROUP consecutive boundary edges of one cone component.
 
     Fc rows (apex, b, a) are the cap triangles of the boundary edges a->b, grouped by component
-    (comp_start). Returns group row ranges (G+1,), component (G,), xy box (G, 4) and the total
+    (comp_start). Returns group row ranges (G+1,), component (G,), box (G, 6: x, y, z ranges) and the total
     xy-projected length (G,) of each group.
     """
     K = comp_start.shape[0] - 1
@@ -658,7 +681,7 @@ def build_wall_groups(V, Fc, comp_start, is_cone):
             n += (comp_start[m + 1] - comp_start[m] + WALL_GROUP - 1) // WALL_GROUP
     gst = np.empty(n + 1, np.int64)
     gcomp = np.empty(n, np.int64)
-    box = np.empty((n, 4))
+    box = np.empty((n, 6))
     glen = np.zeros(n)
     g = 0
     for m in range(K):
@@ -671,12 +694,16 @@ def build_wall_groups(V, Fc, comp_start, is_cone):
             box[g, 1] = -np.inf
             box[g, 2] = np.inf
             box[g, 3] = -np.inf
+            box[g, 4] = np.inf
+            box[g, 5] = -np.inf
             for t in range(s, e):
                 for v in (Fc[t, 1], Fc[t, 2]):
                     box[g, 0] = min(box[g, 0], V[v, 0])
                     box[g, 1] = max(box[g, 1], V[v, 0])
                     box[g, 2] = min(box[g, 2], V[v, 1])
                     box[g, 3] = max(box[g, 3], V[v, 1])
+                    box[g, 4] = min(box[g, 4], V[v, 2])
+                    box[g, 5] = max(box[g, 5], V[v, 2])
                 dx = V[Fc[t, 1], 0] - V[Fc[t, 2], 0]
                 dy = V[Fc[t, 1], 1] - V[Fc[t, 2], 1]
                 glen[g] += math.sqrt(dx * dx + dy * dy)
@@ -806,6 +833,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
         far = np.empty(K, np.int64)
         wg = np.empty(G, np.int64)
         width = np.empty(G)
+        gb = np.empty((G, 8))  # per near group: |phi| bounds (+ lo, + hi, - lo, - hi), rmin, rmax, zlo, zhi
+        Ab = np.empty((4, R))  # per point: the bands summed over the near groups (lo_p, hi_p, lo_m, hi_m)
         base = np.empty(R)
         Uk = np.empty(R)  # per point: the summed bounds of the near zipper components left unevaluated
         dm = np.empty(R)
@@ -898,6 +927,12 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 dx = max(gbox[g, 0] - px, 0.0, px - gbox[g, 1])
                 dy = max(gbox[g, 2] - py, 0.0, py - gbox[g, 3])
                 d = math.sqrt(dx * dx + dy * dy)
+                fx = max(abs(gbox[g, 0] - px), abs(gbox[g, 1] - px))
+                fy = max(abs(gbox[g, 2] - py), abs(gbox[g, 3] - py))
+                gb[nG, 4] = d
+                gb[nG, 5] = math.sqrt(fx * fx + fy * fy)
+                gb[nG, 6] = gbox[g, 4]
+                gb[nG, 7] = gbox[g, 5]
                 if d <= 1e-9 and _column_on_wall(px, py, V, Fc, gst[g], gend[g]):
                     bad = True
                 cap = two_pi * (gend[g] - gst[g])
@@ -905,6 +940,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 if b > 0.1:  # near in xy: the exact limits at -inf, twice each edge's xy angle
                     ap = 0.0
                     am = 0.0
+                    r2min = np.inf
+                    r2max = 0.0
                     for t in range(gst[g], gend[g]):
                         ax, ay = V[Fc[t, 1], 0] - px, V[Fc[t, 1], 1] - py
                         bx, by = V[Fc[t, 2], 0] - px, V[Fc[t, 2], 1] - py
@@ -913,15 +950,32 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                             ap += phi
                         else:
                             am -= phi
+                        # the edges' xy distances from the column, for the bands: tighter than the box's
+                        ex, ey = bx - ax, by - ay
+                        L2 = ex * ex + ey * ey
+                        tt = min(1.0, max(0.0, -(ax * ex + ay * ey) / L2)) if L2 > 0 else 0.0
+                        qx, qy = ax + tt * ex, ay + tt * ey
+                        r2min = min(r2min, qx * qx + qy * qy)
+                        r2max = max(r2max, ax * ax + ay * ay, bx * bx + by * by)
+                    gb[nG, 4] = max(d, math.sqrt(r2min) * (1.0 - 1e-12))
+                    gb[nG, 5] = min(gb[nG, 5], math.sqrt(r2max) * (1.0 + 1e-12))
                     lo_p[nG, 0] = ap * (1.0 - 1e-12)
                     lo_m[nG, 0] = am * (1.0 - 1e-12)
                     hi_p[nG, 0] = ap * (1.0 + 1e-12) + 1e-12
                     hi_m[nG, 0] = am * (1.0 + 1e-12) + 1e-12
+                    gb[nG, 0] = 0.5 * lo_p[nG, 0]
+                    gb[nG, 1] = 0.5 * hi_p[nG, 0]
+                    gb[nG, 2] = 0.5 * lo_m[nG, 0]
+                    gb[nG, 3] = 0.5 * hi_m[nG, 0]
                 else:
                     lo_p[nG, 0] = 0.0
                     lo_m[nG, 0] = 0.0
                     hi_p[nG, 0] = b
                     hi_m[nG, 0] = b
+                    gb[nG, 0] = 0.0
+                    gb[nG, 1] = 0.5 * b
+                    gb[nG, 2] = 0.0
+                    gb[nG, 3] = 0.5 * b
                 lo_p[nG, R + 1] = 0.0
                 hi_p[nG, R + 1] = 0.0
                 lo_m[nG, R + 1] = 0.0
@@ -940,6 +994,20 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                     w = _caps_exact(px, py, pz, V, Fc, comp_start, all_comps, K, float(wint[i, j, k]))
                     inside[i, j, k] = w >= 0.5
                 continue
+            for k in range(R):
+                Ab[0, k] = 0.0
+                Ab[1, k] = 0.0
+                Ab[2, k] = 0.0
+                Ab[3, k] = 0.0
+            for q in range(nG):
+                for k in range(R):
+                    pz = origin[2] + k * h
+                    bl, bh = _wall_band(gb[q, 0], gb[q, 1], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
+                    Ab[0, k] += bl
+                    Ab[1, k] += bh
+                    bl, bh = _wall_band(gb[q, 2], gb[q, 3], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
+                    Ab[2, k] += bl
+                    Ab[3, k] += bh
             for a in (0, R + 1):
                 S4[0, a] = 0.0
                 S4[1, a] = 0.0
@@ -960,13 +1028,13 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 if b - a <= 1:
                     continue
                 # S+ and S- do not increase with z: S(b) <= S(x) <= S(a) for a < x < b
-                lo = -(S4[1, a] - S4[2, b]) * inv4pi - slack
-                hi = -(S4[0, b] - S4[3, a]) * inv4pi + slack
                 first = -1
                 last = -1
                 for x in range(a + 1, b):
                     c = base[x - 1]
                     u = Us[(x - 1) // FAR_SLAB] + Uk[x - 1]
+                    lo = -(min(S4[1, a], Ab[1, x - 1]) - max(S4[2, b], Ab[2, x - 1])) * inv4pi - slack
+                    hi = -(max(S4[0, b], Ab[0, x - 1]) - min(S4[3, a], Ab[3, x - 1])) * inv4pi + slack
                     if c + lo - u >= 0.5:
                         inside[i, j, x - 1] = True
                     elif c + hi + u < 0.5:
@@ -985,12 +1053,14 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 S4[1, m] = 0.0
                 S4[2, m] = 0.0
                 S4[3, m] = 0.0
-                for q in range(nG):
-                    lo_p[q, m] = lo_p[q, b]
-                    hi_p[q, m] = hi_p[q, a]
-                    lo_m[q, m] = lo_m[q, b]
-                    hi_m[q, m] = hi_m[q, a]
-                    width[q] = (hi_p[q, a] - lo_p[q, b]) + (hi_m[q, a] - lo_m[q, b])
+                for q in range(nG):  # the bounds inherited from a and b, tightened by the group's band at pz
+                    bl, bh = _wall_band(gb[q, 0], gb[q, 1], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
+                    lo_p[q, m] = max(lo_p[q, b], bl)
+                    hi_p[q, m] = min(hi_p[q, a], bh)
+                    bl, bh = _wall_band(gb[q, 2], gb[q, 3], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
+                    lo_m[q, m] = max(lo_m[q, b], bl)
+                    hi_m[q, m] = min(hi_m[q, a], bh)
+                    width[q] = (hi_p[q, m] - lo_p[q, m]) + (hi_m[q, m] - lo_m[q, m])
                     tot += width[q]
                     S4[0, m] += lo_p[q, m]
                     S4[1, m] += hi_p[q, m]
