@@ -124,6 +124,34 @@ def test_zipper_strips_lie_within_the_offset_and_obey_the_area_bound():
         assert np.abs(w_zip[ok]).max() > 0  # the strips are not empty
 
 
+def test_wall_bands_hold_the_exact_wall_sums():
+    """A group's summed walls of each sign at any height lie in its band (``_wall_band``): from its
+    xy angles, z range and the edges' xy distances from the column, as the sign kernel uses it."""
+    from t2s_data import _sdf_kernels as K
+
+    rng = np.random.default_rng(11)
+    tight = 0
+    for trial in range(300):
+        n = int(rng.integers(1, 70))
+        V = np.concatenate([np.zeros((1, 3)), rng.normal(size=(2 * n, 3)) * rng.uniform(0.05, 1.0)])
+        Fc = np.stack([np.zeros(n, np.int64), 1 + 2 * np.arange(n), 2 + 2 * np.arange(n)], 1)  # walls of 2k+2 -> 2k+1
+        px, py = rng.normal(size=2) * 0.5
+        a, b = V[Fc[:, 1], :2] - (px, py), V[Fc[:, 2], :2] - (px, py)
+        phi = np.arctan2(-(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), (a * b).sum(1))
+        e = b - a
+        t = np.clip(-(a * e).sum(1) / (e * e).sum(1), 0, 1)
+        rmin = np.linalg.norm(a + t[:, None] * e, axis=1).min()
+        rmax = np.sqrt(max((a * a).sum(1).max(), (b * b).sum(1).max()))
+        zs = V[1:, 2]
+        for pz in rng.uniform(zs.min() - 1, zs.max() + 1, 8):
+            sp, sm = K._walls_of_group(px, py, pz, V, Fc, 0, n)
+            for (lo_phi, S) in ((phi[phi > 0].sum(), sp), (-phi[phi < 0].sum(), sm)):
+                lo, hi = K._wall_band(lo_phi, lo_phi, rmin, rmax, zs.min(), zs.max(), pz)
+                assert lo <= S + 1e-9 and S <= hi + 1e-9, (trial, pz, lo, S, hi)
+                tight += hi - lo < 0.5 * (2 * lo_phi) + 1e-12
+    assert tight > 1000  # the bands are not the trivial [0, 2 |phi|]
+
+
 def test_column_through_a_boundary_edge():
     """A sheet whose boundary edges lie exactly on grid columns' xy lines (walls seen edge-on)."""
     igl = pytest.importorskip("igl")
