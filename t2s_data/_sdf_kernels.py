@@ -800,7 +800,9 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     -inf, used as the anchor at -inf for groups near in xy). The positive and negative wall sums
     S+ and S- are therefore monotone in z: exact values at a few anchors bound them at every
     point between, and the sign of points whose interval excludes 1/2 is decided without
-    evaluating anything. An interval with undecided points gets an anchor midway between its
+    evaluating anything; each group's band (``_wall_band``: its limit at -inf, z range and edges' xy
+    distances) bounds its walls at every height as well, and both bounds are intersected. An interval
+    with undecided points gets an anchor midway between its
     first and last undecided point; there only the wall groups whose bounds are widest are
     evaluated, until the anchor is decided with a margin (or the summed width is below
     WALL_RESID). A point still within U + Uk of 1/2 after exact walls gets the far components
