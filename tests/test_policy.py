@@ -96,6 +96,40 @@ def test_reward_dqn_loss_replay_and_baselines_by_hand():
     assert p._plan == [(off + k) % 50 for k in (0, 10, 20, 30, 40)]
 
 
+def test_history_q_network_sees_the_tried_actions_and_eq6_uses_each_states_mask(tmp_path):
+    import json
+
+    from t2s_train.errors import ConfigError
+    from t2s_train.policy.agents import QNetwork, dqn_loss
+    from t2s_train.recipes.policy import PolicyTrainConfig
+
+    torch.manual_seed(0)
+    net, tgt = QNetwork(4, 5, hidden=8, action_dim=3, history=True), QNetwork(4, 5, hidden=8, action_dim=3, history=True)
+    f0, fn = torch.randn(1, 4), torch.randn(1, 4)
+    none, some = torch.zeros(1, 5, dtype=torch.bool), torch.tensor([[True, False, True, False, False]])
+    with torch.no_grad():
+        assert (net(f0, fn, none) - net(f0, fn, some)).abs().max() > 1e-3  # the state holds M
+    with pytest.raises(ConfigError, match="mask"):
+        net(f0, fn)
+    # Eq. 6 by hand: s carries M = M' without the action taken, s' carries M'
+    b = {"f0": torch.randn(2, 4), "fn": torch.randn(2, 4), "fn_next": torch.randn(2, 4),
+         "action": torch.tensor([1, 3]), "reward": torch.tensor([1.0, 0.0]), "done": torch.tensor([0.0, 1.0]),
+         "mask_next": torch.tensor([[True, True, False, False, False], [False, True, True, True, True]])}
+    with torch.no_grad():
+        m0 = torch.tensor([[True, False, False, False, False], [False, True, True, False, True]])
+        qa = net(b["f0"], b["fn"], m0)[[0, 1], [1, 3]]
+        qn = tgt(b["f0"], b["fn_next"], b["mask_next"])[0, [2, 3, 4]].max()
+        want = ((1.0 + 0.9 * qn - qa[0]) ** 2 + (0.0 - qa[1]) ** 2) / 2
+    assert torch.allclose(dqn_loss(net, tgt, b, 0.9), want, atol=1e-6)
+    # round trip of the config; a run folder's config.json from before the option loads as history-free
+    assert QNetwork.from_config(net.model_config()).model_config()["history"] is True
+    assert QNetwork.from_config({"feature_dim": 4, "n_actions": 5, "hidden": 8, "action_dim": 3}).history is None
+    cfg = PolicyTrainConfig.for_preset("tiny", tmp_path / "s.zarr", tmp_path / "d", tmp_path / "run")
+    assert cfg.history is True
+    old = {k: v for k, v in cfg.to_dict().items() if k != "history"}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert PolicyTrainConfig.load(tmp_path).history is False
+
 # ------------------------------------------------------------------------------------------ environment
 def test_env_state_mask_reward_and_shared_noise(env, tmp_path):
     from t2s_train.errors import ConfigError, StoreError

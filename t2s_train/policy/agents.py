@@ -1,9 +1,13 @@
 """Grasp policies: the DQN agent (Q network, replay, ε-greedy, Eq. 6) and the baselines of PROTOCOLS.md.
 
-Notation: s = (g(z^0), g(z^n)) (env.py), e_a the embedding of action a (a learned vector and, on
-the 50-action sphere, its grasp direction p_a), M the set of tried actions.
+Notation: s = (g(z^0), g(z^n)) (env.py), M the set of tried actions as a 0/1 vector m over the A
+actions, e_a the embedding of action a (a learned vector and, on the 50-action sphere, its grasp
+direction p_a).
 
-    Q(s, a)   = MLP([LN(s) → h, e_a])                               one value per action, (B, A)
+    h         = SiLU(W [LN(s), H(m)])      H: MLP A → 2·hidden → hidden → action_dim then LN (entries
+                                           on the scale of LN(s)), ActiveVT's embedding of the
+                                           performed actions (its Latent_Model)
+    Q(s, a)   = MLP([h, e_a])                                       one value per action, (B, A)
     π(s)      = argmax_{a ∉ M} Q(s, a)      (ε-greedy: uniform over a ∉ M with probability ε)
     L_DQN     = [R + γ (1 − done) max_{a' ∉ M'} Q_target(s', a') − Q(s, a)]²        (Eq. 6)
 
@@ -47,13 +51,32 @@ def action_features(n_actions: int) -> torch.Tensor:
 
 
 class QNetwork(nn.Module):
-    """(f0 (B, D), fn (B, D)) → Q (B, A): a state MLP joined with an embedding of each action."""
+    """(f0 (B, D), fn (B, D), tried (B, A) bool) → Q (B, A): a state MLP joined with an embedding of each action.
 
-    def __init__(self, feature_dim: int, n_actions: int, hidden: int = 128, action_dim: int = 16):
+    ``history`` (the default): the state also holds an embedding of the tried actions, as ActiveVT's
+    DDQN (pterotactyl ``Latent_Model``: the performed-action mask through an MLP, concatenated with
+    the first and current latents), whose three-vector state the paper's policy takes over. Without
+    it (``history=False``, the networks trained before 2026-12-24) the state is the two latents only
+    and Q cannot tell which grasps were taken except through g(z^n).
+    """
+
+    def __init__(self, feature_dim: int, n_actions: int, hidden: int = 128, action_dim: int = 16,
+                 history: bool = False):
         super().__init__()
         self._cfg = {"feature_dim": int(feature_dim), "n_actions": int(n_actions), "hidden": int(hidden),
-                     "action_dim": int(action_dim)}
+                     "action_dim": int(action_dim), "history": bool(history)}
+        self.history = None
+        hist = 0
+        if history:
+            self.history = nn.Sequential(nn.Linear(n_actions, 2 * hidden), nn.SiLU(), nn.Linear(2 * hidden, hidden),
+                                         nn.SiLU(), nn.Linear(hidden, action_dim), nn.LayerNorm(action_dim))
+            nn.init.normal_(self.history[0].weight, std=1.0)  # each tried action moves the embedding by O(1)
+            nn.init.zeros_(self.history[0].bias)
+            hist = action_dim
         self.state = nn.Sequential(nn.LayerNorm(2 * feature_dim), nn.Linear(2 * feature_dim, hidden), nn.SiLU())
+        if history:  # the state layer sees [LN(s), H(m)]
+            self.state = nn.ModuleDict({"norm": nn.LayerNorm(2 * feature_dim),
+                                        "proj": nn.Linear(2 * feature_dim + hist, hidden)})
         self.embed = nn.Embedding(n_actions, action_dim)
         nn.init.normal_(self.embed.weight, std=0.1)
         self.register_buffer("directions", action_features(n_actions))
@@ -64,11 +87,18 @@ class QNetwork(nn.Module):
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "QNetwork":
-        return cls(**d)
+        return cls(**d)  # a config without "history" (before 2026-12-24) builds the network it was trained as
 
-    def forward(self, f0: torch.Tensor, fn: torch.Tensor) -> torch.Tensor:
+    def forward(self, f0: torch.Tensor, fn: torch.Tensor, tried: torch.Tensor | None = None) -> torch.Tensor:
         p = next(self.parameters())
-        h = self.state(torch.cat([f0, fn], dim=-1).to(p.device, p.dtype))  # (B, H)
+        s = torch.cat([f0, fn], dim=-1).to(p.device, p.dtype)
+        if self.history is None:
+            h = self.state(s)  # (B, H)
+        else:
+            if tried is None:
+                raise ConfigError("this Q network embeds the tried actions: pass their mask")
+            m = self.history(tried.to(p.device, p.dtype))
+            h = nn.functional.silu(self.state["proj"](torch.cat([self.state["norm"](s), m], dim=-1)))
         A = self.embed.num_embeddings
         e = torch.cat([self.embed.weight, self.directions], dim=-1)  # (A, E + 3)
         x = torch.cat([h[:, None].expand(-1, A, -1), e[None].expand(h.shape[0], -1, -1)], dim=-1)
@@ -81,10 +111,15 @@ def masked_argmax(q: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def dqn_loss(q_net: QNetwork, target: QNetwork, batch: dict[str, torch.Tensor], gamma: float) -> torch.Tensor:
-    """Eq. 6: mean of [R + γ (1 − done) max_{a' ∉ M'} Q_target(s', a') − Q(s, a)]² over the batch."""
-    q = q_net(batch["f0"], batch["fn"]).gather(1, batch["action"][:, None].to(torch.long))[:, 0]
+    """Eq. 6: mean of [R + γ (1 − done) max_{a' ∉ M'} Q_target(s', a') − Q(s, a)]² over the batch
+    (s carries M, s' carries M')."""
+    a = batch["action"].to(torch.long)
+    tried = batch["mask_next"].clone()  # M' = M ∪ {a}, a untried before: M is M' without a
+    tried[torch.arange(len(a), device=tried.device), a] = False
+    q = q_net(batch["f0"], batch["fn"], tried).gather(1, a[:, None])[:, 0]
     with torch.no_grad():
-        qn = target(batch["f0"], batch["fn_next"]).masked_fill(batch["mask_next"], float("-inf")).amax(1)
+        qn = target(batch["f0"], batch["fn_next"], batch["mask_next"]).masked_fill(batch["mask_next"],
+                                                                                    float("-inf")).amax(1)
         qn = torch.where(batch["done"] > 0, torch.zeros_like(qn), qn)
         y = batch["reward"] + gamma * qn
     return torch.mean((y - q) ** 2)
@@ -248,10 +283,10 @@ class RLPolicy(Policy):
     def select(self, st):
         rows = [(st.index, ()), (st.index, tuple(st.actions))]
         f = st.recon.features(rows)
-        with torch.no_grad():
-            q = self.q(f[:1], f[1:])[0].cpu()
         mask = torch.zeros(st.recon.n_actions, dtype=torch.bool)
         mask[st.actions] = True
+        with torch.no_grad():
+            q = self.q(f[:1], f[1:], mask[None])[0].cpu()
         return int(masked_argmax(q[None], mask[None])[0])
 
 

@@ -16,7 +16,7 @@ Notation (one object, budget b grasps, A actions of the store's grasp sphere):
                        schedule the target is v instead of ε (``DDIMScheduler.training_target``)
     state s_n          (g(z^0), g(z^n)): the contrastive latent encoder g (``encode_latent`` of a
                        `t2s-train contrastive` run) on the initial and current denoised latents;
-                       the Q network adds an embedding of each action (agents.QNetwork)
+                       the Q network adds an embedding of the tried actions and of each action (agents.QNetwork)
     reward (Eq. 5)     R_n = 1 if L_diff(n − 1) − L_diff(n) ≥ 0 else 0
     mask               tried actions cannot be chosen again
     CD(n)              Chamfer of the decoded z^n against the ground truth (ActiveVT units

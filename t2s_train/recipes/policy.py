@@ -72,6 +72,8 @@ class PolicyTrainConfig(TrainingOptions):
     target_every: int = option(20, "updates between copies of Q into the target network")
     hidden: int = option(128, "hidden width of the Q network")
     action_dim: int = option(16, "size of the action embedding")
+    history: bool = option(True, "the Q network's state embeds the tried actions (ActiveVT's DDQN); off: the "
+                                 "two latents only (runs before 2026-12-24)")
     recon: dict[str, Any] = field(default_factory=dict)  # env.ReconSettings
     simulate: dict[str, Any] | None = None  # policy.simulate.SimulateConfig: grasps of objects the store lacks
     reward: str = option("ldiff", "ldiff: Eq. 5 (the diffusion loss does not increase; the paper); cd: the relative "
@@ -140,7 +142,9 @@ class PolicyTrainConfig(TrainingOptions):
     @classmethod
     def load(cls, path: Path) -> "PolicyTrainConfig":
         p = Path(path)
-        return cls.from_dict(json.loads((p / "config.json" if p.is_dir() else p).read_text()))
+        d = json.loads((p / "config.json" if p.is_dir() else p).read_text())
+        d.setdefault("history", False)  # stored before the history embedding (2026-12-24): its Q network had none
+        return cls.from_dict(d)
 
     def identity(self) -> dict[str, Any]:
         """What a resumed run must share with the stored one (epochs may grow; device, cadences and the
@@ -213,7 +217,8 @@ class PolicyRecipe(Recipe):
 
         cfg, recon = self.cfg, self.recon
         torch.manual_seed(cfg.seed)
-        t.model = QNetwork(recon.feature_dim, recon.n_actions, cfg.hidden, cfg.action_dim).to(t.device)
+        t.model = QNetwork(recon.feature_dim, recon.n_actions, cfg.hidden, cfg.action_dim,
+                           history=cfg.history).to(t.device)
         self.target = copy_target(t.model)
         t.optimizer = torch.optim.Adam(t.model.parameters(), lr=cfg.lr)
         self.replay = ReplayBuffer(cfg.replay_size, recon.feature_dim, recon.n_actions)
@@ -289,7 +294,8 @@ class PolicyRecipe(Recipe):
         done = False
         while not done:
             with torch.no_grad():
-                q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs])).cpu()
+                q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs]),
+                          torch.as_tensor(np.stack([o.mask for o in obs]))).cpu()
             qs.append(float(q.masked_fill(torch.as_tensor(np.stack([o.mask for o in obs])), float("nan")).nanmean()))
             acts = [epsilon_greedy(q[k], o.mask, eps, rng) for k, o in enumerate(obs)]
             nxt, r, done = env.step(acts)
