@@ -371,6 +371,7 @@ envs = 2
 batch_size = 4
 updates_per_step = 2
 hidden = 16
+sample_steps = 3
 device = "cpu"
 threads = 1
 
@@ -392,6 +393,8 @@ out = "report"
     assert [o.action for o in res.outcomes] == ["ran", "ran"]
     rounds = json.loads((tmp_path / "policy" / "plan.json").read_text())["rounds"]
     assert (tmp_path / "policy" / f"step-{rounds:09d}.ckpt").is_file()
+    stored = json.loads((tmp_path / "policy" / "config.json").read_text())
+    assert stored["recon"]["sample_steps"] == 3 and stored["recon"]["loss_draws"] == 4 and stored["history"] is True
     table = json.loads((tmp_path / "report" / "report.json").read_text())["table"]
     assert {r["policy"] for r in table} == {"random", "even", "rl"}
     assert [o.action for o in run_pipeline(load(f)).outcomes] == ["skipped", "skipped"]
