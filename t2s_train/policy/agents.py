@@ -53,7 +53,7 @@ def action_features(n_actions: int) -> torch.Tensor:
 class QNetwork(nn.Module):
     """(f0 (B, D), fn (B, D), tried (B, A) bool) → Q (B, A): a state MLP joined with an embedding of each action.
 
-    ``history`` (the default): the state also holds an embedding of the tried actions, as ActiveVT's
+    ``history`` (on in every training config since 2026-12-24): the state also holds an embedding of the tried actions, as ActiveVT's
     DDQN (pterotactyl ``Latent_Model``: the performed-action mask through an MLP, concatenated with
     the first and current latents), whose three-vector state the paper's policy takes over. Without
     it (``history=False``, the networks trained before 2026-12-24) the state is the two latents only
@@ -74,7 +74,7 @@ class QNetwork(nn.Module):
             nn.init.zeros_(self.history[0].bias)
             hist = action_dim
         self.state = nn.Sequential(nn.LayerNorm(2 * feature_dim), nn.Linear(2 * feature_dim, hidden), nn.SiLU())
-        if history:  # the state layer sees [LN(s), H(m)]
+        if history:  # the state layer sees [LN(s), H(m)] (built after the plain one: the draws of the recorded runs)
             self.state = nn.ModuleDict({"norm": nn.LayerNorm(2 * feature_dim),
                                         "proj": nn.Linear(2 * feature_dim + hist, hidden)})
         self.embed = nn.Embedding(n_actions, action_dim)
