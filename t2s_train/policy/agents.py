@@ -53,9 +53,10 @@ def action_features(n_actions: int) -> torch.Tensor:
 class QNetwork(nn.Module):
     """(f0 (B, D), fn (B, D), tried (B, A) bool) → Q (B, A): a state MLP joined with an embedding of each action.
 
-    ``history`` (on in every training config since 2026-12-24): the state also holds an embedding of the tried actions, as ActiveVT's
-    DDQN (pterotactyl ``Latent_Model``: the performed-action mask through an MLP, concatenated with
-    the first and current latents), whose three-vector state the paper's policy takes over. Without
+    ``history`` (on in every training config since 2026-12-24): the state also holds an embedding of
+    the tried actions, as ActiveVT's DDQN (pterotactyl ``Latent_Model``: the performed-action mask
+    through an MLP, concatenated with the first and current latents), whose three-vector state the
+    paper's policy takes over. Without
     it (``history=False``, the networks trained before 2026-12-24) the state is the two latents only
     and Q cannot tell which grasps were taken except through g(z^n).
     """

@@ -293,10 +293,10 @@ class PolicyRecipe(Recipe):
         rewards, losses, qs = [], [], []
         done = False
         while not done:
+            tried = torch.as_tensor(np.stack([o.mask for o in obs]))
             with torch.no_grad():
-                q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs]),
-                          torch.as_tensor(np.stack([o.mask for o in obs]))).cpu()
-            qs.append(float(q.masked_fill(torch.as_tensor(np.stack([o.mask for o in obs])), float("nan")).nanmean()))
+                q = q_net(torch.stack([o.f0 for o in obs]), torch.stack([o.fn for o in obs]), tried).cpu()
+            qs.append(float(q.masked_fill(tried, float("nan")).nanmean()))
             acts = [epsilon_greedy(q[k], o.mask, eps, rng) for k, o in enumerate(obs)]
             nxt, r, done = env.step(acts)
             for o, a, rr, n in zip(obs, acts, r, nxt):
