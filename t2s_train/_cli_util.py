@@ -11,12 +11,13 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from .choices import TOUCH_POINTS_HELP  # noqa: F401  (re-exported: the help of every --touch-points)
+from .subs import Sub, subs_of
+
 SIMULATE_HELP = ("objects without stored grasps/charts get their 50 grasps simulated in pybullet on first use "
                  "(render-touch + charts run in memory, nothing written to the store); default: refused")
 TOUCH_CNN_HELP = "TouchCNN run predicting the charts of on-the-fly grasps (default: the store's charts checkpoint)"
-TOUCH_POINTS_HELP = ("touch points voxelised by the fusion decoder (and fitted by refinement): charts = sampled on "
-                     "the TouchCNN's predicted charts, what a robot has at test time; oracle = the ground-truth "
-                     "contact patches, an upper bound (t2s_train.data.TOUCH_POINTS)")
+
 
 
 def simulate_config(simulate_missing: bool, touch_cnn, ground_truth: bool) -> dict | None:
@@ -51,17 +52,6 @@ def guarded(fn):
 SHORT = {"store": "-s", "out": "-o"}  # short flags of every command
 TRAINING_PANEL = "Training (every recipe)"
 THREADS_HELP = "torch CPU threads (default: torch's; 1 on a busy machine)"
-
-
-@dataclasses.dataclass(frozen=True)
-class Sub:
-    """A command-line option that sets one key of a dict-valued config field (``--ch`` sets
-    ``model["ch"]``); unset, the key keeps the preset's value."""
-
-    field: str
-    key: str
-    type: type
-    help: str
 
 
 def option_type(hint: Any) -> Any:
@@ -293,7 +283,7 @@ def recipe_options(config: type, presets: Iterable[str], *, subs: dict[str, Sub]
 
     from .trainer import training_fields
 
-    spec = RecipeSpec(config, tuple(presets), dict(subs or {}))
+    spec = RecipeSpec(config, tuple(presets), {**subs_of(config), **(subs or {})})
     shorts = {**SHORT, **(short or {})}
     kw_only = inspect.Parameter.KEYWORD_ONLY
     fields = spec.fields()

@@ -8,6 +8,9 @@ from t2s_data.choices import FRAMES as PRED_FRAMES  # the frame of mesh / point-
 from t2s_data.choices import choice  # noqa: F401  (re-exported: the annotation of an enumerated option)
 
 TOUCH_POINTS = ("charts", "oracle")  # fusion / refinement input: predicted charts, or GT patches (an oracle)
+TOUCH_POINTS_HELP = ("touch points voxelised by the fusion decoder (and fitted by refinement): charts = sampled on "
+                     "the TouchCNN's predicted charts, what a robot has at test time; oracle = the ground-truth "
+                     "contact patches, an upper bound (t2s_train.data.TOUCH_POINTS)")
 INFERENCE_PRECISIONS = ("fp32", "bf16")  # sampling / decoding: fp32, or bf16 autocast (t2s_train.inference)
 STARTS = ("noise", "target")  # where a policy reconstruction's denoising starts (t2s_train.policy.env)
 REWARDS = ("ldiff", "cd")  # the policy's reward: Eq. 5 on L_diff, or the relative Chamfer drop

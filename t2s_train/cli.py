@@ -14,7 +14,7 @@ import typer
 from rich.markup import escape
 from t2s_data.cli_common import version_option
 
-from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, TOUCH_POINTS_HELP, CliExtras, Sub, guarded, recipe_options, simulate_config
+from ._cli_util import SIMULATE_HELP, TOUCH_CNN_HELP, CliExtras, guarded, recipe_options, simulate_config
 from .recipes import contrastive as _contrastive
 from .recipes import diffusion as _diffusion
 from .recipes import fusion as _fusion
@@ -36,9 +36,7 @@ def _cell(metrics: dict, key: str, fmt: str = "{:.4g}") -> str:
 
 @app.command()
 @guarded
-@recipe_options(_vqvae.TrainConfig, _vqvae.DEFAULTS,
-                subs={"ch": Sub("model", "ch", int, "base channels of the model"),
-                      "n_embed": Sub("model", "n_embed", int, "codebook size")})
+@recipe_options(_vqvae.TrainConfig, _vqvae.DEFAULTS)
 def vqvae(cli: CliExtras) -> None:
     """Train the 3D VQ-VAE on a store's T-SDFs (resumes from the latest checkpoint in --out)."""
     from rich.table import Table
@@ -103,9 +101,7 @@ def touch_cnn(cli: CliExtras) -> None:
 
 @app.command()
 @guarded
-@recipe_options(_contrastive.ContrastiveTrainConfig, _contrastive.DEFAULTS,
-                subs={"queue": Sub("moco", "queue_size", int, "K, negatives in the queue"),
-                      "temperature": Sub("moco", "temperature", float, "τ of Eq. 3")})
+@recipe_options(_contrastive.ContrastiveTrainConfig, _contrastive.DEFAULTS)
 def contrastive(cli: CliExtras) -> None:
     """Train the MoCo contrastive touch (or view) encoder (Eq. 3; resumes from the latest checkpoint in --out)."""
     from rich.table import Table
@@ -150,9 +146,7 @@ def fusion(cli: CliExtras) -> None:
 
 @app.command()
 @guarded
-@recipe_options(_policy.PolicyTrainConfig, _policy.DEFAULTS,
-                subs={"sample_steps": Sub("recon", "sample_steps", int, "DDIM steps of each state's latent"),
-                      "touch_points": Sub("recon", "touch_points", str, TOUCH_POINTS_HELP)})
+@recipe_options(_policy.PolicyTrainConfig, _policy.DEFAULTS)
 def policy(
     cli: CliExtras,
     simulate_missing: bool = typer.Option(False, "--simulate-missing", help=SIMULATE_HELP),

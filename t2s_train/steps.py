@@ -20,6 +20,8 @@ from t2s_data.pipeline import (Opt, Resource, StepKind, StepState, data_stage_ki
                                options_from_dataclass, resolve, store_attrs, store_loc)
 from t2s_data.runfolder import CKPT_RE, latest_checkpoint, list_checkpoints, sha256_file
 
+from .subs import apply_subs, subs_of
+
 # ---------------------------------------------------------------------------------------------------
 # Training runs
 
@@ -68,14 +70,16 @@ def _train_state_of(config_cls: str, final_step: Callable[[Any], int | None] = _
     return state
 
 
+_SUB_TYPES = {int: "int", float: "float", str: "str"}  # a Sub's type as a pipeline option type
+
+
 def training_kind(name: str, summary: str, config: str, run: str, *, positional: tuple[str, ...],
                   needs: Callable[[Any], list[Resource]], preset: str = "tiny",
-                  final_step: Callable[[Any], int | None] = _steps,
-                  nested: dict[str, tuple[str, str]] | None = None) -> StepKind:
+                  final_step: Callable[[Any], int | None] = _steps) -> StepKind:
     """A step kind for a ``t2s-train`` recipe: options are the config's flat fields (unset ones take
-    the preset's defaults), ``config`` (the preset), ``threads`` and the ``nested`` ones (option →
-    (type, the dict field it is set in), e.g. the policy's ``sample_steps`` in ``recon``, merged over
-    the preset's dict as on the command line); done when a checkpoint of the
+    the preset's defaults), ``config`` (the preset), ``threads`` and the config's ``SUBS``
+    (``t2s_train.subs``: the same options as the command line's, e.g. the policy's ``sample_steps``
+    set in ``recon``, merged over the preset's dict); done when a checkpoint of the
     final step (``final_step(cfg)``, default ``cfg.steps``; None: not known yet) exists in ``out``; a
     run folder holding another config is a conflict."""
 
@@ -85,8 +89,8 @@ def training_kind(name: str, summary: str, config: str, run: str, *, positional:
         for k, o in options_from_dataclass(cls, exclude=("preset",)).items():
             opts[k] = Opt(o.type, None, required=k in positional)
         opts.update(config=Opt("str", preset), threads=Opt("int", 0))
-        for k, (typ, _) in (nested or {}).items():
-            opts[k] = Opt(typ, None)
+        for k, sub in subs_of(cls).items():
+            opts[k] = Opt(_SUB_TYPES[sub.type], None)
         return opts
 
     def build(opts: dict[str, Any]) -> TrainStep:
@@ -99,11 +103,7 @@ def training_kind(name: str, summary: str, config: str, run: str, *, positional:
 
             raise ConfigError(f"threads must be ≥ 0, got {threads}")
         pos = [kw.pop(k) for k in positional]
-        for k, (_, fld) in (nested or {}).items():
-            v = kw.pop(k, None)
-            if v is not None:
-                kw[fld] = {**(kw.get(fld) or {}), k: v}
-        cfg = cls.for_preset(chosen, *pos, **kw)
+        cfg = cls.for_preset(chosen, *pos, **apply_subs(subs_of(cls), kw))
         cfg.validate()
         return TrainStep(cfg, threads)
 
@@ -604,7 +604,7 @@ TRAIN_FUSION = training_kind(
 TRAIN_POLICY = training_kind(
     "train-policy", "DQN grasp policy, Eq. 5-6 (t2s-train policy)",
     "t2s_train.recipes.policy:PolicyTrainConfig", "t2s_train.recipes.policy:run",
-    positional=("store", "diffusion", "out"), final_step=_policy_rounds, nested={"sample_steps": ("int", "recon")},
+    positional=("store", "diffusion", "out"), final_step=_policy_rounds,
     needs=lambda cfg: _store(cfg, "encode", "charts") + _run(cfg.diffusion) + _run(cfg.contrastive))
 EVAL_VQVAE = StepKind(
     "eval-vqvae", "IoU / Chamfer of decoded shapes (t2s-eval vqvae --out OUT)",

@@ -372,6 +372,45 @@ def test_config_file_tables_and_options_of_dict_keys_take_the_same_precedence(tm
     assert cfg["betas"] == [0.7, 0.9] and cfg["surface_band"] == 3.0 and isinstance(cfg["surface_band"], float)
 
 
+@pytest.mark.parametrize("command", ["vqvae", "contrastive", "policy"])
+def test_dict_key_options_are_declared_once_and_set_the_same_config_on_the_cli_and_in_a_pipeline(
+        command, tmp_path, monkeypatch):
+    """A recipe's SUBS (``--ch``, ``--queue``, ``--sample-steps`` …) are options of both ``t2s-train`` and
+    its pipeline step kind, named apart from its fields; each value given lands in the same dict key of
+    the config (the preset's other keys kept), the same config from either side."""
+    import dataclasses
+    import tomllib
+
+    from typer.testing import CliRunner
+
+    from t2s_train import steps
+    from t2s_train.cli import app
+    from t2s_train.subs import subs_of
+
+    kind = {"vqvae": steps.TRAIN_VQVAE, "contrastive": steps.TRAIN_CONTRASTIVE, "policy": steps.TRAIN_POLICY}[command]
+    cls = type(kind.build({k: str(tmp_path / k) for k, o in kind.options().items() if o.required}).config)
+    subs = subs_of(cls)
+    assert subs and not set(subs) & {f.name for f in dataclasses.fields(cls)}
+    values = {int: 7, float: 0.25, str: "oracle"}
+    given = {name: values[sub.type] for name, sub in subs.items()}
+    opts = kind.options()
+    assert all(opts[n].type == {int: "int", float: "float", str: "str"}[s.type] for n, s in subs.items())
+    monkeypatch.chdir(tmp_path)
+    flags = [a for n, v in given.items() for a in ("--" + n.replace("_", "-"), str(v))]
+    res = CliRunner().invoke(app, [command, *COMMANDS[command], *flags, "--print-config"])
+    assert res.exit_code == 0, res.output
+    from_cli = tomllib.loads(res.stdout)
+    args = COMMANDS[command]
+    positional = {flag[2:]: str(tmp_path / v) for flag, v in zip(args[::2], args[1::2])}
+    from_step = kind.build({**positional, **given}).config.to_dict()
+    preset = kind.build(positional).config.to_dict()
+    for name, sub in subs.items():
+        assert from_cli[sub.field][sub.key] == from_step[sub.field][sub.key] == given[name] != preset[sub.field].get(sub.key)
+        others = {k for k in preset[sub.field] if k not in {s.key for s in subs.values() if s.field == sub.field}}
+        assert {k: from_step[sub.field][k] for k in others} == {k: preset[sub.field][k] for k in others}
+        assert json.loads(json.dumps(from_step[sub.field])) == from_cli[sub.field]
+
+
 def test_a_config_file_table_updates_the_presets_dict_key_by_key(tmp_path, monkeypatch):
     """A [schedule] table (a dict the preset may set, passed whole by for_preset) keeps the preset's other keys."""
     import tomllib

@@ -31,13 +31,14 @@ import json
 import logging
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import torch
 
 from ..data import QUERY_MODALITIES, ChartLatentDataset, check_touch_mode
 from ..errors import CheckpointError, ConfigError, StoreError
 from ..models.latent_diffusion import TOUCH_MODES, condition_source
+from ..subs import Sub
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
@@ -77,6 +78,9 @@ def view_preset(preset: str) -> dict[str, Any]:
 @dataclass(frozen=True)
 class ContrastiveTrainConfig(TrainingOptions):
     """Everything that determines a contrastive training run (written to config.json)."""
+
+    SUBS: ClassVar[dict[str, Sub]] = {"queue": Sub("moco", "queue_size", int, "K, negatives in the queue"),
+                                       "temperature": Sub("moco", "temperature", float, "τ of Eq. 3")}
 
     store: Path = field(metadata={"help": "t2s store with latents (t2s-data encode) and charts (--modality view: "
                                           "view/rgb, t2s-data render-view)"})

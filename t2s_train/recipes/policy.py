@@ -22,13 +22,14 @@ import json
 import logging
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, StoreError
-from ..choices import REWARDS
+from ..choices import REWARDS, TOUCH_POINTS_HELP
+from ..subs import Sub
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 @dataclass(frozen=True)
 class PolicyTrainConfig(TrainingOptions):
     """Everything that determines a policy training run (written to config.json)."""
+
+    SUBS: ClassVar[dict[str, Sub]] = {
+        "sample_steps": Sub("recon", "sample_steps", int, "DDIM steps of each state's latent"),
+        "touch_points": Sub("recon", "touch_points", str, TOUCH_POINTS_HELP)}
 
     store: Path = field(metadata={"help": "t2s store with latents and grasp charts (train split)"})
     diffusion: Path = field(metadata={"help": "t2s-train diffusion run (mode T or TV) that reconstructs"})

@@ -20,11 +20,12 @@ import json
 import logging
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
 from ..errors import ConfigError
+from ..subs import Sub
 from ..trainer import Recipe, Trainer, TrainingOptions, identity_of, option
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 class TrainConfig(TrainingOptions):
     """Everything that determines a training run (written to config.json); the learning-rate
     schedule, precision, EMA, … are the Trainer's options (``TrainingOptions``)."""
+
+    SUBS: ClassVar[dict[str, Sub]] = {"ch": Sub("model", "ch", int, "base channels of the model"),
+                                       "n_embed": Sub("model", "n_embed", int, "codebook size")}
 
     store: Path = field(metadata={"help": "t2s store with T-SDFs (t2s-data sdf)"})
     out: Path = field(metadata={"help": "run folder: config.json, step-*.ckpt, metrics.csv, previews"})
