@@ -215,8 +215,9 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
     """Unsigned distance (R,R,R) float64 from every grid point to the mesh, capped at ``cap``.
 
     Points are processed in packets of PACKET = (SA, SB, SC) points: one BVH traversal per packet,
-    pruned by the box-to-box distance against the packet's largest current bound; at a leaf each
-    point tests a triangle only if the triangle's box is closer than its own bound. Each point
+    pruned by the box-to-box distance against the packet's largest current bound; at a leaf only the
+    points to which the leaf's box is closer than their own bound go on, and each of them tests a
+    triangle only if the triangle's box is closer than that bound. Each point
     starts from the closest triangles of its slot in the previous packet along z and along y.
     Every value is the exact minimum over triangles, whatever the packet size or thread count.
     """
@@ -239,6 +240,7 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
         slot_of = np.empty(M, np.int64)
         best = np.empty(M)
         best_t = np.empty(M, np.int64)
+        surv = np.empty(M, np.int64)  # the packet's points a leaf's box may improve
         seed_y = np.full((PC, M), -1, np.int64)  # per slot: closest triangle one packet back in y
         for pb in range(PB):
             seed_z = np.full(M, -1, np.int64)  # per slot: closest triangle one packet back in z
@@ -290,9 +292,19 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
                         stack[sp + 1] = near
                         sp += 2
                         continue
+                    # the leaf's box against each point first: only the points it may improve test its
+                    # triangles (most of a packet's points are farther from a leaf than their own bound)
+                    ns = 0
+                    for q in range(n):
+                        if _box_dist2(P[q, 0], P[q, 1], P[q, 2], lo, hi, node) < best[q]:
+                            surv[ns] = q
+                            ns += 1
+                    if ns == 0:
+                        continue
                     for r in range(start[node], start[node] + count[node]):
                         t = order[r]
-                        for q in range(n):
+                        for u in range(ns):
+                            q = surv[u]
                             g = (_interval_gap2(tlo[t, 0], thi[t, 0], P[q, 0], P[q, 0])
                                  + _interval_gap2(tlo[t, 1], thi[t, 1], P[q, 1], P[q, 1])
                                  + _interval_gap2(tlo[t, 2], thi[t, 2], P[q, 2], P[q, 2]))
