@@ -19,7 +19,6 @@ SIMULATE_HELP = ("objects without stored grasps/charts get their 50 grasps simul
 TOUCH_CNN_HELP = "TouchCNN run predicting the charts of on-the-fly grasps (default: the store's charts checkpoint)"
 
 
-
 def simulate_config(simulate_missing: bool, touch_cnn, ground_truth: bool) -> dict | None:
     """The SimulateConfig dict of the --simulate-missing / --touch-cnn / --ground-truth-charts options (None: off)."""
     if not simulate_missing:

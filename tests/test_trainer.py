@@ -405,7 +405,8 @@ def test_dict_key_options_are_declared_once_and_set_the_same_config_on_the_cli_a
     from_step = kind.build({**positional, **given}).config.to_dict()
     preset = kind.build(positional).config.to_dict()
     for name, sub in subs.items():
-        assert from_cli[sub.field][sub.key] == from_step[sub.field][sub.key] == given[name] != preset[sub.field].get(sub.key)
+        assert from_cli[sub.field][sub.key] == from_step[sub.field][sub.key] == given[name]
+        assert given[name] != preset[sub.field].get(sub.key)  # the option changed the preset's value
         others = {k for k in preset[sub.field] if k not in {s.key for s in subs.values() if s.field == sub.field}}
         assert {k: from_step[sub.field][k] for k in others} == {k: preset[sub.field][k] for k in others}
         assert json.loads(json.dumps(from_step[sub.field])) == from_cli[sub.field]
