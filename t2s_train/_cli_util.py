@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .choices import TOUCH_POINTS_HELP  # noqa: F401  (re-exported: the help of every --touch-points)
-from .subs import Sub, subs_of
+from .subs import Sub, apply_subs, subs_of
 
 SIMULATE_HELP = ("objects without stored grasps/charts get their 50 grasps simulated in pybullet on first use "
                  "(render-touch + charts run in memory, nothing written to the store); default: refused")
@@ -170,11 +170,8 @@ class CliExtras:
 
         over: dict[str, Any] = dict(self.file_values)
         given = {**self.values, **{k: v for k, v in extra.items() if v is not None}}
-        for name, v in given.items():
-            sub = self.spec.subs.get(name)
-            if sub is not None:
-                over[sub.field] = {**(over.get(sub.field) or {}), sub.key: v}
-            elif isinstance(v, dict) and isinstance(over.get(name), dict):
+        for name, v in apply_subs(self.spec.subs, given).items():  # a sub option as a one-key table of its field
+            if isinstance(v, dict) and isinstance(over.get(name), dict):
                 over[name] = {**over[name], **v}
             else:
                 over[name] = v

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from t2s_data.pipeline import (Opt, Resource, StepKind, StepState, data_stage_kind, data_stage_state,
+from t2s_data.pipeline import (Opt, Resource, StepKind, StepState, data_stage_kind, data_stage_state, opt_type,
                                options_from_dataclass, resolve, store_attrs, store_loc)
 from t2s_data.runfolder import CKPT_RE, latest_checkpoint, list_checkpoints, sha256_file
 
@@ -70,9 +70,6 @@ def _train_state_of(config_cls: str, final_step: Callable[[Any], int | None] = _
     return state
 
 
-_SUB_TYPES = {int: "int", float: "float", str: "str"}  # a Sub's type as a pipeline option type
-
-
 def training_kind(name: str, summary: str, config: str, run: str, *, positional: tuple[str, ...],
                   needs: Callable[[Any], list[Resource]], preset: str = "tiny",
                   final_step: Callable[[Any], int | None] = _steps) -> StepKind:
@@ -90,7 +87,7 @@ def training_kind(name: str, summary: str, config: str, run: str, *, positional:
             opts[k] = Opt(o.type, None, required=k in positional)
         opts.update(config=Opt("str", preset), threads=Opt("int", 0))
         for k, sub in subs_of(cls).items():
-            opts[k] = Opt(_SUB_TYPES[sub.type], None)
+            opts[k] = Opt(opt_type(sub.type), None)
         return opts
 
     def build(opts: dict[str, Any]) -> TrainStep:

@@ -21,11 +21,11 @@ from .registry import (COMMON_OPTIONS, available, data_stage_kind, describe_kind
                        register, register_data_stage)
 from .runner import PipelineResult, StepOutcome, run, status
 from .vocabulary import (Opt, PipelineError, Resource, StepKind, StepState, build_from_dataclass, data_stage_state,
-                         normalise, options_from_dataclass, resolve, safe_state, store_attrs, store_loc)
+                         normalise, opt_type, options_from_dataclass, resolve, safe_state, store_attrs, store_loc)
 
 register_builtins()
 
 __all__ = ["COMMON_OPTIONS", "Opt", "Pipeline", "PipelineError", "PipelineResult", "Resource", "Step", "StepKind",
            "StepOutcome", "StepState", "available", "build_from_dataclass", "data_stage_kind", "data_stage_state", "describe_kinds",
-           "get_kind", "has_kind", "kinds_writing", "load", "normalise", "options_from_dataclass", "parse_set",
+           "get_kind", "has_kind", "kinds_writing", "load", "normalise", "opt_type", "options_from_dataclass", "parse_set",
            "register", "register_data_stage", "resolve", "run", "safe_state", "status", "store_attrs", "store_loc"]

@@ -170,11 +170,13 @@ def resolve(target: str) -> Any:
     return getattr(importlib.import_module(mod), attr)
 
 
-def _opt_type(hint: Any) -> str | None:
+def opt_type(hint: Any) -> str | None:
+    """The pipeline option type ("int", "float", "bool", "str", "path", "list") of an annotation or a type
+    (``X | None`` as X); None when it is none of those (a dict: not settable from a pipeline file)."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _opt_type(args[0]) if len(args) == 1 else None
+        return opt_type(args[0]) if len(args) == 1 else None
     if origin in (tuple, list):
         return "list"
     return {int: "int", float: "float", bool: "bool", str: "str", Path: "path"}.get(hint)
@@ -185,7 +187,7 @@ def options_from_dataclass(cls: type, exclude: tuple[str, ...] = ()) -> dict[str
     hints = typing.get_type_hints(cls)
     out = {}
     for f in dataclasses.fields(cls):
-        t = _opt_type(hints[f.name])
+        t = opt_type(hints[f.name])
         if f.name in exclude or t is None:
             continue
         missing = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
