@@ -25,6 +25,13 @@ def test_demo_pipeline_declares_every_stage(tmp_path):
     assert kinds[-1] == "report" and len(p.steps[-1].config.curve) == 6 and len(p.steps[-1].config.curve_paper) == 4
     recon = [s.config for s in p.steps if s.kind.name == "reconstruct"]
     assert sum(c.fusion is None for c in recon) == 4
+    # the settings learnt on the CPU protocol (issue 15, item 4): parametric objects beside the built-in
+    # meshes, the touch grid, lr 1e-3 with warm-up, EMA weights, guidance 2 for every reconstruction
+    sdf = p.steps[0].config
+    assert "parametric" in sdf.data.categories and sdf.data.limit >= 200
+    diff = next(s.config for s in p.steps if s.kind.name == "train-diffusion")
+    assert (diff.conditioning, diff.lr, diff.warmup_steps, diff.ema, diff.ema_warmup) == ("hybrid", 1e-3, 100, 0.999, True)
+    assert {c.guidance for c in recon} == {2.0} and {c.precision for c in recon} == {"bf16"}
     assert {st.state for _, st in status(p)} == {"pending"}
     assert not (tmp_path / "demo.zarr").exists()  # checking runs nothing
 
