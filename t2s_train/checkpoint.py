@@ -39,6 +39,15 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write a text file atomically (temporary file, then rename): another rank of a DDP run, or a
+    resumed run after a kill, reads either the old content or the whole new one, never a truncated file."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     path = resolve_checkpoint(path)
     try:
@@ -102,5 +111,5 @@ def open_run_folder(cfg: Any, write: bool = True) -> Path:
             raise ConfigError(f"--out {out} holds a run with another config {json.dumps(diff, default=str)} "
                               "(stored, asked); rerun with the stored options or choose a new --out")
     if write:
-        cfg_path.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        write_text_atomic(cfg_path, json.dumps(cfg.to_dict(), indent=2) + "\n")
     return out

@@ -583,7 +583,9 @@ class Trainer:
                                   f"({json.dumps(diff, default=str)[:300]} (then, now)); its resumed training would mix "
                                   "two data sets: choose a new --out")
         elif write:
-            path.write_text(json.dumps(now, indent=2, default=str) + "\n")
+            from .checkpoint import write_text_atomic
+
+            write_text_atomic(path, json.dumps(now, indent=2, default=str) + "\n")
 
     def _tb_scalars(self, step: int, metrics: dict[str, Any]) -> None:
         if self.tb is None:
