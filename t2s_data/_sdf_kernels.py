@@ -28,6 +28,8 @@ import numpy as np
 from ._jit import njit, prange
 
 LEAF_SIZE = 4
+WINDING_SLOTS = 1 << 22
+"""column_winding: at most this many crossing records (13 bytes each) before it counts the crossings first"""
 PACKET = (4, 4, 2)
 """grid points per BVH traversal along x, y, z"""
 
@@ -370,50 +372,81 @@ def _plane_z(V, F, t, qx, qy):
     return 0.5 * (zmin + zmax)
 
 
-@njit(cache=True)
-def column_winding(V, F, origin, h, R):
+@njit(cache=True, parallel=True)
+def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
     """Integer winding number (R,R,R) int32 of a closed triangle chain (V, F) on the grid.
 
     Every edge of (V, F) must be matched by an opposite one (no boundary): then each column's
     signed crossings sum to zero and the count above a point is its winding number.
+
+    Passes: each triangle (in parallel) tests the columns of its xy box and writes its crossings
+    (column, z, sign) into its own slots: one slot per column of its box while all boxes together
+    hold at most ``max_slots`` columns, else one per crossing after a pass that counts them. The
+    crossings are then bucketed by column (a counting sort) and each column (in parallel) is swept
+    from the top. The sum above a point does not depend on the order of the crossings: the result
+    is that of a serial loop.
     """
     ncol = R * R
-    counts = np.zeros(ncol + 1, np.int64)
     nF = F.shape[0]
     ilo = np.empty(nF, np.int64)
     ihi = np.empty(nF, np.int64)
     jlo = np.empty(nF, np.int64)
     jhi = np.empty(nF, np.int64)
-    for t in range(nF):
+    slots = np.zeros(nF + 1, np.int64)  # columns of each triangle's xy box, then their offsets
+    for t in prange(nF):
         xs = (V[F[t, 0], 0], V[F[t, 1], 0], V[F[t, 2], 0])
         ys = (V[F[t, 0], 1], V[F[t, 1], 1], V[F[t, 2], 1])
         ilo[t] = max(0, int(math.floor((min(xs) - origin[0]) / h)))
         ihi[t] = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
         jlo[t] = max(0, int(math.floor((min(ys) - origin[1]) / h)))
         jhi[t] = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
-        for i in range(ilo[t], ihi[t] + 1):
-            qx = origin[0] + i * h
-            for j in range(jlo[t], jhi[t] + 1):
-                qy = origin[1] + j * h
-                if _tri_wn(V, F, t, qx, qy) != 0:
-                    counts[i * R + j + 1] += 1
-    for c in range(ncol):
-        counts[c + 1] += counts[c]
-    total = counts[ncol]
-    zs = np.empty(total)
-    ws = np.empty(total, np.int64)
-    fill = counts[:ncol].copy()
+        slots[t + 1] = max(0, ihi[t] - ilo[t] + 1) * max(0, jhi[t] - jlo[t] + 1)
+    one_pass = slots.sum() <= max_slots
+    if not one_pass:  # count the crossings first: one record per crossing, not per column of a box
+        for t in prange(nF):
+            n = 0
+            for i in range(ilo[t], ihi[t] + 1):
+                qx = origin[0] + i * h
+                for j in range(jlo[t], jhi[t] + 1):
+                    if _tri_wn(V, F, t, qx, origin[1] + j * h) != 0:
+                        n += 1
+            slots[t + 1] = n
     for t in range(nF):
+        slots[t + 1] += slots[t]
+    rc = np.empty(slots[nF], np.int32)  # column of each crossing, -1 for an unused slot
+    rz = np.empty(slots[nF])
+    rw = np.empty(slots[nF], np.int8)  # a triangle's crossing: -1 or +1
+    for t in prange(nF):
+        q = slots[t]
         for i in range(ilo[t], ihi[t] + 1):
             qx = origin[0] + i * h
             for j in range(jlo[t], jhi[t] + 1):
                 qy = origin[1] + j * h
                 wn = _tri_wn(V, F, t, qx, qy)
                 if wn != 0:
-                    c = i * R + j
-                    zs[fill[c]] = _plane_z(V, F, t, qx, qy)
-                    ws[fill[c]] = wn
-                    fill[c] += 1
+                    rc[q] = np.int32(i * R + j)
+                    rz[q] = _plane_z(V, F, t, qx, qy)
+                    rw[q] = wn
+                    q += 1
+                elif one_pass:
+                    rc[q] = -1
+                    q += 1
+    counts = np.zeros(ncol + 1, np.int64)
+    for q in range(rc.shape[0]):
+        if rc[q] >= 0:
+            counts[rc[q] + 1] += 1
+    for c in range(ncol):
+        counts[c + 1] += counts[c]
+    total = counts[ncol]
+    zs = np.empty(total)
+    ws = np.empty(total, np.int64)
+    fill = counts[:ncol].copy()
+    for q in range(rc.shape[0]):
+        c = rc[q]
+        if c >= 0:
+            zs[fill[c]] = rz[q]
+            ws[fill[c]] = rw[q]
+            fill[c] += 1
     out = np.zeros((R, R, R), np.int32)
     for c in prange(ncol):
         s, e = counts[c], counts[c + 1]

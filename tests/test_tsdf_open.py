@@ -99,6 +99,29 @@ def test_caps_close_the_mesh():
     assert comp_start[int(is_cone.sum())] < 0.2 * n_edges
 
 
+@pytest.mark.parametrize("name", ["seams", "seams+holes"])
+def test_column_winding_is_the_integer_winding_number_with_either_record_layout(name):
+    """The integer winding of mesh + caps from the column crossings (one record per column of each
+    triangle's box, or per crossing after a counting pass: ``max_slots=0``) equals the brute-force
+    generalized winding number at grid points off the surface."""
+    from t2s_data import _sdf_kernels as K
+    from t2s_data.tsdf import grid_points
+
+    v, f = _cases()[name]
+    V_all, F_all = close_with_caps(v, f)[:2]
+    R = 32
+    origin, h = grid_points(R)
+    w1 = K.column_winding(V_all, F_all, origin, h, R)
+    w2 = K.column_winding(V_all, F_all, origin, h, R, 0)
+    assert np.array_equal(w1, w2)
+    idx = np.random.default_rng(1).choice(R ** 3, 600, replace=False)
+    ijk = np.stack(np.unravel_index(idx, (R, R, R)), 1)
+    wb = K.winding_numbers(V_all, F_all, origin + ijk * h)
+    off = np.abs(wb - np.round(wb)) < 1e-6  # not on the closed surface
+    assert off.sum() > 500 and len(np.unique(np.round(wb[off]))) > 1  # inside and outside points
+    assert np.array_equal(w1[tuple(ijk[off].T)], np.round(wb[off]).astype(np.int32))
+
+
 def test_zipper_strips_lie_within_the_offset_and_obey_the_area_bound():
     """The sign kernel leaves a point's zipper strips to A / (4 pi (d - offset)^2) (d: its distance to the
     mesh): every point of a zipper triangle lies within ``offset`` of the mesh, and the strips' exact
