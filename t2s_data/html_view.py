@@ -25,7 +25,6 @@ elsewhere, so it works offline and cannot call out; after plotting it marks ``<b
 from __future__ import annotations
 
 import logging
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, StoreError
+from .runfolder import write_text_atomic
 from .store import OK, StoreLocation, find_object, is_reconstruction, open_store, reconstruction_status
 
 log = logging.getLogger(__name__)
@@ -574,19 +574,9 @@ def write_page(fig, out: Path, plotlyjs: str = "inline") -> Path:
         js = out.parent / "plotly.min.js"
         text = get_plotlyjs()
         if not js.is_file() or js.stat().st_size != len(text.encode()):
-            _atomic_write(js, text)
-    _atomic_write(out, html)
+            write_text_atomic(js, text)
+    write_text_atomic(out, html)
     return out
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # beside it, so the rename is atomic
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def show_html(cfg: HtmlViewConfig) -> tuple[Path, dict]:

@@ -9,12 +9,27 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 from pathlib import Path
 from typing import Any
 
 CKPT_RE = re.compile(r"^step-(\d{9})\.ckpt$")
 CONFIG = "config.json"
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write a text file atomically: a temporary file beside it, then a rename. A reader (another
+    rank of a DDP run, a resumed run after a kill) sees the old content or the whole new one, never
+    a truncated file; a failed write leaves no temporary file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # beside it, so the rename is atomic
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def checkpoint_name(step: int) -> str:

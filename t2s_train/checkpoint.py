@@ -9,7 +9,8 @@ from typing import Any
 
 import torch
 
-from t2s_data.runfolder import CKPT_RE, checkpoint_name, latest_checkpoint, list_checkpoints, sha256_file
+from t2s_data.runfolder import (CKPT_RE, checkpoint_name, latest_checkpoint, list_checkpoints, sha256_file,
+                                write_text_atomic)
 
 from .errors import CheckpointError, ConfigError
 
@@ -36,15 +37,6 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write a text file atomically (temporary file, then rename): another rank of a DDP run, or a
-    resumed run after a kill, reads either the old content or the whole new one, never a truncated file."""
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
     os.replace(tmp, path)
 
 

@@ -38,7 +38,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import torch
 from torch import nn
 
-from t2s_data.runfolder import checkpoint_name, list_checkpoints
+from t2s_data.runfolder import checkpoint_name, list_checkpoints, write_text_atomic
 
 from .errors import CheckpointError, ConfigError
 
@@ -583,8 +583,6 @@ class Trainer:
                                   f"({json.dumps(diff, default=str)[:300]} (then, now)); its resumed training would mix "
                                   "two data sets: choose a new --out")
         elif write:
-            from .checkpoint import write_text_atomic
-
             write_text_atomic(path, json.dumps(now, indent=2, default=str) + "\n")
 
     def _tb_scalars(self, step: int, metrics: dict[str, Any]) -> None:

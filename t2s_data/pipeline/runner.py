@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from ..errors import T2SError
+from ..runfolder import write_text_atomic
 from .reader import Pipeline, Step
 from .vocabulary import StepState, safe_state
 
@@ -54,9 +55,7 @@ def _read_state_file(p: Pipeline) -> dict[str, Any]:
 def _write_state_file(p: Pipeline, **updates: Any) -> None:
     d = {**_read_state_file(p), **updates}
     p.base.mkdir(parents=True, exist_ok=True)
-    tmp = p.state_path.with_name(p.state_path.name + ".tmp")
-    tmp.write_text(json.dumps(d, indent=2, default=str) + "\n")
-    os.replace(tmp, p.state_path)
+    write_text_atomic(p.state_path, json.dumps(d, indent=2, default=str) + "\n")
 
 
 def _alive(pid: int) -> bool:
