@@ -379,8 +379,9 @@ def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
     Every edge of (V, F) must be matched by an opposite one (no boundary): then each column's
     signed crossings sum to zero and the count above a point is its winding number.
 
-    Passes: each triangle (in parallel) tests the columns of its xy box and writes its crossings
-    (column, z, sign) into its own slots: one slot per column of its box while all boxes together
+    Passes: each triangle (in parallel) tests, on each row of its xy box, the columns within a voxel
+    of its span there (``_row_columns``), and writes its crossings (column, z, sign) into its own
+    slots: one slot per column tested while all triangles together
     hold at most ``max_slots`` columns, else one per crossing after a pass that counts them. The
     crossings are then bucketed by column (a counting sort) and each column (in parallel) is swept
     from the top. The sum above a point does not depend on the order of the crossings: the result
@@ -400,14 +401,19 @@ def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
         ihi[t] = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
         jlo[t] = max(0, int(math.floor((min(ys) - origin[1]) / h)))
         jhi[t] = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
-        slots[t + 1] = max(0, ihi[t] - ilo[t] + 1) * max(0, jhi[t] - jlo[t] + 1)
+        n = 0
+        for i in range(ilo[t], ihi[t] + 1):
+            a, b = _row_columns(V, F, t, origin[0] + i * h, origin, h, jlo[t], jhi[t])
+            n += max(0, b - a + 1)
+        slots[t + 1] = n
     one_pass = slots.sum() <= max_slots
-    if not one_pass:  # count the crossings first: one record per crossing, not per column of a box
+    if not one_pass:  # count the crossings first: one record per crossing, not per column tested
         for t in prange(nF):
             n = 0
             for i in range(ilo[t], ihi[t] + 1):
                 qx = origin[0] + i * h
-                for j in range(jlo[t], jhi[t] + 1):
+                a, b = _row_columns(V, F, t, qx, origin, h, jlo[t], jhi[t])
+                for j in range(a, b + 1):
                     if _tri_wn(V, F, t, qx, origin[1] + j * h) != 0:
                         n += 1
             slots[t + 1] = n
@@ -420,7 +426,8 @@ def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
         q = slots[t]
         for i in range(ilo[t], ihi[t] + 1):
             qx = origin[0] + i * h
-            for j in range(jlo[t], jhi[t] + 1):
+            a, b = _row_columns(V, F, t, qx, origin, h, jlo[t], jhi[t])
+            for j in range(a, b + 1):
                 qy = origin[1] + j * h
                 wn = _tri_wn(V, F, t, qx, qy)
                 if wn != 0:
@@ -469,12 +476,78 @@ def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _row_span(V, F, t, qx, eps):
+    """(ylo, yhi) of the xy projection of triangle t on the line x = qx, widened by every vertex
+    within eps of that line (a near-degenerate edge along the line counts whole); ylo > yhi where
+    the triangle misses the line."""
+    ylo = np.inf
+    yhi = -np.inf
+    for e in range(3):
+        a = F[t, e]
+        b = F[t, (e + 1) % 3]
+        xa, ya, xb, yb = V[a, 0], V[a, 1], V[b, 0], V[b, 1]
+        if abs(xa - qx) <= eps:
+            ylo = min(ylo, ya)
+            yhi = max(yhi, ya)
+        if (xa - qx) * (xb - qx) < 0.0:
+            y = ya + (qx - xa) * (yb - ya) / (xb - xa)
+            ylo = min(ylo, y)
+            yhi = max(yhi, y)
+    return ylo, yhi
+
+
+@njit(cache=True, inline="always")
+def _row_columns(V, F, t, qx, origin, h, jb0, jb1):
+    """(jlo, jhi): the columns of the row x = qx within a voxel of triangle t's span on it
+    (``_row_span``, with vertices within 1e-9 h of the row on it), inside the columns jb0..jb1 of
+    its xy box; all of those where the triangle misses the row by a hair (a crossing there is the
+    predicates' to decide)."""
+    ylo, yhi = _row_span(V, F, t, qx, 1e-9 * h)
+    if ylo > yhi:
+        return jb0, jb1
+    return (max(jb0, int(math.floor((ylo - origin[1]) / h)) - 1),
+            min(jb1, int(math.ceil((yhi - origin[1]) / h)) + 1))
+
+
+@njit(cache=True, parallel=True)
 def cone_crossings(V, Fc, comp_start, is_cone, origin, h, R):
     """The crossings of the grid's columns with the cone cap triangles, per column: (counts (R*R+1,),
-    z (n,), signed crossing (n,), component (n,)), column c's in [counts[c], counts[c + 1]). Each cap
-    triangle tests only the columns of its xy box (as ``column_winding``), not every column."""
+    z (n,), signed crossing (n,), component (n,)), column c's in [counts[c], counts[c + 1]), in the
+    order of the cap rows. Rows of columns in parallel: each tests only the triangles whose x range
+    holds it, and of each only the columns within a voxel of its span on the row (``_row_span``);
+    ``_tri_wn`` decides every crossing."""
     ncol = R * R
+    nt = Fc.shape[0]
+    comp = np.full(nt, -1, np.int64)
+    for m in range(comp_start.shape[0] - 1):
+        if is_cone[m]:
+            for t in range(comp_start[m], comp_start[m + 1]):
+                comp[t] = m
+    rcount = np.zeros(R + 1, np.int64)
+    ilo = np.zeros(nt, np.int64)
+    ihi = np.full(nt, -1, np.int64)
+    jlo = np.zeros(nt, np.int64)
+    jhi = np.full(nt, -1, np.int64)
+    for t in range(nt):
+        if comp[t] < 0:
+            continue
+        xs = (V[Fc[t, 0], 0], V[Fc[t, 1], 0], V[Fc[t, 2], 0])
+        ys = (V[Fc[t, 0], 1], V[Fc[t, 1], 1], V[Fc[t, 2], 1])
+        ilo[t] = max(0, int(math.floor((min(xs) - origin[0]) / h)))
+        ihi[t] = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
+        jlo[t] = max(0, int(math.floor((min(ys) - origin[1]) / h)))
+        jhi[t] = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
+        for i in range(ilo[t], ihi[t] + 1):
+            rcount[i + 1] += 1
+    for i in range(R):
+        rcount[i + 1] += rcount[i]
+    rtri = np.empty(rcount[R], np.int64)
+    rfill = rcount[:R].copy()
+    for t in range(nt):
+        for i in range(ilo[t], ihi[t] + 1):
+            rtri[rfill[i]] = t
+            rfill[i] += 1
     counts = np.zeros(ncol + 1, np.int64)
     for pas in range(2):
         if pas == 1:
@@ -484,30 +557,23 @@ def cone_crossings(V, Fc, comp_start, is_cone, origin, h, R):
             zs = np.empty(counts[ncol])
             ws = np.empty(counts[ncol], np.int64)
             ms = np.empty(counts[ncol], np.int64)
-        for m in range(comp_start.shape[0] - 1):
-            if not is_cone[m]:
-                continue
-            for t in range(comp_start[m], comp_start[m + 1]):
-                xs = (V[Fc[t, 0], 0], V[Fc[t, 1], 0], V[Fc[t, 2], 0])
-                ys = (V[Fc[t, 0], 1], V[Fc[t, 1], 1], V[Fc[t, 2], 1])
-                ilo = max(0, int(math.floor((min(xs) - origin[0]) / h)))
-                ihi = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
-                jlo = max(0, int(math.floor((min(ys) - origin[1]) / h)))
-                jhi = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
-                for i in range(ilo, ihi + 1):
-                    qx = origin[0] + i * h
-                    for j in range(jlo, jhi + 1):
-                        qy = origin[1] + j * h
-                        wn = _tri_wn(V, Fc, t, qx, qy)
-                        if wn != 0:
-                            c = i * R + j
-                            if pas == 0:
-                                counts[c + 1] += 1
-                            else:
-                                zs[fill[c]] = _plane_z(V, Fc, t, qx, qy)
-                                ws[fill[c]] = wn
-                                ms[fill[c]] = m
-                                fill[c] += 1
+        for i in prange(R):
+            qx = origin[0] + i * h
+            for r in range(rcount[i], rcount[i + 1]):
+                t = rtri[r]
+                a, b = _row_columns(V, Fc, t, qx, origin, h, jlo[t], jhi[t])
+                for j in range(a, b + 1):
+                    qy = origin[1] + j * h
+                    wn = _tri_wn(V, Fc, t, qx, qy)
+                    if wn != 0:
+                        c = i * R + j
+                        if pas == 0:
+                            counts[c + 1] += 1
+                        else:
+                            zs[fill[c]] = _plane_z(V, Fc, t, qx, qy)
+                            ws[fill[c]] = wn
+                            ms[fill[c]] = comp[t]
+                            fill[c] += 1
     return counts, zs, ws, ms
 
 
@@ -689,15 +755,15 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
 
 
 @njit(cache=True, inline="always")
-def _wall_band(phi_lo, phi_hi, rmin, rmax, zlo, zhi, pz):
-    """Bounds (lo, hi) of a group's summed wall solid angles of one sign at height pz of a column.
+def _wall_elev(rmin, rmax, zlo, zhi, pz):
+    """Bounds (lo, hi) of 1 + sin eps over a group's edges seen from height pz of a column.
 
     A wall hanging from an edge down to -inf, seen from p, covers at each azimuth psi of the edge's
     xy angle (|phi| in all) the directions from straight down up to the elevation eps(psi) of the
     edge point there: its solid angle is the integral of 1 + sin eps over that angle, between
     |phi| (1 + sin eps_min) and |phi| (1 + sin eps_max). The edges' heights lie in [zlo, zhi] and
-    their xy distances from the column in [rmin, rmax], which bound tan eps = (z - pz) / r.
-    phi_lo, phi_hi bound the group's summed |phi| of that sign (half its limit at -inf)."""
+    their xy distances from the column in [rmin, rmax], which bound tan eps = (z - pz) / r. The
+    same factors serve the positive and the negative walls (``_wall_band``)."""
     tmax = zhi - pz
     if tmax >= 0.0:
         smax = 1.0 if rmin <= 0.0 else tmax / math.sqrt(tmax * tmax + rmin * rmin)
@@ -708,7 +774,16 @@ def _wall_band(phi_lo, phi_hi, rmin, rmax, zlo, zhi, pz):
         smin = tmin / math.sqrt(tmin * tmin + rmax * rmax)
     else:
         smin = -1.0 if rmin <= 0.0 else tmin / math.sqrt(tmin * tmin + rmin * rmin)
-    return phi_lo * (1.0 + smin) * (1.0 - 1e-12), phi_hi * (1.0 + smax) * (1.0 + 1e-12) + 1e-12
+    return (1.0 + smin) * (1.0 - 1e-12), (1.0 + smax) * (1.0 + 1e-12)
+
+
+@njit(cache=True, inline="always")
+def _wall_band(phi_lo, phi_hi, rmin, rmax, zlo, zhi, pz):
+    """Bounds (lo, hi) of a group's summed wall solid angles of one sign at height pz of a column,
+    where phi_lo, phi_hi bound the group's summed |phi| of that sign (half its limit at -inf):
+    |phi| times ``_wall_elev``'s factors, as the sign kernel forms them."""
+    el, eh = _wall_elev(rmin, rmax, zlo, zhi, pz)
+    return phi_lo * el, phi_hi * eh + 1e-12
 
 
 @njit(cache=True)
@@ -845,7 +920,7 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     -inf, used as the anchor at -inf for groups near in xy). The positive and negative wall sums
     S+ and S- are therefore monotone in z: exact values at a few anchors bound them at every
     point between, and the sign of points whose interval excludes 1/2 is decided without
-    evaluating anything; each group's band (``_wall_band``: its limit at -inf, z range and edges' xy
+    evaluating anything; each group's band (``_wall_band``, ``_wall_elev``: its limit at -inf, z range and edges' xy
     distances) bounds its walls at every height as well, and both bounds are intersected. An interval
     with undecided points gets an anchor midway between its
     first and last undecided point; there only the wall groups whose bounds are widest are
@@ -1049,12 +1124,11 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
             for q in range(nG):
                 for k in range(R):
                     pz = origin[2] + k * h
-                    bl, bh = _wall_band(gb[q, 0], gb[q, 1], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
-                    Ab[0, k] += bl
-                    Ab[1, k] += bh
-                    bl, bh = _wall_band(gb[q, 2], gb[q, 3], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
-                    Ab[2, k] += bl
-                    Ab[3, k] += bh
+                    el, eh = _wall_elev(gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
+                    Ab[0, k] += gb[q, 0] * el
+                    Ab[1, k] += gb[q, 1] * eh + 1e-12
+                    Ab[2, k] += gb[q, 2] * el
+                    Ab[3, k] += gb[q, 3] * eh + 1e-12
             for a in (0, R + 1):
                 S4[0, a] = 0.0
                 S4[1, a] = 0.0
@@ -1101,12 +1175,11 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 S4[2, m] = 0.0
                 S4[3, m] = 0.0
                 for q in range(nG):  # the bounds inherited from a and b, tightened by the group's band at pz
-                    bl, bh = _wall_band(gb[q, 0], gb[q, 1], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
-                    lo_p[q, m] = max(lo_p[q, b], bl)
-                    hi_p[q, m] = min(hi_p[q, a], bh)
-                    bl, bh = _wall_band(gb[q, 2], gb[q, 3], gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
-                    lo_m[q, m] = max(lo_m[q, b], bl)
-                    hi_m[q, m] = min(hi_m[q, a], bh)
+                    el, eh = _wall_elev(gb[q, 4], gb[q, 5], gb[q, 6], gb[q, 7], pz)
+                    lo_p[q, m] = max(lo_p[q, b], gb[q, 0] * el)
+                    hi_p[q, m] = min(hi_p[q, a], gb[q, 1] * eh + 1e-12)
+                    lo_m[q, m] = max(lo_m[q, b], gb[q, 2] * el)
+                    hi_m[q, m] = min(hi_m[q, a], gb[q, 3] * eh + 1e-12)
                     width[q] = (hi_p[q, m] - lo_p[q, m]) + (hi_m[q, m] - lo_m[q, m])
                     tot += width[q]
                     S4[0, m] += lo_p[q, m]
