@@ -243,6 +243,15 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
         best = np.empty(M)
         best_t = np.empty(M, np.int64)
         surv = np.empty(M, np.int64)  # the packet's points a leaf's box may improve
+        slot_a = np.empty(M, np.int64)  # each point's position in the packet along x, y, z
+        slot_b = np.empty(M, np.int64)
+        slot_c = np.empty(M, np.int64)
+        ax_x = np.empty(SA)  # the packet's coordinates along each axis
+        ax_y = np.empty(SB)
+        ax_z = np.empty(SC)
+        gx = np.empty(SA)  # squared gaps of a leaf's box along each axis
+        gy = np.empty(SB)
+        gz = np.empty(SC)
         seed_y = np.full((PC, M), -1, np.int64)  # per slot: closest triangle one packet back in y
         for pb in range(PB):
             seed_z = np.full(M, -1, np.int64)  # per slot: closest triangle one packet back in z
@@ -258,6 +267,8 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
                             P[n, 0] = origin[0] + i * h
                             P[n, 1] = origin[1] + j * h
                             P[n, 2] = origin[2] + k * h
+                            slot_a[n], slot_b[n], slot_c[n] = a, b, c
+                            ax_x[a], ax_y[b], ax_z[c] = P[n, 0], P[n, 1], P[n, 2]
                             slot = (a * SB + b) * SC + c
                             slot_of[n] = slot
                             best[n] = cap2
@@ -296,9 +307,16 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
                         continue
                     # the leaf's box against each point first: only the points it may improve test its
                     # triangles (most of a packet's points are farther from a leaf than their own bound)
+                    # the box distance is separable over the packet's grid: one gap per axis value
+                    for a in range(SA):
+                        gx[a] = _interval_gap2(lo[node, 0], hi[node, 0], ax_x[a], ax_x[a])
+                    for b in range(SB):
+                        gy[b] = _interval_gap2(lo[node, 1], hi[node, 1], ax_y[b], ax_y[b])
+                    for c in range(SC):
+                        gz[c] = _interval_gap2(lo[node, 2], hi[node, 2], ax_z[c], ax_z[c])
                     ns = 0
                     for q in range(n):
-                        if _box_dist2(P[q, 0], P[q, 1], P[q, 2], lo, hi, node) < best[q]:
+                        if gx[slot_a[q]] + gy[slot_b[q]] + gz[slot_c[q]] < best[q]:
                             surv[ns] = q
                             ns += 1
                     if ns == 0:
