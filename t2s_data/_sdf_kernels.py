@@ -772,6 +772,59 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
     return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
 
 
+@njit(cache=True)
+def _column_wall_parts(px, py, V, Fc, s, e, xy):
+    """The parts of ``_wall_terms`` that do not depend on the height, for the column (px, py) and
+    cap rows s:e, into xy[:, t] = (|a|^2, |b|^2, a.b, det, z of a, z of b) (a, b: the xy offsets of
+    the edge's ends v, u), in ``_wall_terms``' order of operations."""
+    for t in range(s, e):
+        u, v = Fc[t, 2], Fc[t, 1]
+        ax, ay = V[v, 0] - px, V[v, 1] - py
+        bx, by = V[u, 0] - px, V[u, 1] - py
+        xy[0, t] = ax * ax + ay * ay
+        xy[1, t] = bx * bx + by * by
+        xy[2, t] = ax * bx + ay * by
+        xy[3, t] = -(ax * by - ay * bx)
+        xy[4, t] = V[v, 2]
+        xy[5, t] = V[u, 2]
+
+
+@njit(cache=True)
+def _walls_of_group_at(pz, xy, s, e, den):
+    """``_walls_of_group`` at height pz of the column whose ``_column_wall_parts`` are xy: the same
+    sums, to the bit, without recomputing the height-free parts; the walls' den first (a loop the
+    compiler vectorises), then the products. den: scratch of at least e - s."""
+    for t in range(s, e):
+        az = xy[4, t] - pz
+        bz = xy[5, t] - pz
+        la = math.sqrt(xy[0, t] + az * az)
+        lb = math.sqrt(xy[1, t] + bz * bz)
+        den[t - s] = la * lb + (xy[2, t] + az * bz) - az * lb - bz * la
+    pr = 1.0
+    pi_ = 0.0
+    mr = 1.0
+    mi = 0.0
+    pt = 0
+    mt = 0
+    for t in range(s, e):
+        det = xy[3, t]
+        dn = den[t - s]
+        if det > 0.0 or (det == 0.0 and dn < 0.0):
+            pr, pi_, turned = _times_upper(pr, pi_, dn, det)
+            pt += turned
+        elif det < 0.0:
+            mr, mi, turned = _times_upper(mr, mi, dn, -det)
+            mt += turned
+    two_pi = 2.0 * math.pi
+    ap = math.atan2(pi_, pr)
+    if ap < 0.0:
+        ap += two_pi
+    am = math.atan2(mi, mr)
+    if am < 0.0:
+        am += two_pi
+    return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
+
+
 @njit(cache=True, inline="always")
 def _wall_elev(rmin, rmax, zlo, zhi, pz):
     """Bounds (lo, hi) of 1 + sin eps over a group's edges seen from height pz of a column.
@@ -982,6 +1035,9 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
         nslab = (R + FAR_SLAB - 1) // FAR_SLAB
         Us = np.empty(nslab)  # per slab of the column: the far components' bounds summed
         stack = np.empty(4 * R + 8, np.int64)
+        xy = np.empty((6, Fc.shape[0]))  # per cap row: the column's ``_column_wall_parts``
+        dscr = np.empty(WALL_GROUP)
+        gcol = np.full(G, -1, np.int64)  # per group: the column (j) its parts in xy are for
         px = origin[0] + i * h
         order = np.arange(K)
         for j in range(R):
@@ -1214,7 +1270,10 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                             break
                         q = srt[qq]
                         g = wg[q]
-                        sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gend[g])
+                        if gcol[g] != j:
+                            _column_wall_parts(px, py, V, Fc, gst[g], gend[g], xy)
+                            gcol[g] = j
+                        sp, sm = _walls_of_group_at(pz, xy, gst[g], gend[g], dscr)
                         S4[0, m] += sp - lo_p[q, m]
                         S4[1, m] += sp - hi_p[q, m]
                         S4[2, m] += sm - lo_m[q, m]
@@ -1234,7 +1293,10 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                     for q in range(nG):
                         if lo_p[q, m] != hi_p[q, m] or lo_m[q, m] != hi_m[q, m]:
                             g = wg[q]
-                            sp, sm = _walls_of_group(px, py, pz, V, Fc, gst[g], gend[g])
+                            if gcol[g] != j:
+                                _column_wall_parts(px, py, V, Fc, gst[g], gend[g], xy)
+                                gcol[g] = j
+                            sp, sm = _walls_of_group_at(pz, xy, gst[g], gend[g], dscr)
                             lo_p[q, m] = sp
                             hi_p[q, m] = sp
                             lo_m[q, m] = sm

@@ -248,3 +248,44 @@ def test_product_sums_equal_the_per_triangle_sums():
         sp, sm = K._walls_of_group(*p, V, Fc, 0, n)
         assert sp == pytest.approx(sum(o for o in walls if o > 0), abs=1e-11)
         assert sm == pytest.approx(-sum(o for o in walls if o < 0), abs=1e-11)
+        # the same sums from the column's height-free parts, to the bit (the sign kernel's path)
+        xy = np.empty((6, n))
+        K._column_wall_parts(p[0], p[1], V, Fc, 0, n, xy)
+        assert K._walls_of_group_at(p[2], xy, 0, n, np.empty(n)) == (sp, sm)
+
+
+def test_row_spans_hold_every_crossing_of_a_triangle():
+    """Each triangle tests, per row of its xy box, only the columns within a voxel of its span on the
+    row (``_row_columns``): every column of the box where the exact crossing test fires lies in them,
+    also for vertices on grid lines, slivers along a row and triangles that just miss a row."""
+    from t2s_data import _sdf_kernels as K
+
+    rng = np.random.default_rng(5)
+    R = 17
+    origin, h = np.full(3, -1.0), 2.0 / (R - 1)
+    g = -1.0 + h * np.arange(R)
+    V = rng.uniform(-0.95, 0.95, (240, 3))
+    V[:80, 0] = rng.choice(g[1:-1], 80)  # on the rows' lines
+    V[60:140, 1] = rng.choice(g[1:-1], 80)  # on the columns' lines
+    V[140:160, 0] = rng.choice(g[1:-1], 20) + rng.choice([1e-15, -1e-15, 1e-10], 20)  # a hair off
+    F = [rng.choice(240, 3, replace=False) for _ in range(300)]
+    x0 = g[8]
+    for q in range(40):  # slivers along the row x = x0 and ones that end a hair off it
+        y = rng.uniform(-0.9, 0.9, 3)
+        off = rng.choice([0.0, 1e-15, -1e-13, 0.2])
+        V = np.concatenate([V, [[x0, y[0], 0.1], [x0 + rng.choice([0.0, 1e-15]), y[1], -0.2], [x0 + off, y[2], 0.3]]])
+        F.append(len(V) - 3 + np.arange(3))
+    F = np.asarray(F, np.int64)
+    fired = 0
+    for t in range(len(F)):
+        xs, ys = V[F[t], 0], V[F[t], 1]
+        ilo, ihi = max(0, int(np.floor((xs.min() + 1) / h))), min(R - 1, int(np.ceil((xs.max() + 1) / h)))
+        jlo, jhi = max(0, int(np.floor((ys.min() + 1) / h))), min(R - 1, int(np.ceil((ys.max() + 1) / h)))
+        for i in range(ilo, ihi + 1):
+            qx = origin[0] + i * h
+            a, b = K._row_columns(V, F, t, qx, origin, h, jlo, jhi)
+            for j in range(jlo, jhi + 1):
+                if K._tri_wn(V, F, t, qx, origin[1] + j * h) != 0:
+                    fired += 1
+                    assert a <= j <= b, (t, i, j, a, b)
+    assert fired > 500
