@@ -776,17 +776,29 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
 def _column_wall_parts(px, py, V, Fc, s, e, xy):
     """The parts of ``_wall_terms`` that do not depend on the height, for the column (px, py) and
     cap rows s:e, into xy[:, t] = (|a|^2, |b|^2, a.b, det, z of a, z of b) (a, b: the xy offsets of
-    the edge's ends v, u), in ``_wall_terms``' order of operations."""
+    the edge's ends v, u), in ``_wall_terms``' order of operations. Returns the smallest and the
+    largest squared xy distance (r2min, r2max) of the edges from the column, in the same pass."""
+    r2min = np.inf
+    r2max = 0.0
     for t in range(s, e):
         u, v = Fc[t, 2], Fc[t, 1]
         ax, ay = V[v, 0] - px, V[v, 1] - py
         bx, by = V[u, 0] - px, V[u, 1] - py
-        xy[0, t] = ax * ax + ay * ay
-        xy[1, t] = bx * bx + by * by
+        a2 = ax * ax + ay * ay
+        b2 = bx * bx + by * by
+        xy[0, t] = a2
+        xy[1, t] = b2
         xy[2, t] = ax * bx + ay * by
         xy[3, t] = -(ax * by - ay * bx)
         xy[4, t] = V[v, 2]
         xy[5, t] = V[u, 2]
+        ex, ey = bx - ax, by - ay
+        L2 = ex * ex + ey * ey
+        tt = min(1.0, max(0.0, -(ax * ex + ay * ey) / L2)) if L2 > 0 else 0.0
+        qx, qy = ax + tt * ex, ay + tt * ey
+        r2min = min(r2min, qx * qx + qy * qy)
+        r2max = max(r2max, a2, b2)
+    return r2min, r2max
 
 
 @njit(cache=True)
@@ -814,6 +826,38 @@ def _walls_of_group_at(pz, xy, s, e, den):
             pt += turned
         elif det < 0.0:
             mr, mi, turned = _times_upper(mr, mi, dn, -det)
+            mt += turned
+    two_pi = 2.0 * math.pi
+    ap = math.atan2(pi_, pr)
+    if ap < 0.0:
+        ap += two_pi
+    am = math.atan2(mi, mr)
+    if am < 0.0:
+        am += two_pi
+    return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
+
+
+@njit(cache=True)
+def _xy_angle_sums(xy, s, e):
+    """(sum of the positive, sum of the negative as a magnitude) of the edges' xy angles
+    phi = 2 atan2(det, a.b) of cap rows s:e, from their ``_column_wall_parts`` xy: the limits of
+    their walls at z = -inf. As in ``_walls_of_group``, one product of the numbers a.b + i |det| per
+    sign with its turns counted, and one atan2 per sign (an angle of pi, the column on the edge
+    itself, counts as positive)."""
+    pr = 1.0
+    pi_ = 0.0
+    mr = 1.0
+    mi = 0.0
+    pt = 0
+    mt = 0
+    for t in range(s, e):
+        det = xy[3, t]
+        ab = xy[2, t]
+        if det > 0.0 or (det == 0.0 and ab < 0.0):
+            pr, pi_, turned = _times_upper(pr, pi_, ab, abs(det))
+            pt += turned
+        elif det < 0.0:
+            mr, mi, turned = _times_upper(mr, mi, ab, -det)
             mt += turned
     two_pi = 2.0 * math.pi
     ap = math.atan2(pi_, pr)
@@ -904,22 +948,6 @@ def build_wall_groups(V, Fc, comp_start, is_cone):
     for q in range(n):
         gend[q] = min(gst[q] + WALL_GROUP, comp_start[gcomp[q] + 1])
     return gst[:n], gend, gcomp, box, glen
-
-
-@njit(cache=True)
-def _column_on_wall(px, py, V, Fc, s, e):
-    """True if the column (px, py) passes (within 1e-9) through the xy projection of an edge in rows s:e."""
-    for t in range(s, e):
-        u, v = Fc[t, 2], Fc[t, 1]
-        ax, ay = V[v, 0] - px, V[v, 1] - py
-        ex, ey = V[u, 0] - V[v, 0], V[u, 1] - V[v, 1]
-        L2 = ex * ex + ey * ey
-        tt = -(ax * ex + ay * ey) / L2 if L2 > 0 else 0.0
-        tt = min(1.0, max(0.0, tt))
-        qx, qy = ax + tt * ex, ay + tt * ey
-        if qx * qx + qy * qy <= 1e-18:
-            return True
-    return False
 
 
 @njit(cache=True)
@@ -1129,30 +1157,15 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 gb[nG, 5] = math.sqrt(fx * fx + fy * fy)
                 gb[nG, 6] = gbox[g, 4]
                 gb[nG, 7] = gbox[g, 5]
-                if d <= 1e-9 and _column_on_wall(px, py, V, Fc, gst[g], gend[g]):
-                    bad = True
                 cap = two_pi * (gend[g] - gst[g])
                 b = min(2.0 * glen[g] / d, cap) if d > 0 else cap
                 if b > 0.1:  # near in xy: the exact limits at -inf, twice each edge's xy angle
-                    ap = 0.0
-                    am = 0.0
-                    r2min = np.inf
-                    r2max = 0.0
-                    for t in range(gst[g], gend[g]):
-                        ax, ay = V[Fc[t, 1], 0] - px, V[Fc[t, 1], 1] - py
-                        bx, by = V[Fc[t, 2], 0] - px, V[Fc[t, 2], 1] - py
-                        phi = 2.0 * math.atan2(-(ax * by - ay * bx), ax * bx + ay * by)
-                        if phi > 0:
-                            ap += phi
-                        else:
-                            am -= phi
-                        # the edges' xy distances from the column, for the bands: tighter than the box's
-                        ex, ey = bx - ax, by - ay
-                        L2 = ex * ex + ey * ey
-                        tt = min(1.0, max(0.0, -(ax * ex + ay * ey) / L2)) if L2 > 0 else 0.0
-                        qx, qy = ax + tt * ex, ay + tt * ey
-                        r2min = min(r2min, qx * qx + qy * qy)
-                        r2max = max(r2max, ax * ax + ay * ay, bx * bx + by * by)
+                    # with the edges' xy distances from the column, for the bands (tighter than the box's)
+                    r2min, r2max = _column_wall_parts(px, py, V, Fc, gst[g], gend[g], xy)
+                    gcol[g] = j
+                    if d <= 1e-9 and r2min <= 1e-18:  # the column passes (within 1e-9) through an edge
+                        bad = True
+                    ap, am = _xy_angle_sums(xy, gst[g], gend[g])
                     gb[nG, 4] = max(d, math.sqrt(r2min) * (1.0 - 1e-12))
                     gb[nG, 5] = min(gb[nG, 5], math.sqrt(r2max) * (1.0 + 1e-12))
                     lo_p[nG, 0] = ap * (1.0 - 1e-12)
