@@ -38,26 +38,45 @@ PACKET = (4, 4, 2)
 
 
 @njit(cache=True)
-def _sort_segment(order, s, c, points, axis):
-    """Sort order[s:s+c] (indices into points) by points[:, axis], stably (median splits)."""
-    seg = order[s : s + c].copy()
-    keys = np.empty(c)
-    for q in range(c):
-        keys[q] = points[seg[q], axis]
-    perm = np.argsort(keys, kind="mergesort")
-    for q in range(c):
-        order[s + q] = seg[perm[q]]
+def _select_segment(order, s, c, kth, points, axis):
+    """Reorder order[s:s+c] (indices into points) so that its first kth items have the kth smallest
+    points[:, axis] (ties either way): a median split without sorting (quickselect, Hoare partition
+    about a median-of-three pivot; deterministic)."""
+    lo = s
+    hi = s + c - 1
+    target = s + kth
+    while hi > lo:
+        mid = (lo + hi) // 2
+        a, b, d = points[order[lo], axis], points[order[mid], axis], points[order[hi], axis]
+        pivot = max(min(a, b), min(max(a, b), d))
+        i = lo
+        j = hi
+        while i <= j:
+            while points[order[i], axis] < pivot:
+                i += 1
+            while points[order[j], axis] > pivot:
+                j -= 1
+            if i <= j:
+                order[i], order[j] = order[j], order[i]
+                i += 1
+                j -= 1
+        if target <= j:
+            hi = j
+        elif target >= i:
+            lo = i
+        else:
+            break
 
 
 @njit(cache=True)
 def _split_node(order, points, axis, node, n_nodes, start, count, left, right, stack, sp):
-    """Median split of a tree node: sort its items along ``axis``, add two children, push them.
+    """Median split of a tree node: its lower half along ``axis`` first, add two children, push them.
 
-    Shared by the triangle BVH and the cap-component tree. Returns (n_nodes, sp).
+    Returns (n_nodes, sp).
     """
     s, c = start[node], count[node]
-    _sort_segment(order, s, c, points, axis)
     half = c // 2
+    _select_segment(order, s, c, half, points, axis)
     a, b = n_nodes, n_nodes + 1
     start[a], count[a] = s, half
     start[b], count[b] = s + half, c - half
