@@ -363,6 +363,64 @@ def grid_distance(tri, lo, hi, left, right, start, count, order, origin, h, R, c
     return out
 
 
+@njit(cache=True)
+def net_cycle(edges, n):
+    """Directed edges (k, 2) with opposite copies cancelled: |n_ab - n_ba| copies of the net
+    direction of each vertex pair, ordered by (min, max) vertex; self-loops dropped. A counting sort
+    by the smaller vertex, then each vertex's (few) pairs sorted by the larger: linear time."""
+    k = edges.shape[0]
+    start = np.zeros(n + 1, np.int64)
+    for e in range(k):
+        a, b = edges[e, 0], edges[e, 1]
+        if a != b:
+            start[min(a, b) + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    other = np.empty(start[n], np.int64)
+    sign = np.empty(start[n], np.int64)
+    fill = start[:n].copy()
+    for e in range(k):
+        a, b = edges[e, 0], edges[e, 1]
+        if a != b:
+            lo = min(a, b)
+            other[fill[lo]] = max(a, b)
+            sign[fill[lo]] = 1 if a < b else -1
+            fill[lo] += 1
+    for v in range(n):  # each bucket sorted by the larger vertex (insertion sort: buckets are small)
+        for q in range(start[v] + 1, start[v + 1]):
+            o, sg = other[q], sign[q]
+            r = q - 1
+            while r >= start[v] and other[r] > o:
+                other[r + 1] = other[r]
+                sign[r + 1] = sign[r]
+                r -= 1
+            other[r + 1] = o
+            sign[r + 1] = sg
+    total = 0
+    for pas in range(2):
+        if pas == 1:
+            out = np.empty((total, 2), np.int64)
+            total = 0
+        for v in range(n):
+            q = start[v]
+            while q < start[v + 1]:
+                o = other[q]
+                net = 0
+                while q < start[v + 1] and other[q] == o:
+                    net += sign[q]
+                    q += 1
+                if pas == 1:
+                    for c in range(abs(net)):
+                        if net > 0:
+                            out[total + c, 0] = v
+                            out[total + c, 1] = o
+                        else:
+                            out[total + c, 0] = o
+                            out[total + c, 1] = v
+                total += abs(net)
+    return out
+
+
 # ----------------------------------------------------------------------------- winding numbers
 
 

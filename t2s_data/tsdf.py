@@ -35,20 +35,11 @@ def grid_points(resolution: int, lo: float = -1.0, hi: float = 1.0) -> tuple[np.
 
 
 def _net_cycle(edges: np.ndarray, n: int) -> np.ndarray:
-    """Directed edges (k, 2) with opposite copies cancelled: |n_ab - n_ba| copies of the net direction."""
-    if len(edges) == 0:
-        return np.zeros((0, 2), np.int64)
-    e = edges[edges[:, 0] != edges[:, 1]]
-    lo = np.minimum(e[:, 0], e[:, 1])
-    hi = np.maximum(e[:, 0], e[:, 1])
-    sign = np.where(e[:, 0] < e[:, 1], 1, -1)
-    ukeys, inv = np.unique(lo * n + hi, return_inverse=True)
-    net = np.bincount(inv.reshape(-1), weights=sign, minlength=len(ukeys)).astype(np.int64)
-    nz = net != 0
-    keys = np.stack([ukeys[nz] // n, ukeys[nz] % n], axis=1)
-    net = net[nz]
-    directed = np.where(net[:, None] > 0, keys, keys[:, ::-1])
-    return np.repeat(directed, np.abs(net), axis=0)
+    """Directed edges (k, 2) with opposite copies cancelled: |n_ab - n_ba| copies of the net direction,
+    ordered by (min, max) vertex (``_sdf_kernels.net_cycle``)."""
+    from . import _sdf_kernels as K
+
+    return K.net_cycle(np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2), int(n))
 
 
 def boundary_cycle(faces: np.ndarray) -> np.ndarray:

@@ -289,3 +289,36 @@ def test_row_spans_hold_every_crossing_of_a_triangle():
                     fired += 1
                     assert a <= j <= b, (t, i, j, a, b)
     assert fired > 500
+
+
+def _net_cycle_by_unique(edges, n):
+    """The reference: pairs keyed lo * n + hi, signed counts summed per key (np.unique)."""
+    e = edges[edges[:, 0] != edges[:, 1]]
+    if len(e) == 0:
+        return np.zeros((0, 2), np.int64)
+    lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])
+    keys, inv = np.unique(lo * n + hi, return_inverse=True)
+    net = np.bincount(inv.reshape(-1), weights=np.where(e[:, 0] < e[:, 1], 1, -1), minlength=len(keys)).astype(np.int64)
+    keys, net = keys[net != 0], net[net != 0]
+    pairs = np.stack([keys // n, keys % n], 1)
+    return np.repeat(np.where(net[:, None] > 0, pairs, pairs[:, ::-1]), np.abs(net), axis=0)
+
+
+def test_net_cycle_equals_the_unique_reference():
+    """The linear-time boundary cycle (counting sort by the smaller vertex) gives the np.unique
+    reference's edges, multiplicities and order: on random multigraphs with self-loops, repeated and
+    opposite edges, a high-valence fan, and the open test meshes' edges."""
+    from t2s_data import _sdf_kernels as K
+
+    rng = np.random.default_rng(8)
+    cases = [rng.integers(0, int(rng.integers(1, 30)), (int(rng.integers(0, 400)), 2)) for _ in range(60)]
+    cases.append(np.stack([np.zeros(300, np.int64), rng.integers(0, 50, 300)], 1))  # one vertex in 300 pairs
+    for v, f in _cases().values():
+        cases.append(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]))
+    for e in cases:
+        e = np.ascontiguousarray(e, np.int64)
+        n = int(e.max()) + 1 if len(e) else 1
+        want = _net_cycle_by_unique(e, n)
+        got = K.net_cycle(e, n)
+        assert got.shape == want.shape and np.array_equal(got, want)
+    assert sum(len(K.net_cycle(np.ascontiguousarray(e, np.int64), int(e.max()) + 1 if len(e) else 1)) for e in cases) > 1000
