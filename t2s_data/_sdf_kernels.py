@@ -889,6 +889,15 @@ def _walls_of_group_at(pz, xy, s, e, den):
         la = math.sqrt(xy[0, t] + az * az)
         lb = math.sqrt(xy[1, t] + bz * bz)
         den[t - s] = la * lb + (xy[2, t] + az * bz) - az * lb - bz * la
+    return _angle_sums(xy[3], den, s, e, s)
+
+
+@njit(cache=True)
+def _angle_sums(det, re, s, e, off):
+    """Twice the summed arguments of the numbers re[t - off] + i det[t], t in s:e: (those with
+    det > 0, or det = 0 and re < 0, an argument of pi; those with det < 0, as a magnitude). As in
+    ``_walls_of_group``: one product of the numbers re + i |det| per sign with its turns counted,
+    one atan2 per sign."""
     pr = 1.0
     pi_ = 0.0
     mr = 1.0
@@ -896,13 +905,13 @@ def _walls_of_group_at(pz, xy, s, e, den):
     pt = 0
     mt = 0
     for t in range(s, e):
-        det = xy[3, t]
-        dn = den[t - s]
-        if det > 0.0 or (det == 0.0 and dn < 0.0):
-            pr, pi_, turned = _times_upper(pr, pi_, dn, det)
+        d = det[t]
+        r = re[t - off]
+        if d > 0.0 or (d == 0.0 and r < 0.0):
+            pr, pi_, turned = _times_upper(pr, pi_, r, d)
             pt += turned
-        elif det < 0.0:
-            mr, mi, turned = _times_upper(mr, mi, dn, -det)
+        elif d < 0.0:
+            mr, mi, turned = _times_upper(mr, mi, r, -d)
             mt += turned
     two_pi = 2.0 * math.pi
     ap = math.atan2(pi_, pr)
@@ -921,29 +930,7 @@ def _xy_angle_sums(xy, s, e):
     their walls at z = -inf. As in ``_walls_of_group``, one product of the numbers a.b + i |det| per
     sign with its turns counted, and one atan2 per sign (an angle of pi, the column on the edge
     itself, counts as positive)."""
-    pr = 1.0
-    pi_ = 0.0
-    mr = 1.0
-    mi = 0.0
-    pt = 0
-    mt = 0
-    for t in range(s, e):
-        det = xy[3, t]
-        ab = xy[2, t]
-        if det > 0.0 or (det == 0.0 and ab < 0.0):
-            pr, pi_, turned = _times_upper(pr, pi_, ab, abs(det))
-            pt += turned
-        elif det < 0.0:
-            mr, mi, turned = _times_upper(mr, mi, ab, -det)
-            mt += turned
-    two_pi = 2.0 * math.pi
-    ap = math.atan2(pi_, pr)
-    if ap < 0.0:
-        ap += two_pi
-    am = math.atan2(mi, mr)
-    if am < 0.0:
-        am += two_pi
-    return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
+    return _angle_sums(xy[3], xy[2], s, e, 0)
 
 
 @njit(cache=True, inline="always")

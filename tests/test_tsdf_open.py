@@ -252,6 +252,11 @@ def test_product_sums_equal_the_per_triangle_sums():
         xy = np.empty((6, n))
         K._column_wall_parts(p[0], p[1], V, Fc, 0, n, xy)
         assert K._walls_of_group_at(p[2], xy, 0, n, np.empty(n)) == (sp, sm)
+        # and the walls' limits at z = -inf, twice each edge's xy angle, summed per sign
+        phi = [2 * np.arctan2(xy[3, t], xy[2, t]) for t in range(n)]
+        lp, lm = K._xy_angle_sums(xy, 0, n)
+        assert lp == pytest.approx(sum(f for f in phi if f > 0), abs=1e-11)
+        assert lm == pytest.approx(-sum(f for f in phi if f < 0), abs=1e-11)
 
 
 def test_row_spans_hold_every_crossing_of_a_triangle():
