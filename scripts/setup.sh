@@ -45,7 +45,8 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
   esac
 fi
 if [ "$TEST" = 1 ]; then "${PIP[@]}" install -q -e ".[dev]"; else "${PIP[@]}" install -q -e .; fi
-# compile the numba kernels once (cached under the user cache dir, not in the package)
-"$VENV/bin/python" -c "import t2s_data.tsdf as t, numpy as n; t.compute_tsdf(n.array([[0,0,0],[1,0,0],[0,1,0],[0,0,1]],float)-0.3, n.array([[0,2,1],[0,1,3],[0,3,2],[1,2,3]]), 16)"
+# compile the numba kernels once (cached under the user cache dir, not in the package): a closed
+# tetrahedron and an open one (its sign kernels), so that the sdf stage's workers do not each compile them
+"$VENV/bin/python" -c "import t2s_data.tsdf as t, numpy as n; v = n.array([[0,0,0],[1,0,0],[0,1,0],[0,0,1]],float)-0.3; f = n.array([[0,2,1],[0,1,3],[0,3,2],[1,2,3]]); t.compute_tsdf(v, f, 16); t.compute_tsdf(v, f[:-1], 16)"
 "$VENV/bin/python" -c "import t2s_data.sensor as s, numpy as n; s.DepthRenderer(n.eye(3), n.array([[0,1,2]])).render(n.zeros((1,3)), n.eye(3)[None])"
 echo "environment ready: $VENV$([ "$TEST" = 1 ] && echo ' (with the test extras)')"
