@@ -467,6 +467,16 @@ def _plane_z(V, F, t, qx, qy):
     return 0.5 * (zmin + zmax)
 
 
+@njit(cache=True, inline="always")
+def _xy_box(V, F, t, origin, h, R):
+    """(ilo, ihi, jlo, jhi): the grid rows and columns of triangle t's xy box, one voxel outward at
+    most (floor / ceil), clipped to the grid."""
+    xs = (V[F[t, 0], 0], V[F[t, 1], 0], V[F[t, 2], 0])
+    ys = (V[F[t, 0], 1], V[F[t, 1], 1], V[F[t, 2], 1])
+    return (max(0, int(math.floor((min(xs) - origin[0]) / h))), min(R - 1, int(math.ceil((max(xs) - origin[0]) / h))),
+            max(0, int(math.floor((min(ys) - origin[1]) / h))), min(R - 1, int(math.ceil((max(ys) - origin[1]) / h))))
+
+
 @njit(cache=True, parallel=True)
 def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
     """Integer winding number (R,R,R) int32 of a closed triangle chain (V, F) on the grid.
@@ -490,12 +500,7 @@ def column_winding(V, F, origin, h, R, max_slots=WINDING_SLOTS):
     jhi = np.empty(nF, np.int64)
     slots = np.zeros(nF + 1, np.int64)  # columns of each triangle's xy box, then their offsets
     for t in prange(nF):
-        xs = (V[F[t, 0], 0], V[F[t, 1], 0], V[F[t, 2], 0])
-        ys = (V[F[t, 0], 1], V[F[t, 1], 1], V[F[t, 2], 1])
-        ilo[t] = max(0, int(math.floor((min(xs) - origin[0]) / h)))
-        ihi[t] = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
-        jlo[t] = max(0, int(math.floor((min(ys) - origin[1]) / h)))
-        jhi[t] = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
+        ilo[t], ihi[t], jlo[t], jhi[t] = _xy_box(V, F, t, origin, h, R)
         n = 0
         for i in range(ilo[t], ihi[t] + 1):
             a, b = _row_columns(V, F, t, origin[0] + i * h, origin, h, jlo[t], jhi[t])
@@ -627,12 +632,7 @@ def cone_crossings(V, Fc, comp_start, is_cone, origin, h, R):
     for t in range(nt):
         if comp[t] < 0:
             continue
-        xs = (V[Fc[t, 0], 0], V[Fc[t, 1], 0], V[Fc[t, 2], 0])
-        ys = (V[Fc[t, 0], 1], V[Fc[t, 1], 1], V[Fc[t, 2], 1])
-        ilo[t] = max(0, int(math.floor((min(xs) - origin[0]) / h)))
-        ihi[t] = min(R - 1, int(math.ceil((max(xs) - origin[0]) / h)))
-        jlo[t] = max(0, int(math.floor((min(ys) - origin[1]) / h)))
-        jhi[t] = min(R - 1, int(math.ceil((max(ys) - origin[1]) / h)))
+        ilo[t], ihi[t], jlo[t], jhi[t] = _xy_box(V, Fc, t, origin, h, R)
         for i in range(ilo[t], ihi[t] + 1):
             rcount[i + 1] += 1
     for i in range(R):
@@ -825,28 +825,11 @@ def _walls_of_group(px, py, pz, V, Fc, s, e):
     den + i |det| (each argument in (0, pi]), counting the turns: a factor moves the running
     product counter-clockwise by less than a half turn, so it completes a turn exactly when it
     moves from the lower half-plane to the upper one. One atan2 per sign and group."""
-    pr = 1.0
-    pi_ = 0.0
-    mr = 1.0
-    mi = 0.0
-    pt = 0
-    mt = 0
+    det = np.empty(e - s)
+    den = np.empty(e - s)
     for t in range(s, e):
-        det, den = _wall_terms(px, py, pz, V, Fc[t, 2], Fc[t, 1])
-        if det > 0.0 or (det == 0.0 and den < 0.0):
-            pr, pi_, turned = _times_upper(pr, pi_, den, det)
-            pt += turned
-        elif det < 0.0:
-            mr, mi, turned = _times_upper(mr, mi, den, -det)  # times den + i |det|
-            mt += turned
-    two_pi = 2.0 * math.pi
-    ap = math.atan2(pi_, pr)
-    if ap < 0.0:
-        ap += two_pi
-    am = math.atan2(mi, mr)
-    if am < 0.0:
-        am += two_pi
-    return 2.0 * (ap + two_pi * pt), 2.0 * (am + two_pi * mt)
+        det[t - s], den[t - s] = _wall_terms(px, py, pz, V, Fc[t, 2], Fc[t, 1])
+    return _angle_sums(det, den, 0, e - s, 0)
 
 
 @njit(cache=True)
