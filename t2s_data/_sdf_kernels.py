@@ -997,6 +997,36 @@ def build_wall_groups(V, Fc, comp_start, is_cone):
     return gst[:n], gend, gcomp, box, glen
 
 
+@njit(cache=True, inline="always")
+def _wall_curvature(rmin, tmin):
+    """Bound of |d^2/dz^2 (1 + sin eps)| for an edge point at xy distance r >= rmin from the column and
+    height offset |t| >= tmin from the point (tan eps = t / r): the second derivative is
+    3 r^2 t / (t^2 + r^2)^(5/2), at most 0.8587 / r^2 (at |t| = r / 2) and at most 0.5577 / t^2 (at
+    r^2 = 2 t^2 / 3). Rounded up; inf where neither distance bounds it."""
+    c = np.inf
+    if rmin > 0.0:
+        c = 0.859 / (rmin * rmin)
+    if tmin > 0.0:
+        c = min(c, 0.558 / (tmin * tmin))
+    return c
+
+
+@njit(cache=True)
+def _walls_curvature(gb, nG, za, zb):
+    """Bound M of |N''| over heights [za, zb] of a column, N = S+ - S- the near groups' wall sums.
+
+    A wall's solid angle is the integral of 1 + sin eps over its edge's xy angle (``_wall_elev``), so
+    |N''| is at most each group's summed |phi| (gb[:, 1] + gb[:, 3]) times ``_wall_curvature`` at its
+    smallest xy distance gb[:, 4] and at the height offset between [za, zb] and its z range gb[:, 6:8]."""
+    M = 0.0
+    for q in range(nG):
+        tlo = gb[q, 6] - zb
+        thi = gb[q, 7] - za
+        tmin = 0.0 if tlo <= 0.0 <= thi else min(abs(tlo), abs(thi))
+        M += (gb[q, 1] + gb[q, 3]) * _wall_curvature(gb[q, 4], tmin)
+    return M
+
+
 @njit(cache=True)
 def _caps_exact(px, py, pz, V, Fc, comp_start, comps, ncomps, w):
     """w minus the exact cap winding numbers of the listed components."""
@@ -1067,7 +1097,11 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
     S+ and S- are therefore monotone in z: exact values at a few anchors bound them at every
     point between, and the sign of points whose interval excludes 1/2 is decided without
     evaluating anything; each group's band (``_wall_band``, ``_wall_elev``: its limit at -inf, z range and edges' xy
-    distances) bounds its walls at every height as well, and both bounds are intersected. An interval
+    distances) bounds its walls at every height as well, and both bounds are intersected. Between
+    two anchors on the grid, the net N = S+ - S- is also smooth (a column that meets no wall), so it
+    lies within M (x - a)(b - x) h^2 / 2 of the chord between its anchors' bounds, M a bound of |N''|
+    there (``_walls_curvature``): tighter than the monotone bounds where S+ and S- both change but
+    their difference little (a loop seen from outside its xy hull). An interval
     with undecided points gets an anchor midway between its
     first and last undecided point; there only the wall groups whose bounds are widest are
     evaluated, until the anchor is decided with a margin (or the summed width is below
@@ -1282,14 +1316,29 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 b = stack[ns + 1]
                 if b - a <= 1:
                     continue
-                # S+ and S- do not increase with z: S(b) <= S(x) <= S(a) for a < x < b
+                # S+ and S- do not increase with z: S(b) <= S(x) <= S(a) for a < x < b; between two grid
+                # anchors, N = S+ - S- also lies within M (x - a)(b - x) h^2 / 2 of its chord (|N''| <= M)
+                chord = 1 <= a and b <= R
+                Mh = 0.0
+                e0 = 0.0
+                if chord:
+                    Mh = _walls_curvature(gb, nG, origin[2] + (a - 1) * h, origin[2] + (b - 1) * h) * (0.5 + 1e-9) * h * h
+                    e0 = 1e-12 * (1.0 + S4[1, a] + S4[2, a] + S4[1, b] + S4[2, b])  # rounding of the chord
                 first = -1
                 last = -1
                 for x in range(a + 1, b):
                     c = base[x - 1]
                     u = Us[(x - 1) // FAR_SLAB] + Uk[x - 1]
-                    lo = -(min(S4[1, a], Ab[1, x - 1]) - max(S4[2, b], Ab[2, x - 1])) * inv4pi - slack
-                    hi = -(max(S4[0, b], Ab[0, x - 1]) - min(S4[3, a], Ab[3, x - 1])) * inv4pi + slack
+                    nhi = min(S4[1, a], Ab[1, x - 1]) - max(S4[2, b], Ab[2, x - 1])
+                    nlo = max(S4[0, b], Ab[0, x - 1]) - min(S4[3, a], Ab[3, x - 1])
+                    if chord:
+                        ta = (b - x) / (b - a)
+                        tb = (x - a) / (b - a)
+                        e = Mh * (x - a) * (b - x) + e0
+                        nhi = min(nhi, ta * (S4[1, a] - S4[2, a]) + tb * (S4[1, b] - S4[2, b]) + e)
+                        nlo = max(nlo, ta * (S4[0, a] - S4[3, a]) + tb * (S4[0, b] - S4[3, b]) - e)
+                    lo = -nhi * inv4pi - slack
+                    hi = -nlo * inv4pi + slack
                     if c + lo - u >= 0.5:
                         inside[i, j, x - 1] = True
                     elif c + hi + u < 0.5:

@@ -175,6 +175,61 @@ def test_wall_bands_hold_the_exact_wall_sums():
     assert tight > 1000  # the bands are not the trivial [0, 2 |phi|]
 
 
+def test_walls_stay_within_the_curvature_bound_of_their_chord():
+    """Between two heights a < b of a column, the net walls N = S+ - S- of a group lie within
+    M (x - a)(b - x) / 2 of the chord through N(a) and N(b), M = ``_walls_curvature``: on random
+    groups, and on a ring seen from outside, where the bound is far tighter than the monotone one."""
+    from t2s_data import _sdf_kernels as K
+
+    def net(px, py, V, Fc, n, z):
+        sp, sm = K._walls_of_group(px, py, z, V, Fc, 0, n)
+        return sp - sm, sp, sm
+
+    def gb_of(px, py, V, Fc, n):
+        a, b = V[Fc[:, 1], :2] - (px, py), V[Fc[:, 2], :2] - (px, py)
+        phi = np.arctan2(-(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), (a * b).sum(1))
+        e = b - a
+        t = np.clip(-(a * e).sum(1) / (e * e).sum(1), 0, 1)
+        gb = np.zeros((1, 8))
+        gb[0, 1], gb[0, 3] = phi[phi > 0].sum(), -phi[phi < 0].sum()
+        gb[0, 4] = np.linalg.norm(a + t[:, None] * e, axis=1).min()
+        gb[0, 6], gb[0, 7] = V[1:, 2].min(), V[1:, 2].max()
+        return gb
+
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for trial in range(200):
+        n = int(rng.integers(1, 40))
+        V = np.concatenate([np.zeros((1, 3)), rng.normal(size=(2 * n, 3)) * rng.uniform(0.05, 1.0)])
+        Fc = np.stack([np.zeros(n, np.int64), 1 + 2 * np.arange(n), 2 + 2 * np.arange(n)], 1)
+        px, py = rng.normal(size=2) * 0.5
+        gb = gb_of(px, py, V, Fc, n)
+        za = rng.uniform(V[1:, 2].min() - 1, V[1:, 2].max() + 1)
+        zb = za + rng.uniform(0.01, 0.5)
+        M = K._walls_curvature(gb, 1, za, zb)
+        Na, Nb = net(px, py, V, Fc, n, za)[0], net(px, py, V, Fc, n, zb)[0]
+        for x in np.linspace(za, zb, 9)[1:-1]:
+            chord = Na + (Nb - Na) * (x - za) / (zb - za)
+            err = abs(net(px, py, V, Fc, n, x)[0] - chord)
+            e = 0.5 * M * (x - za) * (zb - x)
+            assert err <= e + 1e-9, (trial, x, err, e)
+            worst = max(worst, err / e if e > 0 else 0.0)
+    assert worst > 0.01  # the bound is not vacuous
+    # a ring of 64 edges at z = 0, radius 0.5; the column 0.1 outside it, heights 0.2 .. 0.3 above it
+    u = 2 * np.pi * np.arange(65) / 64
+    ring = np.stack([0.5 * np.cos(u), 0.5 * np.sin(u), 0 * u], 1)
+    V = np.concatenate([np.zeros((1, 3)), ring])
+    Fc = np.stack([np.zeros(64, np.int64), 2 + np.arange(64), 1 + np.arange(64)], 1)
+    px, py = 0.6, 0.0
+    gb = gb_of(px, py, V, Fc, 64)
+    (Na, spa, sma), (Nb, spb, smb) = net(px, py, V, Fc, 64, 0.2), net(px, py, V, Fc, 64, 0.3)
+    monotone = (spa - spb) + (sma - smb)  # the width of S+ - S- at a point between from monotonicity
+    chord = 0.5 * K._walls_curvature(gb, 1, 0.2, 0.3) * 0.05 * 0.05
+    N = net(px, py, V, Fc, 64, 0.25)[0]
+    assert abs(N - 0.5 * (Na + Nb)) <= chord
+    assert chord < 0.25 * monotone
+
+
 def test_column_through_a_boundary_edge():
     """A sheet whose boundary edges lie exactly on grid columns' xy lines (walls seen edge-on)."""
     igl = pytest.importorskip("igl")
