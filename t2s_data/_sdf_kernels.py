@@ -1321,9 +1321,12 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                 chord = 1 <= a and b <= R
                 Mh = 0.0
                 e0 = 0.0
+                nhi_a = nhi_b = nlo_a = nlo_b = 0.0  # the chord's ends: N's bounds at the anchors
                 if chord:
                     Mh = _walls_curvature(gb, nG, origin[2] + (a - 1) * h, origin[2] + (b - 1) * h) * (0.5 + 1e-9) * h * h
                     e0 = 1e-12 * (1.0 + S4[1, a] + S4[2, a] + S4[1, b] + S4[2, b])  # rounding of the chord
+                    nhi_a, nhi_b = S4[1, a] - S4[2, a], S4[1, b] - S4[2, b]
+                    nlo_a, nlo_b = S4[0, a] - S4[3, a], S4[0, b] - S4[3, b]
                 first = -1
                 last = -1
                 for x in range(a + 1, b):
@@ -1335,8 +1338,8 @@ def open_winding_sign(V, Fc, comp_start, apex, radius, area, is_cone, gst, gend,
                         ta = (b - x) / (b - a)
                         tb = (x - a) / (b - a)
                         e = Mh * (x - a) * (b - x) + e0
-                        nhi = min(nhi, ta * (S4[1, a] - S4[2, a]) + tb * (S4[1, b] - S4[2, b]) + e)
-                        nlo = max(nlo, ta * (S4[0, a] - S4[3, a]) + tb * (S4[0, b] - S4[3, b]) - e)
+                        nhi = min(nhi, ta * nhi_a + tb * nhi_b + e)
+                        nlo = max(nlo, ta * nlo_a + tb * nlo_b - e)
                     lo = -nhi * inv4pi - slack
                     hi = -nlo * inv4pi + slack
                     if c + lo - u >= 0.5:
